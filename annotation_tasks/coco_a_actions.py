@@ -1,0 +1,147 @@
+"""`coco_a_actions`: what is this person doing, alone or with this object (COCO-a step 4).
+
+Allowed Visual VerbNet categories for each setting are decided in `annotation_tasks.vvn`:
+subject alone → posture, solo, communication, perception actions and exactly one emotion adverb;
+pair → communication, contact, nutrition, objects, perception, social actions, exactly one
+relative-location adverb (where the object is with respect to the subject, as the subject would
+say it) and exactly one relative-distance adverb. An empty action list is a valid answer (nothing
+in the vocabulary fits); agreement across workers decides what is kept.
+"""
+from __future__ import annotations
+
+from typing import Any, Iterable, Mapping
+
+from pydantic import Field
+
+from annotation_tasks import vvn
+from annotation_tasks.base import (
+    AnnotatedRegion,
+    AnswerInvalid,
+    CategorizedRegion,
+    Image,
+    PayloadModel,
+    StrictModel,
+    TaskKind,
+    first_duplicate,
+)
+
+INSTRUCTIONS = (
+    "Select every action the person in blue is doing (with the object in green, when there is "
+    "one), then the adverbs: the person's emotion when alone; where the object is with respect "
+    "to the person, as the person would say it, and how close it is, for a pair."
+)
+MAX_IDS = 200
+
+
+class CocoAActionsPayload(PayloadModel):
+    image: Image
+    subject: AnnotatedRegion
+    object: CategorizedRegion | None = None
+
+
+class CocoAActionsAnswer(StrictModel):
+    visual_actions: list[int] = Field(default_factory=list, max_length=MAX_IDS)
+    adverbs: list[int] = Field(default_factory=list, max_length=MAX_IDS)
+
+
+def _required_adverbs(with_object: bool) -> tuple[str, ...]:
+    return ("location", "distance") if with_object else ("emotion",)
+
+
+def check_answer(payload: CocoAActionsPayload, answer: CocoAActionsAnswer) -> None:
+    with_object = payload.object is not None
+    setting = "a subject-object pair" if with_object else "a subject alone"
+    for field, ids in (("visual_actions", answer.visual_actions), ("adverbs", answer.adverbs)):
+        dup = first_duplicate(ids)
+        if dup is not None:
+            raise AnswerInvalid(f"id {dup} is listed twice", field)
+
+    known_actions = vvn.actions_by_id()
+    unknown = [i for i in answer.visual_actions if i not in known_actions]
+    if unknown:
+        raise AnswerInvalid(f"{unknown} are not Visual VerbNet action ids", "visual_actions")
+    allowed = vvn.allowed_action_ids(with_object)
+    refused = [i for i in answer.visual_actions if i not in allowed]
+    if refused:
+        cats = sorted({known_actions[i].category for i in refused})
+        raise AnswerInvalid(
+            f"actions {refused} ({', '.join(cats)}) are not asked for {setting}", "visual_actions"
+        )
+
+    known_adverbs = vvn.adverbs_by_id()
+    unknown = [i for i in answer.adverbs if i not in known_adverbs]
+    if unknown:
+        raise AnswerInvalid(f"{unknown} are not Visual VerbNet adverb ids", "adverbs")
+    required = _required_adverbs(with_object)
+    by_category: dict[str, list[int]] = {}
+    for i in answer.adverbs:
+        by_category.setdefault(known_adverbs[i].category, []).append(i)
+    extra = sorted(set(by_category) - set(required))
+    if extra:
+        raise AnswerInvalid(
+            f"{'/'.join(extra)} adverbs are not asked for {setting} (expected one "
+            f"{' and one '.join(required)} adverb)",
+            "adverbs",
+        )
+    for category in required:
+        n = len(by_category.get(category, []))
+        if n != 1:
+            raise AnswerInvalid(
+                f"{setting} needs exactly one {category} adverb, got {n}", "adverbs"
+            )
+
+
+def tasks_for_subject(
+    payload: Mapping[str, Any], object_ids: Iterable[int], occluded: bool = False
+) -> list[dict]:
+    """Stage-2 payloads of one consolidated stage-1 task: the subject alone, then each kept pair.
+
+    `payload` is the subject's `coco_a_interactions` payload; `object_ids` the candidates kept
+    by the merge. An occluded subject gives no tasks.
+    """
+    if occluded:
+        return []
+    candidates = {c["ann_id"]: c for c in payload["candidates"]}
+    kept = sorted(set(object_ids))
+    missing = [i for i in kept if i not in candidates]
+    if missing:
+        raise ValueError(
+            f"object ids {missing} are not candidates of subject {payload['subject']['ann_id']}"
+        )
+    base = {"image": payload["image"], "subject": payload["subject"]}
+    return [{**base, "object": None}] + [{**base, "object": candidates[i]} for i in kept]
+
+
+def generate_tasks(interactions: Iterable[Mapping[str, Any]]) -> list[dict]:
+    """Stage-2 payloads from consolidated interactions.
+
+    Each record is `{"payload": <coco_a_interactions payload>, "object_ids": [ann_id, ...],
+    "occluded": bool}` (the merge's result for one subject).
+    """
+    out: list[dict] = []
+    for record in interactions:
+        out.extend(
+            tasks_for_subject(record["payload"], record.get("object_ids", ()), bool(record.get("occluded", False)))
+        )
+    return out
+
+
+def external_id(payload: Mapping[str, Any]) -> str:
+    """"<coco image id>_<subject id>_<object id or -1>", the COCO-a release's record key."""
+    obj = payload.get("object")
+    image = payload["image"].get("coco_image_id", payload["image"]["url"])
+    return f"{image}_{payload['subject']['ann_id']}_{obj['ann_id'] if obj else -1}"
+
+
+KIND = TaskKind(
+    name="coco_a_actions",
+    title="What is this person doing?",
+    payload_model=CocoAActionsPayload,
+    answer_model=CocoAActionsAnswer,
+    check_answer=check_answer,
+    template="tasks/coco_a_actions.html",
+    default_method="agreement_levels",
+    answer_type="multilabel",
+    instructions=INSTRUCTIONS,
+    generate_tasks=generate_tasks,
+)

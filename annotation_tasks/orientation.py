@@ -1,0 +1,98 @@
+"""`orientation`: the pan angle of a person's torso with respect to the camera (movemes study).
+
+Convention (viewed from above, counter-clockwise): 0 = facing the camera, 90 = facing the image's
+right, 180 = facing away, 270 = facing the image's left. Angles are in [0, 360).
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Iterable, Mapping
+
+from pydantic import Field, model_validator
+
+from annotation_tasks.base import (
+    AnswerInvalid,
+    Image,
+    ImageUrl,
+    PayloadModel,
+    StrictModel,
+    TaskKind,
+    image_payload,
+    labelled_indexes,
+)
+
+INSTRUCTIONS = (
+    "Turn the dial until the little figure faces the same way as the person's torso: 0 is facing "
+    "you (the camera), 90 facing the image's right, 180 facing away, 270 facing the image's left."
+)
+
+
+class OrientationPayload(PayloadModel):
+    image: Image
+    bbox: tuple[float, float, float, float] | None = None
+    keypoints: list[tuple[float, float]] | None = Field(default=None, max_length=200)
+    keypoint_names: list[str] | None = Field(default=None, max_length=200)
+
+    @model_validator(mode="after")
+    def _names_match(self) -> "OrientationPayload":
+        if self.bbox is not None and not all(math.isfinite(v) for v in self.bbox):
+            raise ValueError("bbox must be finite numbers")
+        if self.keypoint_names is not None and (
+            self.keypoints is None or len(self.keypoints) != len(self.keypoint_names)
+        ):
+            raise ValueError("keypoint_names and keypoints must have the same length")
+        return self
+
+
+class OrientationAnswer(StrictModel):
+    angle_deg: float
+
+
+def check_answer(payload: OrientationPayload, answer: OrientationAnswer) -> None:
+    angle = answer.angle_deg
+    if not math.isfinite(angle):
+        raise AnswerInvalid("angle_deg must be a finite number", "angle_deg")
+    if not 0.0 <= angle < 360.0:
+        raise AnswerInvalid(f"angle_deg must be in [0, 360), got {angle!r}", "angle_deg")
+
+
+def generate_tasks(
+    poses: Iterable[Mapping[str, Any]],
+    *,
+    image_url: ImageUrl = "{file_name}",
+    margin: float = 0.1,
+) -> list[dict]:
+    """One payload per pose: its labelled keypoints and a box (the pose's own, or the keypoints'
+    tight box grown by `margin` of its size on each side) so that the page can say which person."""
+    payloads = []
+    for pose in poses:
+        idx = labelled_indexes(pose, require_visible=False)
+        payload: dict[str, Any] = {"image": image_payload(pose["image"], image_url)}
+        if idx:
+            payload["keypoints"] = [[float(pose["keypoints"][i][0]), float(pose["keypoints"][i][1])] for i in idx]
+            payload["keypoint_names"] = [pose["keypoint_names"][i] for i in idx]
+        if pose.get("bbox") is not None:
+            payload["bbox"] = [float(v) for v in pose["bbox"]]
+        elif idx:
+            xs = [p[0] for p in payload["keypoints"]]
+            ys = [p[1] for p in payload["keypoints"]]
+            w, h = max(xs) - min(xs), max(ys) - min(ys)
+            payload["bbox"] = [min(xs) - margin * w, min(ys) - margin * h, (1 + 2 * margin) * w, (1 + 2 * margin) * h]
+        if pose.get("ann_id") is not None:
+            payload["ann_id"] = pose["ann_id"]
+        payloads.append(payload)
+    return payloads
+
+
+KIND = TaskKind(
+    name="orientation",
+    title="Which way is this person facing?",
+    payload_model=OrientationPayload,
+    answer_model=OrientationAnswer,
+    check_answer=check_answer,
+    template="tasks/orientation.html",
+    default_method="circular",
+    answer_type="angle",
+    instructions=INSTRUCTIONS,
+    generate_tasks=generate_tasks,
+)

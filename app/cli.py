@@ -1,0 +1,154 @@
+"""`crowdset` command line: migrate, serve, tokens, and the commands of the domain packages."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import secrets
+import sys
+
+from app.clock import utcnow
+
+
+def _database_url(args) -> str:
+    from app.settings import Settings
+
+    return args.database_url or Settings().database_url
+
+
+def cmd_migrate(args) -> int:
+    from app.migrate import upgrade_to_head
+
+    url = _database_url(args)
+    head = upgrade_to_head(url)
+    print(f"database at revision {head}: {_display_url(url)}")
+    return 0
+
+
+def _display_url(url: str) -> str:
+    from sqlalchemy.engine import make_url
+
+    return make_url(url).render_as_string(hide_password=True)
+
+
+def cmd_serve(args) -> int:
+    import uvicorn
+
+    from app.migrate import SchemaNotAtHead
+
+    if args.database_url:
+        os.environ["CROWDSET_DATABASE_URL"] = args.database_url
+    if args.media_root:
+        os.environ["CROWDSET_MEDIA_ROOT"] = args.media_root
+    if args.exports_root:
+        os.environ["CROWDSET_EXPORTS_ROOT"] = args.exports_root
+    try:
+        from app.main import create_app
+
+        create_app().state.engine.dispose()  # fail here, with the message, not inside a worker process
+    except SchemaNotAtHead as exc:
+        print(f"crowdset serve: {exc}", file=sys.stderr)
+        return 2
+    uvicorn.run("app.main:create_app", factory=True, host=args.host, port=args.port, workers=args.workers,
+                log_level=args.log_level, access_log=not args.no_access_log)
+    return 0
+
+
+def _session(args):
+    from app.db import make_engine, make_sessionmaker
+    from app.migrate import check_schema_at_head
+
+    engine = make_engine(_database_url(args))
+    check_schema_at_head(engine)
+    return make_sessionmaker(engine)()
+
+
+def cmd_token_create(args) -> int:
+    from app.tokens import create_token
+
+    name = args.name or f"admin-{secrets.token_hex(3)}"
+    with _session(args) as session:
+        try:
+            token = create_token(session, name, utcnow())
+        except ValueError as exc:
+            print(f"crowdset token create: {exc}", file=sys.stderr)
+            return 2
+    print(f"created admin token {name!r} (shown once; store it safely):")
+    print(token)
+    return 0
+
+
+def cmd_token_revoke(args) -> int:
+    from app.tokens import revoke_token
+
+    with _session(args) as session:
+        if not revoke_token(session, args.name, utcnow()):
+            print(f"crowdset token revoke: no token named {args.name!r}", file=sys.stderr)
+            return 1
+    print(f"revoked admin token {args.name!r}")
+    return 0
+
+
+# Packages that contribute commands expose add_commands(subparsers).
+COMMAND_MODULES = ("consolidation.cli", "training.cli", "simulator.cli", "exports.cli", "app.builder_cli",
+                   "app.demo", "app.backup", "evaluation.cli")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="crowdset", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    def db_option(p):
+        p.add_argument("--database-url", help="SQLAlchemy URL (default: $CROWDSET_DATABASE_URL or "
+                                              "sqlite:///var/crowdset.db)")
+
+    p = sub.add_parser("migrate", help="upgrade the database schema to the latest revision")
+    db_option(p)
+    p.set_defaults(func=cmd_migrate)
+
+    p = sub.add_parser("serve", help="serve the HTTP API and the annotator pages")
+    db_option(p)
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--media-root", help="directory served under /media (default var/media)")
+    p.add_argument("--exports-root", help="directory for exports (default var/exports)")
+    p.add_argument("--workers", type=int, default=1, help="server processes")
+    p.add_argument("--log-level", default="info")
+    p.add_argument("--no-access-log", action="store_true")
+    p.set_defaults(func=cmd_serve)
+
+    token = sub.add_parser("token", help="admin tokens").add_subparsers(dest="token_command", required=True)
+    p = token.add_parser("create", help="create an admin token; prints it as the last line")
+    db_option(p)
+    p.add_argument("--name")
+    p.set_defaults(func=cmd_token_create)
+    p = token.add_parser("revoke", help="revoke an admin token by name")
+    db_option(p)
+    p.add_argument("name")
+    p.set_defaults(func=cmd_token_revoke)
+
+    for module_name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name and (module_name == exc.name or module_name.startswith(exc.name + ".")):
+                continue
+            raise
+        module.add_commands(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from app.migrate import SchemaNotAtHead
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except SchemaNotAtHead as exc:
+        print(f"crowdset {args.command}: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,142 @@
+"""ASGI middleware: request body limits (size, JSON nesting, encoding) and security headers."""
+from __future__ import annotations
+
+import json
+
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+CROWD_PLATFORMS = "https://www.mturk.com https://workersandbox.mturk.com https://app.prolific.com"
+
+
+def json_depth_exceeds(body: bytes, limit: int) -> bool:
+    """True when brackets nest deeper than limit (strings are skipped), without parsing."""
+    depth = 0
+    in_string = False
+    escaped = False
+    for byte in body:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif byte == 0x5C:
+                escaped = True
+            elif byte == 0x22:
+                in_string = False
+        elif byte == 0x22:
+            in_string = True
+        elif byte in (0x5B, 0x7B):
+            depth += 1
+            if depth > limit:
+                return True
+        elif byte in (0x5D, 0x7D):
+            depth -= 1
+    return False
+
+
+async def _send_json(send: Send, status: int, detail: str) -> None:
+    body = json.dumps({"detail": detail}).encode()
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+    await send({"type": "http.response.body", "body": body})
+
+
+class BodyLimitMiddleware:
+    """Reads at most max_bytes of a body; rejects deep JSON and non-UTF-8 JSON before the app sees it."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int, max_depth: int):
+        self.app = app
+        self.max_bytes = max_bytes
+        self.max_depth = max_depth
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["method"] in ("GET", "HEAD", "OPTIONS", "DELETE"):
+            await self.app(scope, receive, send)
+            return
+        headers = dict(scope.get("headers") or [])
+        declared = headers.get(b"content-length")
+        if declared is not None:
+            try:
+                if int(declared) > self.max_bytes:
+                    await _send_json(send, 413, f"request body larger than {self.max_bytes} bytes")
+                    return
+            except ValueError:
+                await _send_json(send, 400, "invalid Content-Length")
+                return
+        chunks: list[bytes] = []
+        size = 0
+        more = True
+        while more:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                return
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > self.max_bytes:
+                await _send_json(send, 413, f"request body larger than {self.max_bytes} bytes")
+                return
+            chunks.append(chunk)
+            more = message.get("more_body", False)
+        body = b"".join(chunks)
+        content_type = headers.get(b"content-type", b"").split(b";")[0].strip().lower()
+        if content_type.endswith(b"json") and body:
+            try:
+                body.decode("utf-8")
+            except UnicodeDecodeError:
+                await _send_json(send, 400, "request body is not valid UTF-8")
+                return
+            if json_depth_exceeds(body, self.max_depth):
+                await _send_json(send, 422, f"JSON nested deeper than {self.max_depth} levels")
+                return
+        sent = False
+
+        async def replay() -> Message:
+            nonlocal sent
+            if not sent:
+                sent = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)
+
+
+class SecurityHeadersMiddleware:
+    """CSP, nosniff, framing only by the crowd platforms on task pages, no caching of API answers."""
+
+    def __init__(self, app: ASGIApp):
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        path: str = scope.get("path", "")
+
+        async def send_with_headers(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                headers = [(k, v) for k, v in message.get("headers", [])]
+                names = {k.lower() for k, _ in headers}
+                ancestors = f"'self' {CROWD_PLATFORMS}" if path.startswith("/annotate") else "'none'"
+                extra = {
+                    b"x-content-type-options": b"nosniff",
+                    b"referrer-policy": b"same-origin",
+                    b"content-security-policy": (
+                        "default-src 'self'; img-src 'self' data: https:; style-src 'self'; script-src 'self'; "
+                        f"object-src 'none'; base-uri 'none'; form-action 'self' https://www.mturk.com "
+                        f"https://workersandbox.mturk.com https://app.prolific.com; frame-ancestors {ancestors}"
+                    ).encode(),
+                }
+                if path.startswith("/docs") or path.startswith("/redoc"):
+                    # The interactive API docs load their own inline bootstrap script.
+                    extra[b"content-security-policy"] = (
+                        b"default-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net; img-src 'self' data: https:; "
+                        b"frame-ancestors 'none'")
+                if not path.startswith("/annotate"):
+                    extra[b"x-frame-options"] = b"DENY"
+                if path.startswith("/api/") or path.startswith("/admin"):
+                    extra[b"cache-control"] = b"no-store"
+                for k, v in extra.items():
+                    if k not in names:
+                        headers.append((k, v))
+                message["headers"] = headers
+            await send(message)
+
+        await self.app(scope, receive, send_with_headers)

@@ -1,0 +1,176 @@
+"""Database models (SQLAlchemy 2.0 typed ORM). Every change here needs an Alembic migration."""
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import (
+    Boolean,
+    ForeignKey,
+    Index,
+    Integer,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+from app.db_types import JSONType, UTCDateTime
+
+
+class Base(DeclarativeBase):
+    type_annotation_map = {dict[str, Any]: JSONType, list[Any]: JSONType, Any: JSONType, datetime: UTCDateTime}
+
+
+class AdminToken(Base):
+    """Admin credentials; only the SHA-256 of the (high-entropy) token is stored."""
+
+    __tablename__ = "admin_tokens"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    created_at: Mapped[datetime]
+    revoked_at: Mapped[datetime | None]
+
+
+class Build(Base):
+    """A recipe instance (COCO-a, LSP relative depth, ...) that owns and advances its stage projects."""
+
+    __tablename__ = "builds"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    recipe: Mapped[str] = mapped_column(String(100))
+    source: Mapped[str] = mapped_column(Text)
+    params: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    status: Mapped[str] = mapped_column(String(20), default="running")
+    state: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    created_at: Mapped[datetime]
+    projects: Mapped[list["Project"]] = relationship(back_populates="build", order_by="Project.id")
+
+
+class Project(Base):
+    __tablename__ = "projects"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(200))
+    kind: Mapped[str] = mapped_column(String(50))
+    redundancy: Mapped[int] = mapped_column(Integer, default=3)
+    lease_seconds: Mapped[int] = mapped_column(Integer, default=900)
+    # {"min_risk": .02, "min_votes": 2, "max_votes": 5} when redundancy is adaptive; null when fixed.
+    adaptive: Mapped[dict[str, Any] | None]
+    instructions: Mapped[str] = mapped_column(Text, default="")
+    config: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    status: Mapped[str] = mapped_column(String(20), default="active")
+    build_id: Mapped[int | None] = mapped_column(ForeignKey("builds.id"))
+    stage: Mapped[str | None] = mapped_column(String(100))
+    created_at: Mapped[datetime]
+    build: Mapped[Build | None] = relationship(back_populates="projects")
+
+
+class Task(Base):
+    __tablename__ = "tasks"
+    __table_args__ = (
+        UniqueConstraint("project_id", "external_id", name="uq_tasks_project_external"),
+        Index("ix_tasks_project_status", "project_id", "status", "id"),
+    )
+    id: Mapped[int] = mapped_column(primary_key=True)
+    project_id: Mapped[int] = mapped_column(ForeignKey("projects.id"))
+    external_id: Mapped[str | None] = mapped_column(String(200))
+    payload: Mapped[dict[str, Any]]
+    status: Mapped[str] = mapped_column(String(20), default="open")
+    # Fixed redundancy: the project's k. Adaptive: grows one vote at a time while the risk is high.
+    required_answers: Mapped[int] = mapped_column(Integer)
+    # Submitted answers that count (not rejected); kept in the same transaction as the answer.
+    answers_count: Mapped[int] = mapped_column(Integer, default=0)
+    is_gold: Mapped[bool] = mapped_column(Boolean, default=False)
+    created_at: Mapped[datetime]
+
+
+class GoldAnswer(Base):
+    __tablename__ = "gold_answers"
+    task_id: Mapped[int] = mapped_column(ForeignKey("tasks.id"), primary_key=True)
+    answer: Mapped[dict[str, Any]]
+    created_at: Mapped[datetime]
+
+
+class Worker(Base):
+    __tablename__ = "workers"
+    __table_args__ = (UniqueConstraint("source", "external_id", name="uq_workers_source_external"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    source: Mapped[str] = mapped_column(String(20))
+    external_id: Mapped[str] = mapped_column(String(200))
+    blocked: Mapped[bool] = mapped_column(Boolean, default=False)
+    blocked_reason: Mapped[str | None] = mapped_column(Text)
+    flagged: Mapped[bool] = mapped_column(Boolean, default=False)
+    flag_reason: Mapped[str | None] = mapped_column(Text)
+    # Last consolidation's estimate per project: {"<project_id>": {...}}.
+    skill: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    created_at: Mapped[datetime]
+
+
+class Assignment(Base):
+    """Worker × task. leased → submitted → (approved | rejected); leased → expired | returned."""
+
+    __tablename__ = "assignments"
+    __table_args__ = (
+        UniqueConstraint("task_id", "worker_id", name="uq_assignments_task_worker"),
+        Index("ix_assignments_task_status", "task_id", "status"),
+        Index("ix_assignments_project_status", "project_id", "status"),
+        Index("ix_assignments_worker", "worker_id", "project_id"),
+    )
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    project_id: Mapped[int] = mapped_column(ForeignKey("projects.id"))
+    task_id: Mapped[int] = mapped_column(ForeignKey("tasks.id"))
+    worker_id: Mapped[int] = mapped_column(ForeignKey("workers.id"))
+    status: Mapped[str] = mapped_column(String(20), default="leased")
+    submit_token_hash: Mapped[str] = mapped_column(String(64), index=True)
+    leased_at: Mapped[datetime]
+    expires_at: Mapped[datetime]
+    submitted_at: Mapped[datetime | None]
+    answer: Mapped["Answer | None"] = relationship(back_populates="assignment", uselist=False)
+
+
+class Answer(Base):
+    __tablename__ = "answers"
+    __table_args__ = (Index("ix_answers_project_id", "project_id", "id"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    assignment_id: Mapped[str] = mapped_column(ForeignKey("assignments.id"), unique=True)
+    project_id: Mapped[int] = mapped_column(ForeignKey("projects.id"))
+    task_id: Mapped[int] = mapped_column(ForeignKey("tasks.id"), index=True)
+    worker_id: Mapped[int] = mapped_column(ForeignKey("workers.id"), index=True)
+    answer: Mapped[dict[str, Any]]
+    client_submission_id: Mapped[str | None] = mapped_column(String(100))
+    started_at: Mapped[datetime]
+    submitted_at: Mapped[datetime]
+    active_ms: Mapped[int | None] = mapped_column(Integer)
+    flagged_fast: Mapped[bool] = mapped_column(Boolean, default=False)
+    assignment: Mapped[Assignment] = relationship(back_populates="answer")
+
+
+class Consolidation(Base):
+    __tablename__ = "consolidations"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    project_id: Mapped[int] = mapped_column(ForeignKey("projects.id"), index=True)
+    method: Mapped[str] = mapped_column(String(50))
+    params: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    status: Mapped[str] = mapped_column(String(20), default="pending")
+    # {"<task_id>": {"label": ..., "confidence": ..., ...}}
+    results: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    worker_skills: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    error: Mapped[str | None] = mapped_column(Text)
+    created_at: Mapped[datetime]
+    finished_at: Mapped[datetime | None]
+
+
+class Export(Base):
+    __tablename__ = "exports"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    project_id: Mapped[int | None] = mapped_column(ForeignKey("projects.id"), index=True)
+    build_id: Mapped[int | None] = mapped_column(ForeignKey("builds.id"))
+    consolidation_id: Mapped[int | None] = mapped_column(ForeignKey("consolidations.id"))
+    format: Mapped[str] = mapped_column(String(50))
+    version: Mapped[int] = mapped_column(Integer, default=1)
+    status: Mapped[str] = mapped_column(String(20), default="pending")
+    progress: Mapped[float] = mapped_column(default=0.0)
+    path: Mapped[str | None] = mapped_column(Text)
+    manifest: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    error: Mapped[str | None] = mapped_column(Text)
+    created_at: Mapped[datetime]

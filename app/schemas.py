@@ -1,0 +1,144 @@
+"""Request and response bodies of the HTTP API (api.md is the contract for these names)."""
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class Body(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class AdaptivePolicy(Body):
+    min_risk: float = Field(0.02, gt=0, lt=0.5)
+    min_votes: int = Field(2, ge=1, le=100)
+    max_votes: int = Field(5, ge=1, le=100)
+
+
+class ProjectCreate(Body):
+    name: str = Field(min_length=1, max_length=200)
+    kind: str = Field(min_length=1, max_length=50)
+    redundancy: int = Field(3, ge=1, le=100)
+    lease_seconds: int = Field(900, ge=10, le=7 * 24 * 3600)
+    adaptive: AdaptivePolicy | bool | None = None
+    instructions: str | None = Field(None, max_length=100_000)
+    config: dict[str, Any] = Field(default_factory=dict)
+
+
+class ProjectUpdate(Body):
+    status: Literal["active", "paused", "retired"] | None = None
+    name: str | None = Field(None, min_length=1, max_length=200)
+    instructions: str | None = Field(None, max_length=100_000)
+    config: dict[str, Any] | None = None
+
+
+class ProjectOut(BaseModel):
+    id: int
+    name: str
+    kind: str
+    redundancy: int
+    lease_seconds: int
+    adaptive: dict[str, Any] | None
+    instructions: str
+    config: dict[str, Any]
+    status: str
+    build_id: int | None
+    stage: str | None
+    created_at: datetime
+    annotate_url: str
+
+
+class TaskIn(Body):
+    external_id: str | None = Field(None, min_length=1, max_length=200)
+    payload: dict[str, Any]
+    gold: dict[str, Any] | None = None
+
+
+class TasksCreate(Body):
+    tasks: list[TaskIn] = Field(min_length=1)
+
+
+class TasksCreated(BaseModel):
+    created: int
+    task_ids: list[int]
+
+
+class TaskOut(BaseModel):
+    id: int
+    external_id: str | None
+    status: str
+    payload: dict[str, Any]
+    required_answers: int
+    answers_count: int
+    is_gold: bool
+
+
+class TaskPage(BaseModel):
+    tasks: list[TaskOut]
+    next_cursor: int | None
+
+
+class GoldIn(Body):
+    answer: dict[str, Any]
+
+
+class Progress(BaseModel):
+    tasks_total: int
+    tasks_complete: int
+    answers_submitted: int
+    leases_active: int
+    workers: int
+
+
+class LeaseRequest(Body):
+    worker_id: str = Field(min_length=1, max_length=200)
+    source: Literal["local", "mturk", "prolific", "sim"] = "local"
+
+
+class TaskForWorker(BaseModel):
+    id: int
+    kind: str
+    payload: dict[str, Any]
+
+
+class LeaseOut(BaseModel):
+    assignment_id: str
+    submit_token: str
+    expires_at: datetime
+    task: TaskForWorker
+
+
+class AnswerIn(Body):
+    submit_token: str = Field(min_length=1, max_length=200)
+    answer: Any
+    client_submission_id: str | None = Field(None, min_length=1, max_length=100)
+    active_ms: int | None = Field(None, ge=0, le=7 * 24 * 3600 * 1000)
+
+
+class AnswerOut(BaseModel):
+    status: Literal["submitted"]
+    receipt: str
+    task_complete: bool
+    duplicate: bool
+
+
+class ReturnIn(Body):
+    submit_token: str = Field(min_length=1, max_length=200)
+
+
+class StatusOut(BaseModel):
+    status: str
+
+
+class WorkerOut(BaseModel):
+    id: int
+    worker_id: str
+    source: str
+    blocked: bool
+    flagged: bool
+
+
+class BlockIn(Body):
+    reason: str | None = Field(None, max_length=2000)

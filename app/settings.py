@@ -1,0 +1,30 @@
+"""One settings object, read from the environment (prefix CROWDSET_) and overridable by the CLI."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+def default_database_url() -> str:
+    return f"sqlite:///{Path('var') / 'crowdset.db'}"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="CROWDSET_", extra="ignore")
+
+    database_url: str = Field(default_factory=default_database_url)
+    media_root: Path = Path("var/media")
+    exports_root: Path = Path("var/exports")
+    # Largest request body accepted; answers are small, task uploads are batched.
+    max_body_bytes: int = 2_000_000
+    max_json_depth: int = 64
+    max_tasks_per_request: int = 10_000
+    default_lease_seconds: int = 900
+    # Answers faster than this (active time on task) flag the worker for review.
+    min_seconds_on_task: float = 0.0
+    # Per worker and per client IP: requests per minute on lease and answer routes (0 = off).
+    rate_limit_per_minute: int = 0
+    secure_cookies: bool = True
+    check_schema: bool = True

@@ -1,0 +1,227 @@
+"""Consolidation benchmark: our MV / Dawid–Skene / one-coin / online models against crowd-kit 1.4.2.
+
+Real crowds (../shared/data/crowd) and synthetic crowds (5 votes per task, 5 classes, worker
+accuracy uniform in [0.5, 0.95], tasks / 100 workers, Dawid–Skene with 20 EM iterations and no
+early stop, as design/BENCHMARKS.md). Every (implementation, method, data set) runs in its own
+subprocess, so that its peak memory (ru_maxrss, data included) is its own; the time is the fit
+alone. crowd-kit runs in bench/.venv-crowdkit (see bench/requirements-crowdkit.txt); without it
+the script prints our figures alone and says so.
+
+    python bench/consolidate.py                      # real crowds + 10^5, 10^6, 10^7 votes
+    python bench/consolidate.py --sizes 1e5,1e6      # fewer sizes
+    python bench/consolidate.py --tiny               # a few seconds, a smoke test
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CROWD = ROOT / ".." / "shared" / "data" / "crowd"
+CK_VENV = ROOT / "bench" / ".venv-crowdkit"
+CK_PYTHON = CK_VENV / "bin" / "python"
+METHODS = ("mv", "ds", "ds1", "online")
+
+
+# ---------------------------------------------------------------------------- child side --------
+def _load(spec: str):
+    import numpy as np
+
+    if spec.endswith(".npz"):
+        data = np.load(spec)
+        return data["t"], data["w"], data["y"], data["truth"], True
+    import csv
+
+    with open(Path(spec) / "answers.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    with open(Path(spec) / "truth.csv", newline="") as f:
+        truth = {int(r["task"]): int(r["true_label"]) for r in csv.DictReader(f)}
+    t = np.array([int(r["task"]) for r in rows])
+    w = np.array([r["worker"] for r in rows])
+    y = np.array([int(r["label"]) for r in rows])
+    return t, w, y, truth, False
+
+
+def _ours(method: str, synthetic: bool):
+    from consolidation import DawidSkene, MajorityVote, OneCoinDawidSkene, OnlineMulticlass
+
+    fixed = dict(n_iter=20, tol=0.0) if synthetic else {}
+    return {
+        "mv": lambda: MajorityVote(),
+        "ds": lambda: DawidSkene(**fixed),
+        "ds1": lambda: OneCoinDawidSkene(**fixed),
+        "online": lambda: OnlineMulticlass(**fixed),
+    }[method]()
+
+
+def child(impl: str, method: str, spec: str) -> dict:
+    import numpy as np
+
+    sys.path.insert(0, str(ROOT))
+    t, w, y, truth, synthetic = _load(spec)
+    if impl == "ours":
+        model = _ours(method, synthetic)
+        start = time.perf_counter()
+        model.fit(t, w, y)
+        elapsed = time.perf_counter() - start
+        pred_tasks, pred = np.asarray(model.tasks_), np.asarray(model.labels_)
+    else:
+        import warnings
+
+        warnings.filterwarnings("ignore")
+        import pandas as pd
+        from crowdkit.aggregation import DawidSkene, MajorityVote, OneCoinDawidSkene
+
+        fixed = dict(n_iter=20, tol=0.0) if synthetic else {}
+        model = {"mv": lambda: MajorityVote(), "ds": lambda: DawidSkene(**fixed),
+                 "ds1": lambda: OneCoinDawidSkene(**fixed)}[method]()
+        frame = pd.DataFrame({"task": t, "worker": w, "label": y})
+        start = time.perf_counter()
+        result = model.fit_predict(frame)
+        elapsed = time.perf_counter() - start
+        pred_tasks, pred = result.index.to_numpy(), result.to_numpy()
+    if synthetic:
+        accuracy = float((pred == truth[pred_tasks]).mean())
+    else:
+        lookup = dict(zip(pred_tasks.tolist(), pred.tolist()))
+        accuracy = float(np.mean([lookup[k] == v for k, v in truth.items()]))
+    return {"accuracy": accuracy, "seconds": elapsed, "peak_bytes": peak_rss_bytes()}
+
+
+def peak_rss_bytes() -> int:
+    """Peak resident memory of this process: VmHWM (ru_maxrss would include the parent's at fork)."""
+    import resource
+
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+# --------------------------------------------------------------------------- parent side --------
+def run_one(python: Path | str, impl: str, method: str, spec: str, timeout: float) -> dict | None:
+    cmd = [str(python), str(Path(__file__).resolve()), "--child", impl, method, spec]
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+    except subprocess.TimeoutExpired:
+        return {"error": f"timed out after {timeout:.0f} s"}
+    if proc.returncode != 0:
+        return {"error": (proc.stderr.strip().splitlines() or ["failed"])[-1]}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def crowdkit_available() -> bool:
+    if not CK_PYTHON.exists():
+        return False
+    probe = subprocess.run([str(CK_PYTHON), "-c", "import crowdkit"], capture_output=True, timeout=120)
+    return probe.returncode == 0
+
+
+def setup_crowdkit() -> int:
+    subprocess.run([sys.executable, "-m", "venv", str(CK_VENV)], check=True)
+    return subprocess.run([str(CK_PYTHON), "-m", "pip", "install", "-r", str(ROOT / "bench" / "requirements-crowdkit.txt")]).returncode
+
+
+def make_synthetic(n_votes: int, directory: Path) -> str:
+    """Write the crowd from a subprocess, so that this process never holds 10^7 votes."""
+    path = directory / f"synthetic_{n_votes}.npz"
+    subprocess.run([sys.executable, str(Path(__file__).resolve()), "--make-data", str(n_votes), str(path)],
+                   check=True, cwd=ROOT)
+    return str(path)
+
+
+def write_synthetic(n_votes: int, path: str) -> None:
+    import numpy as np
+
+    sys.path.insert(0, str(ROOT))
+    from consolidation.synthetic import make_crowd
+
+    n_tasks = n_votes // 5
+    t, w, y, truth, _ = make_crowd(
+        n_tasks=n_tasks, n_workers=max(n_tasks // 100, 5), votes_per_task=5, n_classes=5,
+        accuracy=(0.5, 0.95), seed=n_votes,
+    )
+    np.savez(path, t=t, w=w, y=y, truth=truth)
+
+
+def fmt_row(cells, widths):
+    return "  ".join(str(c).rjust(wd) if i else str(c).ljust(wd) for i, (c, wd) in enumerate(zip(cells, widths)))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", default="1e5,1e6,1e7", help="synthetic crowd sizes in votes, comma-separated")
+    parser.add_argument("--tiny", action="store_true",
+                        help="one real crowd and 2*10^4 synthetic votes, in-process, without crowd-kit: a few seconds")
+    parser.add_argument("--no-crowdkit", action="store_true", help="our models only")
+    parser.add_argument("--methods", default=",".join(METHODS))
+    parser.add_argument("--timeout", type=float, default=1800, help="seconds per run")
+    parser.add_argument("--setup-crowdkit", action="store_true", help="create bench/.venv-crowdkit and exit")
+    parser.add_argument("--make-data", nargs=2, metavar=("VOTES", "PATH"), help=argparse.SUPPRESS)
+    parser.add_argument("--child", nargs=3, metavar=("IMPL", "METHOD", "DATA"), help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.child:
+        print(json.dumps(child(*args.child)))
+        return 0
+    if args.make_data:
+        write_synthetic(int(args.make_data[0]), args.make_data[1])
+        return 0
+    if args.setup_crowdkit:
+        return setup_crowdkit()
+
+    methods = [m for m in args.methods.split(",") if m]
+    sizes = [20_000] if args.tiny else [int(float(s)) for s in args.sizes.split(",") if s]
+    use_ck = not (args.no_crowdkit or args.tiny) and crowdkit_available()
+    if not use_ck:
+        reason = "--no-crowdkit or --tiny" if args.no_crowdkit or args.tiny else f"not installed in {CK_VENV} (python bench/consolidate.py --setup-crowdkit)"
+        print(f"crowd-kit: {reason}; printing our models alone")
+    else:
+        print("crowd-kit 1.4.2 from bench/.venv-crowdkit")
+    real = ["s4_dog"] if args.tiny else ["d_sentiment", "s4_dog"]
+    widths = (22, 6, 9, 9, 9, 9, 9, 9, 8)
+    header = ("data (votes)", "method", "acc", "time s", "peak MB", "ck acc", "ck s", "ck MB", "speedup")
+    print(fmt_row(header, widths))
+    results = []
+    with tempfile.TemporaryDirectory() as tmp:
+        datasets = [(f"{name}", str(CROWD / name)) for name in real]
+        for n in sizes:
+            datasets.append((f"synthetic {n:.0e}".replace("e+0", "e"), make_synthetic(n, Path(tmp))))
+        for label, spec in datasets:
+            for method in methods:
+                # --tiny runs in this process: its peak memory is the whole script's.
+                ours = child("ours", method, spec) if args.tiny else run_one(sys.executable, "ours", method, spec, args.timeout)
+                ck = run_one(CK_PYTHON, "crowdkit", method, spec, args.timeout) if use_ck and method != "online" else None
+                results.append({"data": label, "method": method, "ours": ours, "crowdkit": ck})
+                print(fmt_row((label, method, *_cells(ours), *_cells(ck), _speedup(ours, ck)), widths), flush=True)
+    errors = [r for r in results if "error" in (r["ours"] or {})]
+    for r in errors:
+        print(f"error in {r['data']} {r['method']}: {r['ours']['error']}", file=sys.stderr)
+    return 1 if errors else 0
+
+
+def _cells(res):
+    if res is None:
+        return ("-", "-", "-")
+    if "error" in res:
+        return ("error", res["error"][:9], "-")
+    return (f"{res['accuracy']:.4f}", f"{res['seconds']:.3f}", f"{res['peak_bytes'] / 2**20:.0f}")
+
+
+def _speedup(ours, ck):
+    if not ours or not ck or "error" in ours or "error" in ck:
+        return "-"
+    return f"{ck['seconds'] / max(ours['seconds'], 1e-9):.1f}x"
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,60 @@
+"""Consolidation of crowd answers: pure numpy/scipy models, ids in, arrays out.
+
+Every aggregator follows scikit-learn's estimator style: hyper-parameters in the constructor,
+``fit(tasks, workers, labels)`` over three equal-length sequences of hashable ids returns
+``self``, fitted attributes end in ``_`` (``tasks_``, ``labels_``, ``proba_``, ``skills_``).
+"""
+from consolidation.agreement import (
+    fleiss_kappa,
+    fleiss_kappa_from_counts,
+    kofn_precision_recall,
+    krippendorff_alpha,
+    set_kofn_precision_recall,
+    vote_table,
+    worker_accuracy,
+)
+from consolidation.circular import CircularMean, circular_mean, circular_std
+from consolidation.dawid_skene import DawidSkene, OneCoinDawidSkene
+from consolidation.kofn import KofN, MultiLabelAgreement, SetKofN
+from consolidation.majority_vote import MajorityVote
+from consolidation.online import OnlineBinary, OnlineMulticlass
+from consolidation.ranking import (
+    BordaRanking,
+    BradleyTerry,
+    KemenyRanking,
+    kendall_tau,
+    pairs_from_orders,
+    position_accuracy,
+    position_agreement,
+)
+from consolidation.replay import ReplayResult, replay
+
+__all__ = [
+    "BordaRanking",
+    "BradleyTerry",
+    "CircularMean",
+    "DawidSkene",
+    "KemenyRanking",
+    "KofN",
+    "MajorityVote",
+    "MultiLabelAgreement",
+    "OneCoinDawidSkene",
+    "OnlineBinary",
+    "OnlineMulticlass",
+    "ReplayResult",
+    "SetKofN",
+    "circular_mean",
+    "circular_std",
+    "fleiss_kappa",
+    "fleiss_kappa_from_counts",
+    "kendall_tau",
+    "kofn_precision_recall",
+    "krippendorff_alpha",
+    "pairs_from_orders",
+    "position_accuracy",
+    "position_agreement",
+    "replay",
+    "set_kofn_precision_recall",
+    "vote_table",
+    "worker_accuracy",
+]

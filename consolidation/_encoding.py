@@ -1,0 +1,123 @@
+"""Turn sequences of hashable ids into dense integer codes, once, before any model runs.
+
+Every model works on integer arrays (task index, worker index, label index) so that its E and M
+steps are a few `np.bincount` / sparse products over the votes instead of Python loops or joins.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+
+
+def encode_ids(values: Sequence[Any] | np.ndarray, name: str = "ids") -> tuple[np.ndarray, np.ndarray]:
+    """Return `(uniques, codes)` with `uniques[codes] == values`.
+
+    Uniques are sorted when the ids are mutually comparable (so results do not depend on the
+    order of the rows); mixed, unorderable ids keep their first-seen order. Mixed ints and strings
+    are never merged (`1` and `"1"` stay two ids), which `np.asarray` on a list would do.
+    """
+    arr = _as_1d(values, name)
+    if arr.dtype.kind in "biufUSM":
+        uniques, codes = np.unique(arr, return_inverse=True)
+        return uniques, codes.astype(np.intp, copy=False).reshape(-1)
+    return _encode_objects(arr)
+
+
+def _as_1d(values: Sequence[Any] | np.ndarray, name: str) -> np.ndarray:
+    if isinstance(values, np.ndarray):
+        arr = values
+    else:
+        values = list(values)
+        arr = np.asarray(values) if _homogeneous_scalars(values) else None
+        if arr is None or arr.ndim != 1:
+            arr = np.empty(len(values), dtype=object)
+            arr[:] = values if len(values) else []
+    if arr.ndim != 1:
+        raise ValueError(f"{name} must be one-dimensional, got shape {arr.shape}")
+    if arr.dtype.kind == "f" and np.isnan(arr).any():
+        raise ValueError(f"{name} contains NaN")
+    return arr
+
+
+def _homogeneous_scalars(values: list) -> bool:
+    """True when `np.asarray` keeps every id distinct: one scalar type for all values."""
+    kinds = {type(v) for v in values}
+    return len(kinds) <= 1 and all(issubclass(k, (str, int, float, np.generic)) for k in kinds)
+
+
+def _encode_objects(arr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    index: dict[Any, int] = {}
+    codes = np.empty(len(arr), dtype=np.intp)
+    for i, v in enumerate(arr):
+        codes[i] = index.setdefault(v, len(index))
+    first_seen = list(index)
+    try:
+        order = sorted(range(len(first_seen)), key=first_seen.__getitem__)
+    except TypeError:
+        order = list(range(len(first_seen)))
+    rank = np.empty(len(order), dtype=np.intp)
+    rank[np.asarray(order, dtype=np.intp)] = np.arange(len(order))
+    uniques = np.empty(len(order), dtype=object)
+    uniques[:] = [first_seen[i] for i in order] if order else []
+    return uniques, rank[codes] if len(codes) else codes
+
+
+@dataclass(frozen=True)
+class Votes:
+    """Votes as integer codes into `tasks`, `workers` and `classes`."""
+
+    tasks: np.ndarray
+    workers: np.ndarray
+    classes: np.ndarray
+    t: np.ndarray
+    w: np.ndarray
+    y: np.ndarray
+
+    @property
+    def n_tasks(self) -> int:
+        return len(self.tasks)
+
+    @property
+    def n_workers(self) -> int:
+        return len(self.workers)
+
+    @property
+    def n_classes(self) -> int:
+        return len(self.classes)
+
+
+def encode_votes(tasks, workers, labels, classes=None, allow_empty: bool = False) -> Votes:
+    """Validate the three parallel sequences of a crowd and encode them.
+
+    `classes`, when given, fixes the label set (and its order); a label outside it is an error.
+    """
+    task_ids, t = encode_ids(tasks, "tasks")
+    worker_ids, w = encode_ids(workers, "workers")
+    label_values, y = encode_ids(labels, "labels")
+    if not (len(t) == len(w) == len(y)):
+        raise ValueError(
+            f"tasks, workers and labels must have the same length, got {len(t)}, {len(w)}, {len(y)}"
+        )
+    if len(t) == 0 and not allow_empty:
+        raise ValueError("no votes: tasks, workers and labels are empty")
+    if classes is not None:
+        class_values, _ = encode_ids(classes, "classes")
+        if len(class_values) != len(_as_1d(classes, "classes")):
+            raise ValueError("classes must not repeat")
+        class_values = _as_1d(classes, "classes")
+        lookup = {v: i for i, v in enumerate(class_values.tolist())}
+        try:
+            remap = np.array([lookup[v] for v in label_values.tolist()], dtype=np.intp)
+        except KeyError as exc:
+            raise ValueError(f"label {exc.args[0]!r} is not one of classes {class_values.tolist()}") from None
+        y = remap[y] if len(y) else y
+        label_values = class_values
+    return Votes(task_ids, worker_ids, label_values, t, w, y)
+
+
+def lookup_codes(uniques: np.ndarray, values, name: str) -> np.ndarray:
+    """Codes of `values` in the sorted-or-first-seen `uniques`; -1 for ids not seen in fit."""
+    lookup = {v: i for i, v in enumerate(uniques.tolist())}
+    return np.array([lookup.get(v, -1) for v in _as_1d(values, name).tolist()], dtype=np.intp)

@@ -1,0 +1,214 @@
+"""`crowdset aggregate` and `crowdset replay`: consolidation from CSV files on the command line.
+
+The lead wires these into `app/cli.py` with `add_commands(subparsers)`; until then
+`python -m consolidation.cli aggregate ...` runs them directly.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from consolidation.dawid_skene import DawidSkene, OneCoinDawidSkene
+from consolidation.majority_vote import MajorityVote
+from consolidation.online import OnlineMulticlass
+from consolidation.replay import replay
+
+METHODS = {
+    "mv": lambda args: MajorityVote(tie_break="random" if args.seed is not None else "first", random_state=args.seed),
+    "ds": lambda args: DawidSkene(n_iter=args.n_iter),
+    "ds1": lambda args: OneCoinDawidSkene(n_iter=args.n_iter),
+    "online": lambda args: OnlineMulticlass(n_iter=args.n_iter),
+}
+
+
+class InputError(Exception):
+    """A malformed input file; the message names the file and the line."""
+
+
+def read_columns(path: Path, columns: tuple[str, ...]) -> list[list[str]]:
+    """Rows of a CSV file with the named columns (extra columns allowed), validated line by line."""
+    try:
+        handle = open(path, newline="", encoding="utf-8")
+    except OSError as exc:
+        raise InputError(f"{path}: cannot open: {exc.strerror}") from None
+    with handle:
+        reader = csv.reader(handle)
+        try:
+            header = next(reader, None)
+            if header is None:
+                raise InputError(f"{path}: empty file, expected a header line {','.join(columns)}")
+            header = [h.strip().lstrip("\ufeff") for h in header]
+            missing = [c for c in columns if c not in header]
+            if missing:
+                raise InputError(
+                    f"{path}:1: header must name columns {','.join(columns)}; missing {','.join(missing)} "
+                    f"(found {','.join(header)})"
+                )
+            where = [header.index(c) for c in columns]
+            rows = []
+            for row in reader:
+                line = reader.line_num
+                if not row or all(not cell.strip() for cell in row):
+                    continue
+                if len(row) != len(header):
+                    raise InputError(f"{path}:{line}: expected {len(header)} fields ({','.join(header)}), got {len(row)}")
+                values = [row[i].strip() for i in where]
+                for name, value in zip(columns, values):
+                    if not value:
+                        raise InputError(f"{path}:{line}: empty {name}")
+                rows.append(values)
+        except csv.Error as exc:
+            raise InputError(f"{path}:{reader.line_num}: malformed CSV: {exc}") from None
+        except UnicodeDecodeError as exc:
+            raise InputError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    if not rows:
+        raise InputError(f"{path}: no data rows after the header")
+    return rows
+
+
+def as_labels(values: list[str]) -> list[Any]:
+    """Integers when every label is a plain integer (so that 10 sorts after 9), else strings."""
+    try:
+        ints = [int(v) for v in values]
+    except ValueError:
+        return values
+    return ints if all(str(i) == v for i, v in zip(ints, values)) else values
+
+
+def read_answers(path: Path) -> tuple[list[str], list[str], list[Any]]:
+    rows = read_columns(path, ("task", "worker", "label"))
+    tasks, workers, labels = (list(col) for col in zip(*rows))
+    return tasks, workers, as_labels(labels)
+
+
+def read_truth(path: Path, label_type_like: list[Any]) -> dict[str, Any]:
+    rows = read_columns(path, ("task", "true_label"))
+    truth: dict[str, Any] = {}
+    values = [r[1] for r in rows]
+    converted = as_labels(values) if label_type_like and isinstance(label_type_like[0], int) else values
+    for (task, _), label in zip(rows, converted):
+        if task in truth and truth[task] != label:
+            raise InputError(f"{path}: task {task!r} has two different true labels")
+        truth[task] = label
+    return truth
+
+
+def accuracy(tasks, labels, truth: dict) -> tuple[float, int]:
+    hits = [truth[t] == y for t, y in zip(tasks, labels) if t in truth]
+    return (float(np.mean(hits)) if hits else float("nan")), len(hits)
+
+
+def cmd_aggregate(args: argparse.Namespace) -> int:
+    try:
+        tasks, workers, labels = read_answers(Path(args.answers))
+        truth = read_truth(Path(args.truth), labels) if args.truth else None
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    model = METHODS[args.method](args).fit(tasks, workers, labels)
+    out_tasks = model.tasks_.tolist()
+    out_labels = model.labels_.tolist()
+    confidence = model.proba_[np.arange(len(out_tasks)), model.label_index_]
+    first_seen = {t: i for i, t in reversed(list(enumerate(tasks)))}
+    order = sorted(range(len(out_tasks)), key=lambda i: first_seen[out_tasks[i]])
+    out = Path(args.out)
+    try:
+        with open(out, "w", newline="", encoding="utf-8") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(["task", "label", "confidence"])
+            for i in order:
+                writer.writerow([out_tasks[i], out_labels[i], f"{confidence[i]:.6f}"])
+    except OSError as exc:
+        print(f"error: {out}: cannot write: {exc.strerror}", file=sys.stderr)
+        return 2
+    print(f"{args.method}: {len(out_tasks)} tasks, {len(set(workers))} workers, {len(tasks)} answers -> {out}")
+    if truth is not None:
+        acc, n = accuracy(out_tasks, out_labels, truth)
+        print(f"accuracy on {n} gold tasks: {acc:.4f}")
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    try:
+        tasks, workers, labels = read_answers(Path(args.answers))
+        truth = read_truth(Path(args.truth), labels)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    result = replay(
+        tasks, workers, labels, truth,
+        min_risk=args.min_risk, min_votes=args.min_votes, max_votes=args.max_votes, seed=args.seed,
+    )
+    used = result.votes_used
+    print(f"replay of {len(tasks)} answers on {len(used)} tasks (seed {args.seed}, min_risk {args.min_risk}, "
+          f"min_votes {args.min_votes}, max_votes {args.max_votes})")
+    print(f"votes used per task: mean {used.mean():.2f}, median {np.median(used):g}, max {used.max()}; "
+          f"total {used.sum()} of {result.votes_available.sum()} available "
+          f"({1 - used.sum() / result.votes_available.sum():.1%} saved)")
+    hist = np.bincount(used)
+    print("tasks by votes used: " + ", ".join(f"{k}: {c}" for k, c in enumerate(hist.tolist()) if c))
+    print(f"{'method':<28}{'votes/task':>12}{'accuracy':>10}")
+    print(f"{'online (adaptive)':<28}{used.mean():>12.2f}{result.online_accuracy:>10.4f}")
+    print(f"{'majority vote, same budget':<28}{used.mean():>12.2f}{result.mv_accuracy:>10.4f}")
+    print(f"{'Dawid-Skene, same budget':<28}{used.mean():>12.2f}{result.ds_accuracy:>10.4f}")
+    print(f"(accuracy on {result.n_gold} gold tasks)")
+    if args.per_task:
+        with open(args.per_task, "w", newline="", encoding="utf-8") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(["task", "votes_used", "votes_available"])
+            for task, u, a in zip(result.tasks.tolist(), used.tolist(), result.votes_available.tolist()):
+                writer.writerow([task, u, a])
+    return 0
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return value
+
+
+def _probability(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be between 0 and 1, got {text}")
+    return value
+
+
+def add_commands(subparsers) -> None:
+    """Add `aggregate` and `replay` to an argparse sub-parsers object."""
+    agg = subparsers.add_parser("aggregate", help="consolidate crowd answers (task,worker,label) into one label per task")
+    agg.add_argument("--answers", required=True, help="CSV with columns task,worker,label")
+    agg.add_argument("--method", choices=sorted(METHODS), default="ds",
+                     help="mv: majority vote, ds: Dawid-Skene, ds1: one-coin Dawid-Skene, online: pooled-prior model")
+    agg.add_argument("--truth", help="CSV with columns task,true_label; prints accuracy")
+    agg.add_argument("--out", required=True, help="output CSV: task,label,confidence")
+    agg.add_argument("--n-iter", type=_positive_int, default=100, help="maximum EM iterations")
+    agg.add_argument("--seed", type=int, default=None, help="mv only: break ties at random with this seed")
+    agg.set_defaults(func=cmd_aggregate)
+
+    rep = subparsers.add_parser("replay", help="replay answers through the online model with adaptive redundancy")
+    rep.add_argument("--answers", required=True, help="CSV with columns task,worker,label")
+    rep.add_argument("--truth", required=True, help="CSV with columns task,true_label")
+    rep.add_argument("--min-risk", type=_probability, default=0.02, help="stop a task when its risk is at most this")
+    rep.add_argument("--min-votes", type=_positive_int, default=2, help="never stop before this many votes")
+    rep.add_argument("--max-votes", type=_positive_int, default=None, help="never give a task more votes")
+    rep.add_argument("--seed", type=int, default=0, help="seed of the random answer order")
+    rep.add_argument("--per-task", help="also write task,votes_used,votes_available to this CSV")
+    rep.set_defaults(func=cmd_replay)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m consolidation.cli", description=__doc__.splitlines()[0])
+    add_commands(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

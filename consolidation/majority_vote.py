@@ -1,0 +1,68 @@
+"""Majority vote: the baseline every other model has to beat."""
+from __future__ import annotations
+
+import numpy as np
+
+from consolidation._encoding import encode_votes
+
+
+def vote_counts(t: np.ndarray, y: np.ndarray, n_tasks: int, n_classes: int, weights=None) -> np.ndarray:
+    """`(n_tasks, n_classes)` table of (weighted) votes per task and label."""
+    flat = np.bincount(t * n_classes + y, weights=weights, minlength=n_tasks * n_classes)
+    return flat.reshape(n_tasks, n_classes).astype(float, copy=False)
+
+
+def break_ties(scores: np.ndarray, tie_break: str, random_state) -> np.ndarray:
+    """Index of the best column per row; ties go to the first column or to a seeded random one."""
+    if tie_break == "first":
+        return scores.argmax(axis=1)
+    if tie_break != "random":
+        raise ValueError(f"tie_break must be 'first' or 'random', got {tie_break!r}")
+    rng = np.random.default_rng(random_state)
+    best = scores.max(axis=1, keepdims=True)
+    noise = rng.random(scores.shape)
+    return np.where(scores >= best, noise, -1.0).argmax(axis=1)
+
+
+class MajorityVote:
+    r"""Each task gets the label most of its workers chose.
+
+    .. math:: \hat z_j = \arg\max_k \sum_{w} [y_j^w = k]
+
+    Ties are deterministic: with ``tie_break="first"`` the smallest label (in sorted order) wins;
+    with ``tie_break="random"`` a tied label is drawn with ``random_state``, so repeated fits with
+    one seed agree. ``proba_`` holds the vote fractions; ``skills_`` the fraction of each worker's
+    votes that agree with the majority.
+
+    >>> mv = MajorityVote().fit(["a", "a", "b"], ["w1", "w2", "w1"], [1, 1, 0])
+    >>> dict(zip(mv.tasks_, mv.labels_))
+    {'a': 1, 'b': 0}
+    """
+
+    def __init__(self, tie_break: str = "first", random_state: int | None = None):
+        self.tie_break = tie_break
+        self.random_state = random_state
+
+    def fit(self, tasks, workers, labels, weights=None) -> "MajorityVote":
+        """`weights`, one per vote, turns it into a weighted vote (e.g. by worker skill)."""
+        votes = encode_votes(tasks, workers, labels)
+        if weights is not None:
+            weights = np.asarray(weights, dtype=float)
+            if weights.shape != votes.t.shape:
+                raise ValueError(f"weights must have one value per vote ({len(votes.t)}), got {weights.shape}")
+        counts = vote_counts(votes.t, votes.y, votes.n_tasks, votes.n_classes, weights)
+        best = break_ties(counts, self.tie_break, self.random_state)
+        totals = counts.sum(axis=1, keepdims=True)
+        self.tasks_ = votes.tasks
+        self.workers_ = votes.workers
+        self.classes_ = votes.classes
+        self.counts_ = counts
+        self.proba_ = counts / np.where(totals > 0, totals, 1.0)
+        self.label_index_ = best
+        self.labels_ = votes.classes[best]
+        agree = (best[votes.t] == votes.y).astype(float)
+        self.skills_ = np.bincount(votes.w, agree, votes.n_workers) / np.bincount(votes.w, minlength=votes.n_workers)
+        return self
+
+    def fit_predict(self, tasks, workers, labels) -> np.ndarray:
+        return self.fit(tasks, workers, labels).labels_

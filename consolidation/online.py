@@ -1,0 +1,348 @@
+"""Online crowd models with pooled worker priors, for adaptive redundancy (stop asking when sure)."""
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+
+from consolidation._encoding import Votes, _as_1d
+from consolidation.dawid_skene import normalise_log, vote_matrix
+
+
+class OnlineMulticlass:
+    r"""Dawid–Skene confusion matrices with a Dirichlet prior pooled over all workers, fit online.
+
+    Lean Crowdsourcing (Branson, Van Horn & Perona, "Lean Crowdsourcing: Combining Humans and
+    Machines in an Online System", CVPR 2017): a new worker is assumed to be like the average
+    worker and moves towards their own record as their votes accumulate:
+
+    .. math::
+        \bar\pi_{k\cdot} \propto \sum_w N^w_{k\cdot} + \beta_0 b_{k\cdot}, \qquad
+        \pi^w_{kl} = \frac{N^w_{kl} + \beta \bar\pi_{kl}}{\sum_l N^w_{kl} + \beta},
+
+        P(z_j = k \mid y) \propto p_k \prod_{w \in W_j} \pi^w_{k, y_j^w},
+
+    where :math:`N^w_{kl}` is the expected number of worker ``w``'s votes ``l`` on tasks whose
+    true label is ``k`` (soft counts from the posteriors), ``beta = prior_strength`` the weight
+    of the pooled prior in votes, and ``b`` a weak base belief (``prior_accuracy`` on the
+    diagonal) that keeps the pooled matrix defined on a tiny crowd. Parameters are MAP estimates
+    by EM, warm-started on every :meth:`partial_fit`.
+
+    A task is finished when ``n_votes >= max_votes`` or ``n_votes >= min_votes`` and
+    ``risk = 1 - max_k P(z = k | votes) <= min_risk`` (:meth:`is_finished`). Between refits the
+    service gets one task's posterior from its votes and the stored worker records with
+    :meth:`task_posterior`, which costs O(votes of that task).
+
+    >>> model = OnlineMulticlass(min_risk=0.02).partial_fit(tasks, workers, labels)   # doctest: +SKIP
+    >>> proba, risk = model.task_posterior(["w1", "w7"], ["cat", "dog"])               # doctest: +SKIP
+    >>> model.is_finished(2, risk)                                                    # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        classes: Sequence[Any] | None = None,
+        min_risk: float = 0.02,
+        min_votes: int = 2,
+        max_votes: int | None = 5,
+        prior_strength: float = 2.0,
+        prior_accuracy: float = 0.7,
+        pooled_strength: float = 2.0,
+        n_iter: int = 50,
+        partial_iter: int = 10,
+        tol: float = 1e-6,
+    ):
+        self.classes = classes
+        self.min_risk = min_risk
+        self.min_votes = min_votes
+        self.max_votes = max_votes
+        self.prior_strength = prior_strength
+        self.prior_accuracy = prior_accuracy
+        self.pooled_strength = pooled_strength
+        self.n_iter = n_iter
+        self.partial_iter = partial_iter
+        self.tol = tol
+
+    # -- fitting --------------------------------------------------------------------------------
+    def fit(self, tasks, workers, labels) -> "OnlineMulticlass":
+        """Forget earlier votes and fit on these (to convergence, up to `n_iter` iterations)."""
+        self._reset()
+        return self._add_and_refit(tasks, workers, labels, self.n_iter)
+
+    def partial_fit(self, tasks, workers, labels) -> "OnlineMulticlass":
+        """Add votes and update the model with a few warm-started EM iterations (`partial_iter`)."""
+        if not hasattr(self, "_task_index"):
+            self._reset()
+        first = len(self._t) == 0
+        return self._add_and_refit(tasks, workers, labels, self.n_iter if first else self.partial_iter)
+
+    def _reset(self) -> None:
+        self._task_index: dict[Any, int] = {}
+        self._worker_index: dict[Any, int] = {}
+        self._class_index: dict[Any, int] = {}
+        if self.classes is not None:
+            for c in _as_1d(self.classes, "classes").tolist():
+                if c in self._class_index:
+                    raise ValueError(f"classes must not repeat, {c!r} does")
+                self._class_index[c] = len(self._class_index)
+        self._t = np.empty(0, np.intp)
+        self._w = np.empty(0, np.intp)
+        self._y = np.empty(0, np.intp)
+        self._proba: np.ndarray | None = None
+
+    def _codes(self, values, index: dict, name: str, grow: bool = True) -> np.ndarray:
+        arr = _as_1d(values, name).tolist()
+        out = np.empty(len(arr), np.intp)
+        for i, v in enumerate(arr):
+            code = index.get(v)
+            if code is None:
+                if not grow:
+                    raise ValueError(f"label {v!r} is not one of classes {list(index)}")
+                code = index[v] = len(index)
+            out[i] = code
+        return out
+
+    def _add_and_refit(self, tasks, workers, labels, n_iter: int) -> "OnlineMulticlass":
+        t_list, w_list, y_list = (list(tasks), list(workers), list(labels))
+        if not (len(t_list) == len(w_list) == len(y_list)):
+            raise ValueError(
+                f"tasks, workers and labels must have the same length, got "
+                f"{len(t_list)}, {len(w_list)}, {len(y_list)}"
+            )
+        y_new = self._codes(y_list, self._class_index, "labels", grow=self.classes is None)
+        t_new = self._codes(t_list, self._task_index, "tasks")
+        w_new = self._codes(w_list, self._worker_index, "workers")
+        self._t = np.concatenate([self._t, t_new])
+        self._w = np.concatenate([self._w, w_new])
+        self._y = np.concatenate([self._y, y_new])
+        if len(self._t) == 0:
+            raise ValueError("no votes: tasks, workers and labels are empty")
+        self._em(n_iter)
+        return self
+
+    def _votes(self) -> Votes:
+        return Votes(
+            tasks=_ids(self._task_index),
+            workers=_ids(self._worker_index),
+            classes=_ids(self._class_index),
+            t=self._t,
+            w=self._w,
+            y=self._y,
+        )
+
+    def _em(self, n_iter: int) -> None:
+        votes = self._votes()
+        n_tasks, k = votes.n_tasks, votes.n_classes
+        matrix = vote_matrix(votes)
+        matrix_t = matrix.T.tocsr()
+        counts = np.bincount(votes.t * k + votes.y, minlength=n_tasks * k).reshape(n_tasks, k)
+        if self._proba is not None and self._proba.shape[1] == k and hasattr(self, "log_obs_"):
+            # Warm start: score every task (old and new) with the current worker records.
+            log_obs = self._log_obs_for(votes.n_workers)
+            proba, _ = normalise_log(np.asarray(matrix @ _by_vote(log_obs)) + self.log_prior_)
+        else:
+            proba = (counts + 1.0 / k) / (counts.sum(axis=1, keepdims=True) + 1.0)
+        previous = None
+        for _ in range(max(n_iter, 1)):
+            soft = np.asarray(matrix_t @ proba).reshape(votes.n_workers, k, k).transpose(0, 2, 1)
+            self._m_step(soft, proba)
+            log_post = np.asarray(matrix @ _by_vote(self.log_obs_)) + self.log_prior_
+            proba, norm = normalise_log(log_post)
+            loss = float(norm.sum() / len(votes.t))
+            if previous is not None and abs(loss - previous) < self.tol:
+                break
+            previous = loss
+        self._proba = proba
+        self.soft_counts_ = soft
+        self.tasks_ = votes.tasks
+        self.workers_ = votes.workers
+        self.classes_ = votes.classes
+        self.proba_ = proba
+        self.label_index_ = proba.argmax(axis=1)
+        self.labels_ = votes.classes[self.label_index_]
+        self.risk_ = 1.0 - proba.max(axis=1)
+        self.n_votes_ = np.bincount(votes.t, minlength=n_tasks)
+        self.finished_ = self.is_finished(self.n_votes_, self.risk_)
+        obs = np.exp(self.log_obs_)
+        self.skills_ = np.diagonal(obs, axis1=1, axis2=2) @ np.exp(self.log_prior_)
+
+    def _base_belief(self, k: int) -> np.ndarray:
+        if k == 1:
+            return np.ones((1, 1))
+        base = np.full((k, k), (1.0 - self.prior_accuracy) / (k - 1))
+        np.fill_diagonal(base, self.prior_accuracy)
+        return base
+
+    def _m_step(self, soft: np.ndarray, proba: np.ndarray) -> None:
+        """`soft[w, true, observed]` expected counts -> pooled prior and per-worker log confusions."""
+        k = soft.shape[1]
+        pooled = soft.sum(axis=0) + self.pooled_strength * self._base_belief(k)
+        pooled /= pooled.sum(axis=1, keepdims=True)
+        per_worker = soft + self.prior_strength * pooled
+        per_worker /= per_worker.sum(axis=2, keepdims=True)
+        class_totals = proba.sum(axis=0) + 1.0
+        self.pooled_ = pooled
+        self.log_pooled_ = np.log(pooled)
+        self.log_obs_ = np.log(per_worker)
+        self.log_prior_ = np.log(class_totals / class_totals.sum())
+
+    def _prior_state(self) -> None:
+        if not hasattr(self, "_task_index"):
+            self._reset()
+        k = len(self._class_index)
+        self.classes_ = _ids(self._class_index)
+        self.pooled_ = self._base_belief(k)
+        self.log_pooled_ = np.log(self.pooled_)
+        self.log_obs_ = np.empty((0, k, k))
+        self.log_prior_ = np.full(k, -np.log(k))
+
+    def _log_obs_for(self, n_workers: int) -> np.ndarray:
+        """Worker log confusions, new workers (not yet in the records) at the pooled prior."""
+        have = self.log_obs_.shape[0]
+        if have >= n_workers:
+            return self.log_obs_[:n_workers]
+        extra = np.broadcast_to(self.log_pooled_, (n_workers - have,) + self.log_pooled_.shape)
+        return np.concatenate([self.log_obs_, extra])
+
+    # -- per-task queries (cheap: no refit) ----------------------------------------------------
+    def task_posterior(self, worker_ids: Sequence[Any], votes: Sequence[Any]) -> tuple[np.ndarray, float]:
+        """Posterior over `classes_` and risk of ONE task from its votes, with the stored records.
+
+        Workers the model has not seen count at the pooled prior. O(len(votes)). Before any fit,
+        a model whose classes are known (`classes=` or binary) scores votes with the base belief
+        (every worker right with probability `prior_accuracy`, uniform class prior).
+        """
+        if not hasattr(self, "log_obs_") and (self.classes is not None or isinstance(self, OnlineBinary)):
+            self._prior_state()
+        self._check_fitted()
+        worker_ids, votes = list(worker_ids), list(votes)
+        if len(worker_ids) != len(votes):
+            raise ValueError(f"worker_ids and votes must have the same length, got {len(worker_ids)}, {len(votes)}")
+        log_post = self.log_prior_.copy()
+        for worker, vote in zip(worker_ids, votes):
+            label = self._class_index.get(_scalar(vote))
+            if label is None or label >= self.log_obs_.shape[1]:
+                raise ValueError(f"vote {vote!r} is not one of the model's classes {self.classes_.tolist()}")
+            code = self._worker_index.get(worker)
+            table = self.log_obs_[code] if code is not None and code < len(self.log_obs_) else self.log_pooled_
+            log_post += table[:, label]
+        proba, _ = normalise_log(log_post[None, :])
+        return proba[0], float(1.0 - proba[0].max())
+
+    def is_finished(self, n_votes, risk):
+        """Stop asking for votes: at the cap, or past the floor and sure enough. Vectorised."""
+        n_votes = np.asarray(n_votes)
+        risk = np.asarray(risk, dtype=float)
+        done = (n_votes >= self.min_votes) & (risk <= self.min_risk)
+        if self.max_votes is not None:
+            done |= n_votes >= self.max_votes
+        return bool(done) if done.ndim == 0 else done
+
+    def worker_record(self, worker_id) -> dict[str, Any]:
+        """What the model knows about one worker: votes, expected accuracy, confusion matrix."""
+        self._check_fitted()
+        code = self._worker_index.get(worker_id)
+        if code is None:
+            obs = self.pooled_
+            n_votes = 0
+        else:
+            obs = np.exp(self.log_obs_[code])
+            n_votes = int(np.count_nonzero(self._w == code))
+        return {
+            "worker": worker_id,
+            "n_votes": n_votes,
+            "accuracy": float(np.diagonal(obs) @ np.exp(self.log_prior_)),
+            "confusion": obs,
+        }
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "log_obs_"):
+            raise RuntimeError(f"{type(self).__name__} is not fitted yet: call fit or partial_fit first")
+
+
+class OnlineBinary(OnlineMulticlass):
+    r"""The two-coin model of Lean Crowdsourcing for yes/no questions, fit online.
+
+    Each worker has a true-positive rate :math:`a_w = P(y^w = 1 \mid z = 1)` and a true-negative
+    rate :math:`b_w = P(y^w = 0 \mid z = 0)` with Beta priors pooled over workers:
+
+    .. math::
+        a_w = \frac{TP_w + \beta \bar a}{P_w + \beta}, \qquad
+        b_w = \frac{TN_w + \beta \bar b}{N_w + \beta},
+
+    soft counts from the current posteriors (Branson, Van Horn & Perona, CVPR 2017). Labels are 0
+    and 1 (or booleans); ``prob_`` is :math:`P(z = 1)`, ``risk_ = min(prob, 1 - prob)`` (which is
+    ``prob·(1−label) + (1−prob)·label``), ``tpr_``/``tnr_`` the worker rates. Everything else is
+    :class:`OnlineMulticlass` with ``classes=(0, 1)``.
+    """
+
+    def __init__(
+        self,
+        min_risk: float = 0.02,
+        min_votes: int = 2,
+        max_votes: int | None = 5,
+        prior_strength: float = 2.0,
+        prior_accuracy: float = 0.7,
+        pooled_strength: float = 2.0,
+        n_iter: int = 50,
+        partial_iter: int = 10,
+        tol: float = 1e-6,
+    ):
+        super().__init__(
+            classes=None,
+            min_risk=min_risk,
+            min_votes=min_votes,
+            max_votes=max_votes,
+            prior_strength=prior_strength,
+            prior_accuracy=prior_accuracy,
+            pooled_strength=pooled_strength,
+            n_iter=n_iter,
+            partial_iter=partial_iter,
+            tol=tol,
+        )
+
+    def _reset(self) -> None:
+        super()._reset()
+        self._class_index = {0: 0, 1: 1}
+
+    def _codes(self, values, index, name, grow=True):
+        if index is self._class_index:
+            arr = _as_1d(values, name)
+            if arr.dtype.kind == "b":
+                return arr.astype(np.intp)
+            bad = [v for v in arr.tolist() if v not in (0, 1) or isinstance(v, str)]
+            if bad:
+                raise ValueError(f"binary votes must be 0/1 or booleans, got {bad[0]!r}")
+            return np.asarray(arr.tolist(), dtype=np.intp)
+        return super()._codes(values, index, name, grow)
+
+    def _em(self, n_iter):
+        super()._em(n_iter)
+        self.prob_ = self.proba_[:, 1]
+        obs = np.exp(self.log_obs_)
+        self.tpr_ = obs[:, 1, 1]
+        self.tnr_ = obs[:, 0, 0]
+
+    def task_posterior(self, worker_ids, votes) -> tuple[float, float]:
+        """`(P(label = 1), risk)` of ONE task from its votes and the stored worker records."""
+        votes = [int(bool(v)) if isinstance(v, (bool, np.bool_)) else v for v in votes]
+        proba, risk = super().task_posterior(worker_ids, votes)
+        return float(proba[1]), risk
+
+
+def _by_vote(log_obs: np.ndarray) -> np.ndarray:
+    """`(W, true, observed)` -> `(W * observed, true)`, the rows the vote matrix's columns index."""
+    k = log_obs.shape[1]
+    return np.ascontiguousarray(log_obs.transpose(0, 2, 1)).reshape(-1, k)
+
+
+def _ids(index: dict) -> np.ndarray:
+    out = np.empty(len(index), dtype=object)
+    out[:] = list(index)
+    try:
+        return np.asarray(out.tolist()) if len({type(v) for v in index}) == 1 else out
+    except (ValueError, TypeError):
+        return out
+
+
+def _scalar(value):
+    return value.item() if isinstance(value, np.generic) else value

@@ -1,0 +1,85 @@
+"""`manifest.json`: what an export holds and how it was made, with a sha256 per file.
+
+`{format, format_version, created_at, source, project_ids, consolidation: {method, params},
+counts, files: {name: sha256}}`. `created_at` comes from the caller, so that the dataset files
+(whose hashes are listed) stay byte-identical across runs; only the manifest carries a time.
+"""
+from __future__ import annotations
+
+import datetime as dt
+import json
+import zipfile
+from pathlib import Path
+from typing import Any, Iterable
+
+from exports._io import sha256_file, write_json
+
+MANIFEST = "manifest.json"
+FORMAT_VERSIONS: dict[str, str] = {
+    "cocoa": "1.0", "lsp_relative": "1.0", "co_lsp": "1.0", "cmdp": "1.0", "votes": "1.0",
+}
+
+
+def write_manifest(
+    directory: str | Path,
+    *,
+    format: str,
+    created_at: str | dt.datetime,
+    source: Any = None,
+    project_ids: Iterable[Any] = (),
+    method: str | None = None,
+    params: dict | None = None,
+    counts: dict | None = None,
+    format_version: str | None = None,
+) -> dict:
+    """Hash every file under `directory` (but the manifest) and write `manifest.json`; returns it."""
+    directory = Path(directory)
+    if format_version is None:
+        if format not in FORMAT_VERSIONS:
+            raise ValueError(f"unknown format {format!r}: pass format_version")
+        format_version = FORMAT_VERSIONS[format]
+    files = {
+        p.relative_to(directory).as_posix(): sha256_file(p)
+        for p in sorted(directory.rglob("*"))
+        if p.is_file() and p.relative_to(directory).as_posix() != MANIFEST
+    }
+    manifest = {
+        "format": format,
+        "format_version": format_version,
+        "created_at": created_at.isoformat() if isinstance(created_at, dt.datetime) else str(created_at),
+        "source": source,
+        "project_ids": sorted(project_ids, key=lambda p: (isinstance(p, str), p)),
+        "consolidation": {"method": method, "params": dict(params or {})},
+        "counts": dict(counts or {}),
+        "files": files,
+    }
+    json.dumps(manifest, allow_nan=False)  # refuse NaN/unserialisable params before writing
+    write_json(directory / MANIFEST, manifest)
+    return manifest
+
+
+def read_manifest(directory: str | Path) -> dict:
+    return json.loads((Path(directory) / MANIFEST).read_text(encoding="utf-8"))
+
+
+def verify_manifest(directory: str | Path) -> list[str]:
+    """Names of files whose content no longer matches the manifest (or that are missing)."""
+    directory = Path(directory)
+    manifest = read_manifest(directory)
+    return [
+        name for name, digest in sorted(manifest["files"].items())
+        if not (directory / name).is_file() or sha256_file(directory / name) != digest
+    ]
+
+
+def zip_export(directory: str | Path, zip_path: str | Path) -> Path:
+    """Zip an export directory reproducibly (sorted names, fixed timestamps)."""
+    directory, zip_path = Path(directory), Path(zip_path)
+    with zipfile.ZipFile(zip_path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for p in sorted(directory.rglob("*")):
+            if p.is_file() and p.resolve() != zip_path.resolve():
+                info = zipfile.ZipInfo(p.relative_to(directory).as_posix(), date_time=(1980, 1, 1, 0, 0, 0))
+                info.compress_type = zipfile.ZIP_DEFLATED
+                info.external_attr = 0o644 << 16
+                zf.writestr(info, p.read_bytes())
+    return zip_path

@@ -1,0 +1,195 @@
+"""Shared fixtures: databases (SQLite and a throw-away PostgreSQL), the app, a live server."""
+from __future__ import annotations
+
+import os
+import socket
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import pytest
+import sqlalchemy as sa
+
+from app.clock import Clock
+from app.migrate import upgrade_to_head
+from app.settings import Settings
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+SHARED_DATA = SHARED / "data"
+TEST_OUTPUT = REPO / "test-output"
+
+_PG_TEMPLATE_READY = False
+
+
+def postgres_base_url() -> str:
+    url = os.environ.get("CROWDSET_TEST_POSTGRES_URL")
+    if not url:
+        pytest.fail("CROWDSET_TEST_POSTGRES_URL is not set: run the suite with `make test`, which starts a "
+                    "throw-away PostgreSQL (scripts/with-postgres.sh)")
+    return url
+
+
+def _pg_admin_engine(base: str) -> sa.Engine:
+    return sa.create_engine(sa.engine.make_url(base).set(database="postgres"), isolation_level="AUTOCOMMIT",
+                            poolclass=sa.pool.NullPool)
+
+
+def new_postgres_database() -> str:
+    """A fresh, migrated database cloned from a template migrated once per session."""
+    global _PG_TEMPLATE_READY
+    base = postgres_base_url()
+    template = "crowdset_template"
+    admin = _pg_admin_engine(base)
+    with admin.connect() as conn:
+        if not _PG_TEMPLATE_READY:
+            conn.exec_driver_sql(f"DROP DATABASE IF EXISTS {template}")
+            conn.exec_driver_sql(f"CREATE DATABASE {template}")
+            upgrade_to_head(str(sa.engine.make_url(base).set(database=template).render_as_string(False)))
+            _PG_TEMPLATE_READY = True
+        name = f"t_{uuid.uuid4().hex[:12]}"
+        conn.exec_driver_sql(f"CREATE DATABASE {name} TEMPLATE {template}")
+    admin.dispose()
+    return sa.engine.make_url(base).set(database=name).render_as_string(hide_password=False)
+
+
+def drop_postgres_database(url: str) -> None:
+    name = sa.engine.make_url(url).database
+    admin = _pg_admin_engine(postgres_base_url())
+    with admin.connect() as conn:
+        conn.exec_driver_sql(f"DROP DATABASE IF EXISTS {name} WITH (FORCE)")
+    admin.dispose()
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def database_url(request, tmp_path):
+    """A migrated, empty database of each kind."""
+    if request.param == "sqlite":
+        url = f"sqlite:///{tmp_path / 'crowdset.db'}"
+        upgrade_to_head(url)
+        yield url
+    else:
+        url = new_postgres_database()
+        yield url
+        drop_postgres_database(url)
+
+
+@pytest.fixture
+def sqlite_url(tmp_path):
+    url = f"sqlite:///{tmp_path / 'crowdset.db'}"
+    upgrade_to_head(url)
+    return url
+
+
+def make_settings(database_url: str, tmp_path: Path, **overrides) -> Settings:
+    media = tmp_path / "media"
+    media.mkdir(exist_ok=True)
+    exports = tmp_path / "exports"
+    exports.mkdir(exist_ok=True)
+    return Settings(database_url=database_url, media_root=media, exports_root=exports, secure_cookies=False,
+                    **overrides)
+
+
+def create_admin_token(app) -> str:
+    from app.tokens import create_token
+
+    with app.state.sessionmaker() as session:
+        return create_token(session, f"test-{uuid.uuid4().hex[:6]}", app.state.clock())
+
+
+@dataclass
+class Service:
+    """The app under test with an admin client and a controllable clock."""
+
+    app: object
+    admin: httpx.Client
+    anon: httpx.Client
+    clock: Clock
+    token: str
+    settings: Settings
+    url: str = "http://testserver"
+
+    @property
+    def media_root(self) -> Path:
+        return Path(self.settings.media_root)
+
+
+@pytest.fixture
+def service(database_url, tmp_path):
+    """The app on each database, driven in-process (no socket)."""
+    yield from _service(database_url, tmp_path)
+
+
+@pytest.fixture
+def sqlite_service(sqlite_url, tmp_path):
+    yield from _service(sqlite_url, tmp_path)
+
+
+def _service(url, tmp_path, **overrides):
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+
+    clock = Clock()
+    app = create_app(make_settings(url, tmp_path, **overrides), clock=clock)
+    token = create_admin_token(app)
+    with TestClient(app) as anon, TestClient(app, headers={"Authorization": f"Bearer {token}"}) as admin:
+        yield Service(app=app, admin=admin, anon=anon, clock=clock, token=token, settings=app.state.settings)
+    app.state.engine.dispose()
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class LiveServer(Service):
+    server: object = None
+    thread: threading.Thread | None = None
+
+
+@pytest.fixture
+def live_server(sqlite_url, tmp_path):
+    """The real app served by uvicorn on a loopback port (for browsers and HTTP clients)."""
+    import uvicorn
+
+    from app.main import create_app
+
+    clock = Clock()
+    app = create_app(make_settings(sqlite_url, tmp_path), clock=clock)
+    token = create_admin_token(app)
+    port = free_port()
+    config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", access_log=False)
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 20
+    while not server.started:
+        if time.monotonic() > deadline or not thread.is_alive():
+            raise RuntimeError("live server did not start")
+        time.sleep(0.02)
+    admin = httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=30)
+    anon = httpx.Client(base_url=url, timeout=30)
+    yield LiveServer(app=app, admin=admin, anon=anon, clock=clock, token=token, settings=app.state.settings,
+                     url=url, server=server, thread=thread)
+    admin.close()
+    anon.close()
+    server.should_exit = True
+    thread.join(timeout=10)
+    app.state.engine.dispose()
+
+
+# A valid pairwise_depth payload for service tests.
+def depth_payload(i: int = 0) -> dict:
+    return {
+        "image": {"url": f"/media/im{i:04d}.png", "width": 100, "height": 200},
+        "keypoints": [[10.0, 20.0], [30.0, 40.0], [50.0, 60.0]],
+        "keypoint_names": ["nose", "left_wrist", "right_wrist"],
+        "pair": [1, 2],
+    }

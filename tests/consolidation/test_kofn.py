@@ -1,0 +1,71 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from consolidation import KofN, MultiLabelAgreement, SetKofN, kofn_precision_recall, set_kofn_precision_recall
+
+
+def test_kofn_flags_at_threshold_and_reports_every_level():
+    tasks = ["s1"] * 5 + ["s2"] * 5
+    flags = [1, 1, 1, 0, 0] + [1, 1, 0, 0, 0]
+    model = KofN(k=3).fit(tasks, list("abcde") * 2, flags)
+    assert model.labels_.tolist() == [True, False]
+    assert model.levels_.tolist() == [[True, True, True, False, False], [True, True, False, False, False]]
+    assert model.labels_at(2).tolist() == [True, True]
+
+
+def test_kofn_needs_k_votes():
+    assert KofN(k=3).fit([1, 1], ["a", "b"], [True, True]).labels_.tolist() == [False]
+    with pytest.raises(ValueError, match="positive integer"):
+        KofN(k=0).fit([1], ["a"], [1])
+    with pytest.raises(ValueError, match="0/1"):
+        KofN().fit([1], ["a"], [2])
+
+
+def test_set_kofn_keeps_objects_clicked_by_three_of_five():
+    sel = [[7, 9], [7], [7, 9, 9], [3], []]
+    model = SetKofN(k=3).fit(["p"] * 5, list("abcde"), sel)
+    assert model.labels_ == [(7,)]
+    assert model.counts_[0] == {7: 3, 9: 2, 3: 1}  # the repeated 9 counts once
+    assert model.levels_[0] == {1: (3, 7, 9), 2: (7, 9), 3: (7,), 4: (), 5: ()}
+    assert model.skills_[model.workers_.tolist().index("b")] == 1.0
+
+
+def test_multilabel_agreement_levels_for_actions():
+    model = MultiLabelAgreement().fit(["x", "x", "x"], ["a", "b", "c"], [[109, 156], [109], [156, 4]])
+    assert model.levels_[0] == {1: (4, 109, 156), 2: (109, 156), 3: ()}
+    assert model.labels_ == [(109, 156)]
+
+
+def test_set_answers_must_be_collections():
+    with pytest.raises(ValueError, match="collection"):
+        SetKofN().fit([1], ["a"], ["abc"])
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.lists(st.integers(0, 6), max_size=4), min_size=1, max_size=8), st.integers(1, 8))
+def test_levels_are_nested_and_match_labels(selections, k):
+    model = SetKofN(k=k).fit([0] * len(selections), list(range(len(selections))), selections)
+    levels = model.levels_[0]
+    for a in range(2, len(selections) + 1):
+        assert set(levels[a]) <= set(levels[a - 1])
+    assert model.labels_[0] == levels.get(k, ())
+    assert set(levels.get(1, ())) == {x for s in selections for x in s}
+
+
+def test_precision_recall_for_every_k_against_gold():
+    tasks = ["a"] * 3 + ["b"] * 3 + ["c"] * 3
+    flags = [1, 1, 1, 1, 0, 0, 0, 0, 0]
+    rows = kofn_precision_recall(tasks, flags, {"a": True, "b": True, "c": False})
+    by_k = {r["k"]: r for r in rows}
+    assert by_k[1]["precision"] == 1.0 and by_k[1]["recall"] == 1.0
+    assert by_k[3]["recall"] == 0.5 and by_k[3]["n_kept"] == 1
+    assert sorted(by_k) == [1, 2, 3]
+
+
+def test_set_precision_recall_counts_missed_true_items():
+    rows = set_kofn_precision_recall(["p", "p", "p"], [[1, 2], [1], [1, 5]], {"p": [1, 2, 8]})
+    by_k = {r["k"]: r for r in rows}
+    assert by_k[1]["precision"] == pytest.approx(2 / 3)
+    assert by_k[1]["recall"] == pytest.approx(2 / 3)  # 8 was never clicked
+    assert by_k[3]["precision"] == 1.0 and by_k[3]["recall"] == pytest.approx(1 / 3)

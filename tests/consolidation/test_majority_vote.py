@@ -1,0 +1,70 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from consolidation.synthetic import make_crowd
+from consolidation import MajorityVote
+
+
+def test_majority_wins_and_proba_are_vote_fractions():
+    mv = MajorityVote().fit(["a", "a", "a", "b"], ["w1", "w2", "w3", "w1"], ["x", "x", "y", "y"])
+    result = dict(zip(mv.tasks_, mv.labels_))
+    assert result == {"a": "x", "b": "y"}
+    assert mv.proba_[0].tolist() == pytest.approx([2 / 3, 1 / 3])
+    assert mv.skills_.tolist() == pytest.approx([1.0, 1.0, 0.0])  # w3 disagreed with the majority
+
+
+def test_first_tie_break_picks_smallest_label():
+    mv = MajorityVote().fit([1, 1], ["a", "b"], ["dog", "cat"])
+    assert mv.labels_.tolist() == ["cat"]
+
+
+def test_random_tie_break_is_seeded_and_reaches_every_tied_label():
+    tasks = np.repeat(np.arange(200), 2)
+    labels = np.tile([0, 1], 200)
+    workers = np.tile([0, 1], 200)
+    a = MajorityVote(tie_break="random", random_state=3).fit(tasks, workers, labels).labels_
+    b = MajorityVote(tie_break="random", random_state=3).fit(tasks, workers, labels).labels_
+    assert (a == b).all()
+    assert 50 < a.sum() < 150
+
+
+def test_random_tie_break_never_picks_a_minority_label():
+    mv = MajorityVote(tie_break="random", random_state=0).fit([1, 1, 1], ["a", "b", "c"], [0, 0, 1])
+    assert mv.labels_.tolist() == [0]
+
+
+def test_bad_inputs_are_refused_with_a_reason():
+    with pytest.raises(ValueError, match="same length"):
+        MajorityVote().fit([1, 2], ["a"], [0, 1])
+    with pytest.raises(ValueError, match="no votes"):
+        MajorityVote().fit([], [], [])
+    with pytest.raises(ValueError, match="tie_break"):
+        MajorityVote(tie_break="coin").fit([1], ["a"], [0])
+
+
+def test_int_and_string_ids_are_not_merged():
+    mv = MajorityVote().fit([1, "1"], ["a", "a"], [0, 1])
+    assert len(mv.tasks_) == 2
+
+
+def test_weights_let_a_trusted_worker_outvote_two_others():
+    mv = MajorityVote().fit([1, 1, 1], ["a", "b", "c"], [1, 0, 0], weights=[5.0, 1.0, 1.0])
+    assert mv.labels_.tolist() == [1]
+
+
+def test_real_crowds_reach_crowd_kit_majority_vote(load_crowd, accuracy_on):
+    for name, reference in (("d_sentiment", 0.9320), ("s4_dog", 0.8116)):
+        t, w, y, truth = load_crowd(name)
+        assert accuracy_on(MajorityVote().fit(t, w, y), truth) >= reference
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_row_order_does_not_matter(seed):
+    t, w, y, _, _ = make_crowd(n_tasks=30, n_workers=8, votes_per_task=3, seed=seed)
+    perm = np.random.default_rng(seed).permutation(len(t))
+    a = MajorityVote().fit(t, w, y)
+    b = MajorityVote().fit(t[perm], w[perm], y[perm])
+    assert (a.labels_ == b.labels_).all()
+    assert np.allclose(a.skills_, b.skills_)

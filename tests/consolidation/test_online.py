@@ -1,0 +1,118 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from consolidation import MajorityVote, OnlineBinary, OnlineMulticlass, replay
+from consolidation.synthetic import make_crowd
+
+
+def test_task_posterior_of_a_fitted_task_equals_its_proba():
+    t, w, y, _, _ = make_crowd(n_tasks=100, n_workers=10, votes_per_task=4, n_classes=3, seed=0)
+    model = OnlineMulticlass().fit(t, w, y)
+    for task in (0, 17, 99):
+        rows = np.flatnonzero(t == task)
+        proba, risk = model.task_posterior(w[rows].tolist(), y[rows].tolist())
+        j = model.tasks_.tolist().index(task)
+        assert np.allclose(proba, model.proba_[j])
+        assert risk == pytest.approx(model.risk_[j])
+
+
+def test_binary_prob_is_p_of_one_and_risk_the_smaller_tail():
+    t, w, y, _, _ = make_crowd(n_tasks=80, n_workers=8, votes_per_task=3, n_classes=2, seed=1)
+    model = OnlineBinary().fit(t, w, y)
+    assert np.allclose(model.prob_, model.proba_[:, 1])
+    label = model.labels_.astype(float)
+    assert np.allclose(model.risk_, model.prob_ * (1 - label) + (1 - model.prob_) * label)
+    prob, risk = model.task_posterior([w[0]], [True])
+    assert 0.5 < prob < 1 and risk == pytest.approx(1 - prob)
+
+
+def test_unknown_worker_counts_at_the_pooled_prior():
+    t, w, y, _, _ = make_crowd(n_tasks=100, n_workers=10, n_classes=2, accuracy=(0.8, 0.95), seed=2)
+    model = OnlineBinary().fit(t, w, y)
+    prob_new, _ = model.task_posterior(["never seen"], [1])
+    assert prob_new == pytest.approx(float(model.pooled_[1, 1] / (model.pooled_[1, 1] + model.pooled_[0, 1] * np.exp(model.log_prior_[0] - model.log_prior_[1]))), rel=1e-6)
+    assert model.worker_record("never seen")["n_votes"] == 0
+
+
+def test_a_good_record_moves_a_worker_away_from_the_prior():
+    rng = np.random.default_rng(3)
+    truth = rng.integers(2, size=300)
+    tasks = np.repeat(np.arange(300), 3)
+    workers = np.tile(["expert", "b", "c"], 300)
+    noisy = np.where(rng.random(900) < 0.7, truth[tasks], 1 - truth[tasks])
+    labels = np.where(workers == "expert", truth[tasks], noisy)
+    model = OnlineBinary().fit(tasks, workers, labels)
+    expert = model.worker_record("expert")["accuracy"]
+    assert expert > 0.9 > 0.8 > model.worker_record("b")["accuracy"]
+    # One vote from the expert now outweighs a pooled-prior stranger disagreeing.
+    prob, _ = model.task_posterior(["expert", "stranger"], [1, 0])
+    assert prob > 0.5
+
+
+def test_is_finished_honours_floor_cap_and_risk():
+    model = OnlineBinary(min_risk=0.02, min_votes=2, max_votes=5)
+    assert not model.is_finished(1, 0.0)  # below the floor
+    assert model.is_finished(2, 0.02)
+    assert not model.is_finished(4, 0.3)
+    assert model.is_finished(5, 0.3)  # at the cap
+    assert model.is_finished(np.array([1, 2, 5]), np.array([0.0, 0.01, 0.4])).tolist() == [False, True, True]
+    assert not OnlineBinary(max_votes=None).is_finished(100, 0.4)
+
+
+def test_task_posterior_before_any_fit_uses_the_base_belief():
+    model = OnlineBinary(prior_accuracy=0.7)
+    prob, risk = model.task_posterior(["a"], [1])
+    assert prob == pytest.approx(0.7)
+    with pytest.raises(RuntimeError, match="not fitted"):
+        OnlineMulticlass().task_posterior(["a"], ["x"])
+
+
+def test_partial_fit_in_batches_lands_close_to_a_full_fit():
+    t, w, y, truth, _ = make_crowd(n_tasks=300, n_workers=15, n_classes=3, seed=4)
+    full = OnlineMulticlass().fit(t, w, y)
+    online = OnlineMulticlass(partial_iter=20)
+    for chunk in np.array_split(np.arange(len(t)), 5):
+        online.partial_fit(t[chunk], w[chunk], y[chunk])
+    assert (online.labels_ == full.labels_).mean() > 0.98
+    assert online.n_votes_.sum() == len(t)
+
+
+def test_new_label_in_a_later_batch_grows_the_classes():
+    model = OnlineMulticlass().partial_fit([1, 1], ["a", "b"], ["x", "x"])
+    model.partial_fit([2, 2], ["a", "b"], ["y", "y"])
+    assert sorted(model.classes_.tolist()) == ["x", "y"]
+    assert dict(zip(model.tasks_.tolist(), model.labels_.tolist())) == {1: "x", 2: "y"}
+
+
+def test_bad_votes_are_refused():
+    with pytest.raises(ValueError, match="0/1"):
+        OnlineBinary().fit([1], ["a"], ["yes"])
+    with pytest.raises(ValueError, match="not one of classes"):
+        OnlineMulticlass(classes=["x", "y"]).fit([1], ["a"], ["z"])
+    model = OnlineMulticlass().fit([1], ["a"], ["x"])
+    with pytest.raises(ValueError, match="not one of the model's classes"):
+        model.task_posterior(["a"], ["q"])
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_perfect_workers_give_the_truth(seed):
+    t, w, y, truth, _ = make_crowd(n_tasks=40, n_workers=6, votes_per_task=3, n_classes=2, accuracy=(1.0, 1.0), seed=seed)
+    assert OnlineBinary().fit(t, w, y).labels_.tolist() == truth.tolist()
+
+
+def test_real_crowds_beat_majority_vote(load_crowd, accuracy_on):
+    for name, model in (("d_sentiment", OnlineBinary()), ("s4_dog", OnlineMulticlass())):
+        t, w, y, truth = load_crowd(name)
+        assert accuracy_on(model.fit(t, w, y), truth) > accuracy_on(MajorityVote().fit(t, w, y), truth)
+
+
+def test_replay_saves_votes_without_losing_accuracy(load_crowd):
+    t, w, y, truth = load_crowd("d_sentiment")
+    result = replay(t, w, y, truth, min_risk=0.02, seed=0)
+    assert result.total_votes < 0.5 * len(t)
+    assert result.votes_used.min() >= 2
+    assert result.online_accuracy > result.mv_accuracy
+    capped = replay(t, w, y, truth, min_risk=0.0, max_votes=3, seed=0)
+    assert capped.votes_used.max() == 3

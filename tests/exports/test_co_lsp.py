@@ -1,0 +1,57 @@
+"""CO_LSP: the real release subset imports and re-exports to itself."""
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from exports import SourceError, co_lsp_annotation, load_co_lsp, write_co_lsp
+
+
+def _close(a, b, path="$"):
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and sorted(a) == sorted(b), path
+        for k in a:
+            _close(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _close(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) or isinstance(b, float):
+        assert math.isclose(a, b, rel_tol=0, abs_tol=1e-9), path
+    else:
+        assert a == b and type(a) is type(b), path
+
+
+def test_release_subset_round_trips(shared_data, tmp_path):
+    path = shared_data / "co_lsp" / "CO_LSP_train2016_subset300.json"
+    source = load_co_lsp(path)
+    header = {k: source[k] for k in ("info", "licenses", "keypoints", "skeleton")}
+    counts = write_co_lsp(reversed(source["annotations"]), tmp_path, **header)
+    assert counts == {"annotations": 300}
+    _close(json.loads(path.read_text()), json.loads((tmp_path / "co_lsp.json").read_text()))
+    _close(load_co_lsp(tmp_path / "co_lsp.json"), source)
+
+
+def test_a_build_writes_empty_fields_it_has_no_source_for(tmp_path):
+    ann = co_lsp_annotation(7, "im0007.jpg", [[float(i), float(i)] for i in range(14)], [1] * 14, 359.5, 4.25)
+    write_co_lsp([ann], tmp_path, info={"description": "build"})
+    written = json.loads((tmp_path / "co_lsp.json").read_text())["annotations"][0]
+    assert written["3d_keypoints"] == [] and written["activity"] == ""
+    assert written["angle_avg"] == 359.5
+
+
+@pytest.mark.parametrize(
+    "field, value, message",
+    [("angle_avg", 360.0, "angle_avg"), ("visibility", [2] * 14, "visibility"), ("2d_keypoints", [0.0] * 27, "28 values"),
+     ("3d_keypoints", [0.0] * 5, "3d_keypoints"), ("id", "7", "id")],
+)
+def test_bad_annotations_name_the_record_and_field(shared_data, tmp_path, field, value, message):
+    data = json.loads((shared_data / "co_lsp" / "CO_LSP_train2016_subset300.json").read_text())
+    data["annotations"][5][field] = value
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(SourceError, match=message) as err:
+        load_co_lsp(path)
+    assert err.value.record == "annotations[5]" and "bad.json" in str(err.value)

@@ -1,0 +1,112 @@
+import json
+import time
+from collections import Counter, defaultdict
+
+from simulator import cli, report
+from simulator.crowd import Crowd, CrowdConfig, stage_project_ids
+from simulator.people import write_pose_set
+from simulator.portraits import write_portrait_series
+from simulator.truth import TruthIndex
+
+PAIRS = [(0, 1), (2, 3), (4, 11), (6, 12), (8, 13), (1, 7)]
+
+
+def _pose_tasks(root):
+    doc = json.loads((root / "keypoints.json").read_text())
+    tasks = []
+    for r in doc["images"]:
+        image = {"url": f"/media/lsp/{r['im_file']}", "width": r["width"], "height": r["height"]}
+        kps = [k[:2] for k in r["keypoints"]]
+        for pair in PAIRS:
+            tasks.append({"kind": "pairwise_depth", "external_id": f"{r['im_file']}_{pair[0]},{pair[1]}",
+                          "payload": {"image": image, "keypoints": kps, "keypoint_names": doc["joint_names"],
+                                      "pair": list(pair)}})
+        tasks.append({"kind": "orientation", "payload": {"image": image, "bbox": r["bbox"]}})
+    return tasks
+
+
+def _portrait_tasks(root):
+    rows = defaultdict(list)
+    for line in (root / "distances.csv").read_text().splitlines()[1:]:
+        subject, pid, _, image = line.split(",")
+        rows[subject].append({"portrait_id": pid, "url": f"/media/cmdp/{image}"})
+    return [{"kind": "portrait_reorder", "external_id": f"cmdp-{s}",
+             "payload": {"subject_id": s, "portraits": list(reversed(p))}} for s, p in rows.items()]
+
+
+def test_crowd_completes_every_task_once_per_slot_despite_retries_and_abandons(tmp_path, serve, fake_service):
+    write_pose_set(tmp_path / "lsp", 4, seed=1)
+    write_portrait_series(tmp_path / "cmdp", 2, seed=1)
+    tasks = _pose_tasks(tmp_path / "lsp") + _portrait_tasks(tmp_path / "cmdp")
+    service = fake_service(tasks, redundancy=3, lease_seconds=0.3)
+    url = serve(service)
+    # Portrait truth registered by external id (as a build would); poses found from the payload.
+    portrait_truth = TruthIndex.from_sources(tmp_path / "cmdp")
+    truth = TruthIndex.from_sources(tmp_path / "lsp", by_external_id={
+        t["external_id"]: portrait_truth({"kind": t["kind"], "payload": t["payload"]})
+        for t in tasks if t["kind"] == "portrait_reorder"})
+    # 8 workers, 10 % abandons: a task runs out of fresh workers with probability ~1e-5.
+    config = CrowdConfig(n_workers=8, mix={"good": 1.0}, seed=3, retry_rate=0.3, abandon_rate=0.1,
+                         max_seconds=30)
+    with Crowd(url, truth, config) as crowd:
+        run = crowd.run_project(1)
+
+    assert run.counts["invalid_answer"] == 0 and run.counts["no_truth"] == 0, run.errors
+    per_task = Counter(a["task_id"] for a in service.answers.values())
+    assert per_task == {tid: 3 for tid in service.tasks}
+    assert run.counts["submitted"] == len(service.answers) == 3 * len(tasks)
+    assert run.counts["retried"] > 0 and service.posts >= run.counts["submitted"] + run.counts["retried"]
+    assert run.counts["returned"] > 0 and run.counts["abandoned"] > 0
+    assert all(len({a["worker_id"] for a in service.answers.values() if a["task_id"] == t}) == 3 for t in service.tasks)
+
+    figures = {f["kind"]: f for f in cli.run_report(run)}
+    assert figures["pairwise_depth"]["n"] == 4 * len(PAIRS) and figures["pairwise_depth"]["accuracy"] >= 0.75
+    assert figures["orientation"]["mean_deg"] < 25
+    assert figures["portrait_reorder"]["per_position"][0] == 1.0
+
+
+def test_spammers_drag_the_merged_result_to_the_first_button(tmp_path, serve, fake_service):
+    write_pose_set(tmp_path / "lsp", 3, seed=2)
+    tasks = [t for t in _pose_tasks(tmp_path / "lsp") if t["kind"] == "pairwise_depth"]
+    service = fake_service(tasks, redundancy=3)
+    url = serve(service)
+    config = CrowdConfig(n_workers=3, mix={"spammer": 1.0}, retry_rate=0, abandon_rate=0, max_seconds=20)
+    with Crowd(url, TruthIndex.from_sources(tmp_path / "lsp"), config) as crowd:
+        run = crowd.run_project(1)
+    by_task = defaultdict(list)
+    for s in run.submissions:
+        by_task[s.task_id].append(s.answer)
+    merged = {t: report.local_merge("pairwise_depth", a) for t, a in by_task.items()}
+    assert {m["label"] for m in merged.values()} == {0}
+    truth = {t: run.tasks[t]["truth"]["closer"] for t in merged}
+    assert report.binary_accuracy({t: m["label"] for t, m in merged.items()}, truth) == sum(v == 0 for v in truth.values()) / len(truth)
+
+
+def test_an_empty_project_ends_at_once_and_limits_bound_the_run(tmp_path, serve, fake_service):
+    url = serve(fake_service([], redundancy=3))
+    with Crowd(url, lambda task: None, CrowdConfig(n_workers=4)) as crowd:
+        start = time.monotonic()
+        run = crowd.run_project(1)
+    assert time.monotonic() - start < 5 and run.counts["leased"] == 0
+
+    write_pose_set(tmp_path / "lsp", 3, seed=3)
+    service = fake_service(_pose_tasks(tmp_path / "lsp"), redundancy=5)
+    url = serve(service)
+    with Crowd(url, TruthIndex.from_sources(tmp_path / "lsp"), CrowdConfig(n_workers=4, max_answers=7, abandon_rate=0)) as crowd:
+        run = crowd.run_project(1)
+    assert 7 <= run.counts["submitted"] <= 7 + 4
+
+
+def test_cli_simulate_reports_figures(tmp_path, serve, fake_service, capsys):
+    write_pose_set(tmp_path / "lsp", 2, seed=4)
+    url = serve(fake_service(_pose_tasks(tmp_path / "lsp"), redundancy=3))
+    code = cli.main(["simulate", "--project", "1", "--source", str(tmp_path / "lsp"), "--url", url,
+                     "--workers", "4", "--mix", "good=1", "--abandon-rate", "0", "--retry-rate", "0.2", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0
+    assert out["counts"]["1"]["submitted"] == 3 * 2 * (len(PAIRS) + 1)
+    assert {f["kind"] for f in out["figures"]} == {"pairwise_depth", "orientation"}
+
+
+def test_stage_project_ids_reads_the_usual_shapes():
+    assert stage_project_ids({"stages": [{"project_id": 3}, {"project": {"id": 4}}], "project_ids": [3, 5]}) == [3, 4, 5]
