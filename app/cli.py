@@ -89,12 +89,20 @@ def cmd_token_revoke(args) -> int:
     return 0
 
 
-# Packages that contribute commands expose add_commands(subparsers).
-COMMAND_MODULES = ("consolidation.cli", "training.cli", "simulator.cli", "exports.cli", "app.builder_cli",
-                   "app.demo", "app.backup", "evaluation.cli")
+# Commands contributed by the domain packages: each module exposes add_commands(subparsers). Only the
+# module of the command being run is imported, so that `crowdset serve` never loads torch.
+COMMAND_MODULES = {
+    "aggregate": "consolidation.cli", "replay": "consolidation.cli",
+    "train": "training.cli",
+    "simulate": "simulator.cli",
+    "build": "app.builder_cli", "export": "app.builder_cli",
+    "demo": "app.demo",
+    "backup": "app.backup", "restore": "app.backup",
+    "evaluate": "evaluation.cli",
+}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="crowdset", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -127,7 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name")
     p.set_defaults(func=cmd_token_revoke)
 
-    for module_name in COMMAND_MODULES:
+    wanted = COMMAND_MODULES.get(command) if command else None
+    modules = [wanted] if wanted else list(dict.fromkeys(COMMAND_MODULES.values()))
+    for module_name in modules:
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as exc:
@@ -141,7 +151,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from app.migrate import SchemaNotAtHead
 
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser(argv[0] if argv and argv[0] in COMMAND_MODULES else None)
+    if argv and argv[0] not in COMMAND_MODULES and not argv[0].startswith("-") and argv[0] not in (
+            "migrate", "serve", "token"):
+        parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)

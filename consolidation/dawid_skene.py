@@ -5,7 +5,6 @@ from typing import Any, Mapping
 
 import numpy as np
 from scipy import sparse
-from scipy.special import logsumexp
 
 from consolidation._encoding import Votes, encode_ids, encode_votes
 from consolidation.majority_vote import vote_counts
@@ -26,9 +25,22 @@ def vote_matrix(votes: Votes) -> sparse.csr_matrix:
 
 
 def normalise_log(log_scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Row-wise softmax in log space; returns `(posteriors, log normalisers)`."""
-    norm = logsumexp(log_scores, axis=1)
-    return np.exp(log_scores - norm[:, None]), norm
+    """Row-wise softmax in log space; returns `(posteriors, log normalisers)`.
+
+    Column by column (K is small, tasks are many): numpy's per-row reductions and
+    `scipy.special.logsumexp` cost several times more on a (10^6, 5) array.
+    """
+    scores = np.array(log_scores, dtype=float, copy=True, ndmin=2)
+    peak = scores[:, 0].copy()
+    for k in range(1, scores.shape[1]):
+        np.maximum(peak, scores[:, k], out=peak)
+    scores -= peak[:, None]
+    np.exp(scores, out=scores)
+    total = scores[:, 0].copy()
+    for k in range(1, scores.shape[1]):
+        total += scores[:, k]
+    scores /= total[:, None]
+    return scores, peak + np.log(total)
 
 
 def _gold_codes(gold, task_ids: np.ndarray, classes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

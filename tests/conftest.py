@@ -183,13 +183,3 @@ def live_server(sqlite_url, tmp_path):
     server.should_exit = True
     thread.join(timeout=10)
     app.state.engine.dispose()
-
-
-# A valid pairwise_depth payload for service tests.
-def depth_payload(i: int = 0) -> dict:
-    return {
-        "image": {"url": f"/media/im{i:04d}.png", "width": 100, "height": 200},
-        "keypoints": [[10.0, 20.0], [30.0, 40.0], [50.0, 60.0]],
-        "keypoint_names": ["nose", "left_wrist", "right_wrist"],
-        "pair": [1, 2],
-    }

@@ -8,6 +8,7 @@ transaction is BEGIN IMMEDIATE (see app/db.py), so the whole lease runs alone.
 from __future__ import annotations
 
 import random
+import time
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any
@@ -26,6 +27,7 @@ from app.services.errors import Conflict, Forbidden, Invalid, NotFound
 
 COUNTED = ("submitted", "approved")
 CANDIDATES_PER_ROUND = 8
+MAX_LEASE_ROUNDS = 200
 
 
 @dataclass
@@ -122,7 +124,7 @@ def lease_next(session: Session, project_id: int, source: str, external_id: str,
     orders += [Task.answers_count.desc(), Task.id]
 
     skip: set[int] = set()
-    while True:
+    for attempt in range(MAX_LEASE_ROUNDS):
         mine = exists().where(Assignment.task_id == Task.id, Assignment.worker_id == worker.id)
         stmt = (
             select(Task.id, Task.required_answers)
@@ -136,9 +138,6 @@ def lease_next(session: Session, project_id: int, source: str, external_id: str,
         if skip:
             stmt = stmt.where(Task.id.not_in(skip))
         rows = session.execute(_for_update(stmt, session, skip_locked=True)).all()
-        if not rows:
-            session.commit()
-            return None
         for task_id, required in rows:
             # The lock is held now: count again with a fresh snapshot.
             if used_slots(session, task_id, now) >= required:
@@ -155,16 +154,24 @@ def lease_next(session: Session, project_id: int, source: str, external_id: str,
             try:
                 session.flush()
             except IntegrityError:
+                # The same worker leased this task from another request at the same moment.
                 session.rollback()
                 return lease_next(session, project_id, source, external_id, now, rng)
             task = session.get(Task, task_id)
             session.commit()
             return Lease(assignment.id, token, assignment.expires_at, task_id, project.kind, task.payload,
                          project_id)
-        # Every candidate of this round was full; release their locks and look further.
-        if len(rows) < CANDIDATES_PER_ROUND:
+        if len(rows) == CANDIDATES_PER_ROUND:
+            continue  # every candidate of this round was full; look further
+        # Nothing unlocked is left. Tasks locked by other leases in flight may still have a slot once those
+        # commit: only answer "nothing left" when no eligible task exists at all.
+        session.commit()
+        if session.execute(stmt.limit(1)).first() is None:
             session.commit()
             return None
+        session.commit()
+        time.sleep(min(0.002 * (attempt + 1), 0.05))
+    raise Conflict("the service is busy: try again")
 
 
 def _load_assignment(session: Session, assignment_id: str, submit_token: str | None) -> Assignment:

@@ -84,6 +84,7 @@ def test_portraits_reordered_by_drag_and_keyboard(page, live_server, ui):
     page.mouse.move(dst["x"] + dst["width"] * 0.8, dst["y"] + dst["height"] / 2, steps=3)
     page.mouse.up()
     assert strip_order(page) == ["p1", "p2", "p0", "p3", "p4", "p5", "p6"]
+    page.mouse.move(5, 5)  # off the strip: the preview shows the selected (just dropped) photo
     assert page.locator("#preview-image").get_attribute("src").endswith("/media/cmdp/s1/0.png")
 
     # Keyboard: select p6 (End), move it to position 1, then one place farther.

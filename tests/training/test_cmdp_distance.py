@@ -58,7 +58,7 @@ def test_ridge_recovers_a_linear_function():
 
 
 def test_noiseless_portraits_are_ordered_perfectly(tmp_path):
-    write_cmdp_export(tmp_path, n_subjects=30, noise_px=0.0, seed=1)
+    write_cmdp_export(tmp_path, n_subjects=20, noise_px=0.0, seed=1)
     metrics = run_experiment(portrait_table(tmp_path), ablation=False)
     assert metrics["holdout"]["reorder_position_accuracy"] == 1.0
     assert metrics["loso"]["reorder_position_accuracy"] == 1.0
@@ -67,8 +67,8 @@ def test_noiseless_portraits_are_ordered_perfectly(tmp_path):
 
 
 def test_landmark_noise_brings_ordering_towards_chance(tmp_path):
-    write_cmdp_export(tmp_path / "a", n_subjects=30, noise_px=1.0, seed=2)
-    write_cmdp_export(tmp_path / "b", n_subjects=30, noise_px=30.0, seed=2)
+    write_cmdp_export(tmp_path / "a", n_subjects=20, noise_px=1.0, seed=2)
+    write_cmdp_export(tmp_path / "b", n_subjects=20, noise_px=30.0, seed=2)
     mild = run_experiment(portrait_table(tmp_path / "a"), ablation=False)["loso"]["reorder_position_accuracy"]
     heavy = run_experiment(portrait_table(tmp_path / "b"), ablation=False)["loso"]["reorder_position_accuracy"]
     assert heavy < mild

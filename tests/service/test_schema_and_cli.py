@@ -1,0 +1,48 @@
+"""The app refuses an old schema; the CLI migrates and manages tokens."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from app.main import create_app
+from app.migrate import SchemaNotAtHead
+from app.settings import Settings
+
+
+def test_app_refuses_database_not_at_head(tmp_path):
+    with pytest.raises(SchemaNotAtHead, match="crowdset migrate"):
+        create_app(Settings(database_url=f"sqlite:///{tmp_path / 'empty.db'}"))
+
+
+def run_cli(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "app.cli", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=120, env={"PATH": "/usr/bin:/bin", "PYTHONPATH": str(__import__("pathlib").Path(
+                              __file__).resolve().parents[2])})
+
+
+def test_cli_migrate_token_create_and_revoke(tmp_path, database_url):
+    refused = run_cli("token", "create", "--database-url", f"sqlite:///{tmp_path / 'new.db'}", cwd=tmp_path)
+    assert refused.returncode == 2 and "crowdset migrate" in refused.stderr
+    assert run_cli("migrate", "--database-url", database_url, cwd=tmp_path).returncode == 0
+    created = run_cli("token", "create", "--name", "ops", "--database-url", database_url, cwd=tmp_path)
+    assert created.returncode == 0, created.stderr
+    token = created.stdout.strip().splitlines()[-1]
+    app = create_app(Settings(database_url=database_url))
+    from fastapi.testclient import TestClient
+
+    with TestClient(app) as client:
+        assert client.get("/api/v1/projects", headers={"Authorization": f"Bearer {token}"}).status_code == 200
+        again = run_cli("token", "create", "--name", "ops", "--database-url", database_url, cwd=tmp_path)
+        assert again.returncode == 2 and "exists" in again.stderr
+        assert run_cli("token", "revoke", "ops", "--database-url", database_url, cwd=tmp_path).returncode == 0
+        assert client.get("/api/v1/projects", headers={"Authorization": f"Bearer {token}"}).status_code == 401
+    app.state.engine.dispose()
+    from sqlalchemy import create_engine, text
+
+    engine = create_engine(database_url)
+    with engine.connect() as conn:
+        hashes = [row[0] for row in conn.execute(text("SELECT token_hash FROM admin_tokens"))]
+    engine.dispose()
+    assert token not in hashes and all(len(h) == 64 for h in hashes)  # stored hashed, never in clear
