@@ -5,6 +5,7 @@ from annotation_tasks.base import AnswerInvalid, TaskKind
 from annotation_tasks import (
     coco_a_actions,
     coco_a_interactions,
+    keypoints,
     orientation,
     pairwise_depth,
     portrait_reorder,
@@ -18,7 +19,7 @@ def register(kind: TaskKind) -> TaskKind:
     return kind
 
 
-for _module in (coco_a_interactions, coco_a_actions, pairwise_depth, orientation, portrait_reorder):
+for _module in (coco_a_interactions, coco_a_actions, pairwise_depth, orientation, portrait_reorder, keypoints):
     register(_module.KIND)
 
 

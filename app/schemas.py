@@ -101,6 +101,7 @@ class TaskForWorker(BaseModel):
     id: int
     kind: str
     payload: dict[str, Any]
+    external_id: str | None = None
 
 
 class LeaseOut(BaseModel):

@@ -17,6 +17,8 @@ class Settings(BaseSettings):
     database_url: str = Field(default_factory=default_database_url)
     media_root: Path = Path("var/media")
     exports_root: Path = Path("var/exports")
+    # Builds created over HTTP may only read source datasets under this directory.
+    sources_root: Path = Path("var/sources")
     # Largest request body accepted; answers are small, task uploads are batched.
     max_body_bytes: int = 2_000_000
     max_json_depth: int = 64

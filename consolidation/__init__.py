@@ -18,6 +18,7 @@ from consolidation.dawid_skene import DawidSkene, OneCoinDawidSkene
 from consolidation.kofn import KofN, MultiLabelAgreement, SetKofN
 from consolidation.majority_vote import MajorityVote
 from consolidation.online import OnlineBinary, OnlineMulticlass
+from consolidation.part_clicks import PartClicks
 from consolidation.ranking import (
     BordaRanking,
     BradleyTerry,
@@ -41,6 +42,7 @@ __all__ = [
     "OneCoinDawidSkene",
     "OnlineBinary",
     "OnlineMulticlass",
+    "PartClicks",
     "ReplayResult",
     "SetKofN",
     "circular_mean",

@@ -104,7 +104,9 @@ class CircularMean:
         resid = corrected - mean[t]
         self.tasks_ = task_ids
         self.workers_ = worker_ids
-        self.labels_ = np.rad2deg(mean) % 360.0
+        labels = np.rad2deg(mean) % 360.0
+        # A mean of -1e-15 rad is 360.0 after the modulo in floating point; the range is [0, 360).
+        self.labels_ = np.where(labels >= 360.0, 0.0, labels)
         self.resultant_length_ = resultant
         self.std_ = np.rad2deg(np.sqrt(-2.0 * np.log(np.clip(resultant, 1e-300, 1.0))))
         self.n_votes_ = counts

@@ -27,20 +27,20 @@ def vote_matrix(votes: Votes) -> sparse.csr_matrix:
 def normalise_log(log_scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Row-wise softmax in log space; returns `(posteriors, log normalisers)`.
 
-    Column by column (K is small, tasks are many): numpy's per-row reductions and
-    `scipy.special.logsumexp` cost several times more on a (10^6, 5) array.
+    Works on the transposed `(K, n_tasks)` copy, row by row: with few classes and many tasks,
+    numpy's per-row reductions (and `scipy.special.logsumexp`) cost several times more.
     """
-    scores = np.array(log_scores, dtype=float, copy=True, ndmin=2)
-    peak = scores[:, 0].copy()
-    for k in range(1, scores.shape[1]):
-        np.maximum(peak, scores[:, k], out=peak)
-    scores -= peak[:, None]
+    scores = np.array(np.atleast_2d(log_scores).T, dtype=float, order="C")
+    peak = scores[0].copy()
+    for row in scores[1:]:
+        np.maximum(peak, row, out=peak)
+    scores -= peak
     np.exp(scores, out=scores)
-    total = scores[:, 0].copy()
-    for k in range(1, scores.shape[1]):
-        total += scores[:, k]
-    scores /= total[:, None]
-    return scores, peak + np.log(total)
+    total = scores[0].copy()
+    for row in scores[1:]:
+        total += row
+    scores /= total
+    return scores.T, peak + np.log(total)
 
 
 def _gold_codes(gold, task_ids: np.ndarray, classes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -5,6 +5,7 @@ the formats themselves: design/formats.md). Plain records in and out; nothing of
 """
 from exports.cmdp import CMDP_DISTANCES_CM, load_cmdp, write_cmdp
 from exports.co_lsp import co_lsp_annotation, load_co_lsp, write_co_lsp
+from exports.coco_keypoints import write_coco_keypoints
 from exports.cocoa import load_cocoa, load_cocoa_interactions, write_cocoa
 from exports.errors import SourceError
 from exports.lsp_relative import load_lsp_relative, original_id, risk_of, write_lsp_relative

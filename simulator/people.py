@@ -116,8 +116,10 @@ def write_pose_set(root: str | Path, n: int, seed: int = 0, skeleton: str = "lsp
     samples = generate_pose_set(n, seed, skeleton, **kwargs)
     for s in samples:
         s.image.save(root / s.record["im_file"], quality=92)
-    doc = {"skeleton": skeleton, "joint_names": list(SKELETONS[skeleton]), "depth_convention": DEPTH_CONVENTION,
-           "seed": seed, "images": [s.record for s in samples]}
+    names = list(SKELETONS[skeleton])
+    # `keypoint_names` and `file_name` are what exports.load_keypoints reads; the rest is ground truth.
+    doc = {"skeleton": skeleton, "joint_names": names, "keypoint_names": names, "depth_convention": DEPTH_CONVENTION,
+           "seed": seed, "images": [{**s.record, "file_name": s.record["im_file"]} for s in samples]}
     path = root / POSE_SET_FILE
     path.write_text(json.dumps(doc, indent=1, sort_keys=True))
     return path

@@ -21,9 +21,9 @@ Landmark layout (55 points, x then y in pixels; the subject's left is the image 
 Layout written by `write_portrait_series(root, ...)` (what the CMDP importer reads):
 
     root/
-      distances.csv      # subject_id,portrait_id,distance_cm,image  (image relative to root)
-      landmarks.json     # {portrait_id: [[x, y] * 55]}
+      distances.csv      # subject_id,portrait_id,distance_cm,image  (image: file name in the subject's folder)
       s001/s001_d060.png, s001/s001_d090.png, ...
+      s001/landmarks.json  # {portrait_id: [[x, y] * 55]}
 
 `distance_cm` is the true camera-to-face distance (to the plane of the eyes).
 """
@@ -174,24 +174,25 @@ def write_portrait_series(root: str | Path, n_subjects: int, seed: int = 0, dist
     """Write `n_subjects` series; returns the path of `distances.csv`."""
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
-    rows, landmarks = [], {}
+    rows = []
     for s in range(n_subjects):
         subject_id = f"s{s + 1:03d}"
         (root / subject_id).mkdir(exist_ok=True)
         _, portraits = generate_series(s, seed, distances_cm, **kwargs)
+        landmarks = {}
         for p in portraits:
             portrait_id = f"{subject_id}_d{int(round(p.distance_cm)):03d}"
-            image = f"{subject_id}/{portrait_id}.png"
-            p.image.save(root / image)
+            image = f"{portrait_id}.png"
+            p.image.save(root / subject_id / image)
             rows.append({"subject_id": subject_id, "portrait_id": portrait_id,
                          "distance_cm": f"{p.distance_cm:g}", "image": image})
             landmarks[portrait_id] = [[round(float(x), 3), round(float(y), 3)] for x, y in p.landmarks]
+        (root / subject_id / "landmarks.json").write_text(json.dumps(landmarks, indent=1, sort_keys=True))
     path = root / "distances.csv"
     with path.open("w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=["subject_id", "portrait_id", "distance_cm", "image"])
         writer.writeheader()
         writer.writerows(rows)
-    (root / "landmarks.json").write_text(json.dumps(landmarks, indent=1, sort_keys=True))
     return path
 
 

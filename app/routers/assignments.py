@@ -6,7 +6,7 @@ from fastapi import APIRouter, Request, Response
 from app.deps import AdminDep, ClockDep, SessionDep
 from app.schemas import AnswerIn, AnswerOut, BlockIn, LeaseOut, LeaseRequest, ReturnIn, StatusOut, TaskForWorker, WorkerOut
 from app.services import projects as project_svc
-from app.services import scheduling
+from app.services import builds, scheduling
 
 router = APIRouter(prefix="/api/v1")
 
@@ -21,7 +21,8 @@ def lease(project_id: int, body: LeaseRequest, request: Request, session: Sessio
         return Response(status_code=204)
     return LeaseOut(assignment_id=leased.assignment_id, submit_token=leased.submit_token,
                     expires_at=leased.expires_at,
-                    task=TaskForWorker(id=leased.task_id, kind=leased.kind, payload=leased.payload))
+                    task=TaskForWorker(id=leased.task_id, kind=leased.kind, payload=leased.payload,
+                                      external_id=leased.external_id))
 
 
 @router.post("/assignments/{assignment_id}/answer", response_model=AnswerOut, tags=["worker"],
@@ -34,6 +35,9 @@ def answer(assignment_id: str, body: AnswerIn, request: Request, session: Sessio
         session, assignment_id, body.submit_token, body.answer, body.client_submission_id, body.active_ms, clock(),
         min_seconds_on_task=request.app.state.settings.min_seconds_on_task,
     )
+    if result.task_complete and not result.duplicate:
+        # A build's next stage starts as soon as its current stage is done.
+        builds.advance_for_project(session, result.project_id, clock())
     return AnswerOut(status="submitted", receipt=result.receipt, task_complete=result.task_complete,
                      duplicate=result.duplicate)
 

@@ -152,11 +152,15 @@ def progress(session: Session, project: Project, now: datetime) -> dict[str, int
 
 
 def iter_answer_records(session: Session, project_id: int, batch: int = 1000) -> Iterator[dict[str, Any]]:
-    """Every submitted answer of a project with its task and worker, in answer order, in batches."""
+    """Every submitted answer of a project with its task and worker, in answer order, in batches.
+
+    Plain columns, not ORM objects: the identity map stays empty however many answers stream by."""
     last = 0
     while True:
         rows = session.execute(
-            select(Answer, Task.external_id, Worker.source, Worker.external_id, Assignment.status)
+            select(Answer.id, Answer.project_id, Answer.task_id, Task.external_id, Worker.external_id, Worker.source,
+                   Answer.answer, Answer.started_at, Answer.submitted_at, Answer.active_ms, Answer.assignment_id,
+                   Assignment.status, Answer.flagged_fast)
             .join(Task, Task.id == Answer.task_id)
             .join(Worker, Worker.id == Answer.worker_id)
             .join(Assignment, Assignment.id == Answer.assignment_id)
@@ -165,17 +169,15 @@ def iter_answer_records(session: Session, project_id: int, batch: int = 1000) ->
         ).all()
         if not rows:
             return
-        for answer, task_ext, w_source, w_ext, status in rows:
+        for (answer_id, pid, task_id, task_ext, w_ext, w_source, answer, started, submitted, active_ms, assignment_id,
+             status, flagged_fast) in rows:
             yield {
-                "answer_id": answer.id, "project_id": answer.project_id, "task_id": answer.task_id,
-                "task_external_id": task_ext, "worker_id": w_ext, "worker_source": w_source,
-                "answer": answer.answer, "started_at": answer.started_at.isoformat(),
-                "submitted_at": answer.submitted_at.isoformat(), "active_ms": answer.active_ms,
-                "assignment_id": answer.assignment_id, "status": status,
-                "flagged_fast": answer.flagged_fast,
+                "answer_id": answer_id, "project_id": pid, "task_id": task_id, "task_external_id": task_ext,
+                "worker_id": w_ext, "worker_source": w_source, "answer": answer,
+                "started_at": started.isoformat(), "submitted_at": submitted.isoformat(), "active_ms": active_ms,
+                "assignment_id": assignment_id, "status": status, "flagged_fast": flagged_fast,
             }
-        last = rows[-1][0].id
-        session.expunge_all()
+        last = rows[-1][0]
 
 
 def answers_agree(kind_name: str, answer: dict, gold: dict) -> bool:

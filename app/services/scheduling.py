@@ -39,6 +39,7 @@ class Lease:
     kind: str
     payload: dict[str, Any]
     project_id: int
+    external_id: str | None = None
 
 
 @dataclass
@@ -47,6 +48,7 @@ class SubmitResult:
     receipt: str
     task_complete: bool
     duplicate: bool = False
+    project_id: int | None = None
 
 
 def _for_update(stmt, session: Session, skip_locked: bool = False):
@@ -116,7 +118,8 @@ def lease_next(session: Session, project_id: int, source: str, external_id: str,
         held.submit_token_hash = hash_token(token)
         task = session.get(Task, held.task_id)
         session.commit()
-        return Lease(held.id, token, held.expires_at, task.id, project.kind, task.payload, project_id)
+        return Lease(held.id, token, held.expires_at, task.id, project.kind, task.payload, project_id,
+                     task.external_id)
 
     gold_rate = float((project.config or {}).get("gold_rate", 0) or 0)
     prefer_gold = gold_rate > 0 and (rng or random).random() < gold_rate
@@ -160,7 +163,7 @@ def lease_next(session: Session, project_id: int, source: str, external_id: str,
             task = session.get(Task, task_id)
             session.commit()
             return Lease(assignment.id, token, assignment.expires_at, task_id, project.kind, task.payload,
-                         project_id)
+                         project_id, task.external_id)
         if len(rows) == CANDIDATES_PER_ROUND:
             continue  # every candidate of this round was full; look further
         # Nothing unlocked is left. Tasks locked by other leases in flight may still have a slot once those
@@ -211,7 +214,8 @@ def submit_answer(session: Session, assignment_id: str, submit_token: str, answe
         if stored is not None and client_submission_id and stored.client_submission_id == client_submission_id:
             session.commit()
             task = session.get(Task, assignment.task_id)
-            return SubmitResult("submitted", receipt, task.status == "complete", duplicate=True)
+            return SubmitResult("submitted", receipt, task.status == "complete", duplicate=True,
+                                project_id=assignment.project_id)
         raise Conflict("this assignment was already answered")
     if assignment.status == "returned":
         raise Conflict("this assignment was returned; lease a new task")
@@ -247,7 +251,7 @@ def submit_answer(session: Session, assignment_id: str, submit_token: str, answe
 
     redundancy.update_task_requirement(session, project, task)
     session.commit()
-    return SubmitResult("submitted", receipt, task.status == "complete")
+    return SubmitResult("submitted", receipt, task.status == "complete", project_id=assignment.project_id)
 
 
 def return_assignment(session: Session, assignment_id: str, submit_token: str) -> None:

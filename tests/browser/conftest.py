@@ -36,8 +36,10 @@ def page(browser):
     page.on("pageerror", lambda exc: errors.append(str(exc)))
     page.on("console", lambda msg: errors.append(msg.text) if msg.type == "error" and "CSP" in msg.text else None)
     page.js_errors = errors
-    page.on("requestfailed", lambda r: errors.append(f"request failed: {r.url} {r.failure}"))
-    page.on("response", lambda r: errors.append(f"HTTP {r.status}: {r.url}") if r.status >= 400 else None)
+    network: list[str] = []  # for diagnosis only: some tests make requests fail on purpose
+    page.on("requestfailed", lambda r: network.append(f"failed: {r.url} {r.failure}"))
+    page.on("response", lambda r: network.append(f"HTTP {r.status}: {r.url}") if r.status >= 400 else None)
+    page.network_log = network
     yield page
     context.close()
     assert not errors, f"errors in the page: {errors}"
@@ -82,7 +84,8 @@ def open_task(page, live, project_id: int, query: str = "worker_id=alice", start
         try:
             page.wait_for_selector("body[data-ready], #done, #page-message", state="attached", timeout=20_000)
         except Exception as exc:
-            raise AssertionError(f"the page did not start; errors: {page.js_errors}") from exc
+            raise AssertionError(f"the page did not start; errors: {page.js_errors}; "
+                                 f"network: {getattr(page, 'network_log', [])}") from exc
     if start:
         page.click("#start-button")
         page.wait_for_selector("#workspace", state="visible")

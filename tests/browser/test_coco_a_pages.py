@@ -110,6 +110,7 @@ def test_actions_filter_as_you_type_and_adverbs_by_setting(page, live_server, ui
     page.locator("#adverbs-distance .chip", has_text="full contact").click()
     ui.screenshot(page, "coco_a_actions_pair")
     ui.submit_and_wait(page, 2)
+    page.wait_for_selector("#done")
 
     by_name = {a.name: a.id for a in vvn.actions()}
     adverbs = {a.name: a.id for a in vvn.adverbs()}

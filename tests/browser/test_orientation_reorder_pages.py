@@ -52,6 +52,7 @@ def test_orientation_dial_by_mouse_drag_and_keys(page, live_server, ui):
     page.keyboard.press("l")  # facing the image's left
     page.keyboard.press("ArrowDown")
     ui.submit_and_wait(page, 2)
+    page.wait_for_selector("#done")
     answers = sorted(ui.stored_answers(live_server, project_id), key=lambda a: a["task_id"])
     assert [a["answer"]["angle_deg"] for a in answers] == [100, 265]
 

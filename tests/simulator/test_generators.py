@@ -112,12 +112,21 @@ def test_perspective_distortion_changes_monotonically_with_distance(subject):
 def test_portrait_series_layout_and_determinism(tmp_path):
     write_portrait_series(tmp_path / "a", 2, seed=4)
     write_portrait_series(tmp_path / "b", 2, seed=4)
-    assert (tmp_path / "a" / "landmarks.json").read_text() == (tmp_path / "b" / "landmarks.json").read_text()
+    for subject in ("s001", "s002"):
+        assert (tmp_path / "a" / subject / "landmarks.json").read_text() == \
+            (tmp_path / "b" / subject / "landmarks.json").read_text()
     rows = list(csv.DictReader((tmp_path / "a" / "distances.csv").open()))
     assert list(rows[0]) == ["subject_id", "portrait_id", "distance_cm", "image"]
-    assert len(rows) == 14 and all((tmp_path / "a" / r["image"]).exists() for r in rows)
-    landmarks = json.loads((tmp_path / "a" / "landmarks.json").read_text())
-    assert all(len(landmarks[r["portrait_id"]]) == 55 for r in rows)
+    assert len(rows) == 14 and all((tmp_path / "a" / r["subject_id"] / r["image"]).exists() for r in rows)
+    for r in rows:
+        landmarks = json.loads((tmp_path / "a" / r["subject_id"] / "landmarks.json").read_text())
+        assert len(landmarks[r["portrait_id"]]) == 55
+    # The series is what the CMDP importer reads.
+    from exports import load_cmdp_series
+
+    series = load_cmdp_series(tmp_path / "a")
+    assert [len(s["portraits"]) for s in series] == [7, 7]
+    assert all(p["landmarks"] is not None for s in series for p in s["portraits"])
     payload = {"subject_id": "s002", "portraits": [{"portrait_id": r["portrait_id"], "url": r["image"]}
                                                    for r in rows if r["subject_id"] == "s002"]}
     truth = TruthIndex.from_sources(tmp_path / "a")({"kind": "portrait_reorder", "payload": payload})

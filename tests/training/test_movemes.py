@@ -3,7 +3,7 @@ import math
 
 import numpy as np
 
-from training.movemes import (LFA3D, LogisticRegression, angle_recovery, cross_validated_accuracy, rotate,
+from training.movemes import (LogisticRegression, angle_recovery, cross_validated_accuracy, rotate,
                               run_experiment, soft_threshold)
 from training.readers import load_co_lsp
 from training.synthetic import SPORTS, write_co_lsp_export

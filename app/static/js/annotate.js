@@ -17,7 +17,7 @@
   var kinds = {};
   var IDLE_MS = 60000; // time without any input that stops counting as time on task
 
-  function registerKind(name, impl) { kinds[name] = impl; }
+  function registerKind(name, impl) { kinds[name] = impl; tryBoot(); }
 
   function $(id) { return document.getElementById(id); }
 
@@ -385,12 +385,17 @@
     });
   };
 
-  function boot() {
+  /* Boots once the DOM is parsed and the page's kind has registered, whichever comes last
+     (deferred scripts may arrive in any order of completion; they run in document order). */
+  var booted = false;
+  function tryBoot() {
+    if (booted || document.readyState === "loading") return;
     var node = $("crowdset-data");
     if (!node) return;
     var data = JSON.parse(node.textContent);
     var kind = kinds[data.project.kind];
     if (!kind) return;
+    booted = true;
     var app = new App(data, kind);
     window.crowdsetApp = app; // for debugging from the console
     app.boot();
@@ -438,6 +443,6 @@
     registerKind: registerKind, mediaUrl: mediaUrl, svg: svg, clear: clear, region: region, scene: scene,
     polygonPoints: polygonPoints, clone: clone,
   };
-  if (document.readyState === "loading") document.addEventListener("DOMContentLoaded", boot);
-  else window.setTimeout(boot, 0);
+  if (document.readyState === "loading") document.addEventListener("DOMContentLoaded", tryBoot);
+  else tryBoot();
 })();

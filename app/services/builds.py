@@ -1,0 +1,300 @@
+"""Build recipes: a source dataset → chained crowd stages → a dataset in the original release's format.
+
+A recipe is data (stages with their kind, redundancy and merge); `advance` moves a build to its next
+stage once every task of the current stage is complete, consolidating on the way. It runs after each
+completed task and whenever a build is read, under a row lock, so any process may call it.
+"""
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+import exports
+from exports.errors import read_json
+from annotation_tasks import coco_a_actions, get_kind
+from app.models import Build, Project, Task
+from app.services import consolidate, projects
+from app.services.errors import Invalid, NotFound
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    name: str
+    kind: str
+    redundancy: int
+    method: str
+    params: dict[str, Any] = field(default_factory=dict)
+    adaptive: dict[str, Any] | None = None
+
+
+@dataclass(frozen=True)
+class Recipe:
+    name: str
+    stages: tuple[StageSpec, ...]
+    export_format: str
+    description: str
+
+
+RECIPES: dict[str, Recipe] = {
+    "coco-a": Recipe("coco-a", (
+        StageSpec("interactions", "coco_a_interactions", 5, "kofn", {"k": 3}),
+        StageSpec("actions", "coco_a_actions", 3, "agreement_levels"),
+    ), "cocoa", "COCO-a: who interacts with whom (5 votes, 3 of 5), then visual actions (3 votes, levels 1-3)"),
+    "lsp-relative": Recipe("lsp-relative", (
+        StageSpec("depth", "pairwise_depth", 5, "online", {},
+                  adaptive={"min_risk": 0.02, "min_votes": 2, "max_votes": 5}),
+    ), "lsp_relative", "LSP relative depth: keypoint pairs, adaptive 2-5 votes merged by the online model"),
+    "lsp-orientation": Recipe("lsp-orientation", (
+        StageSpec("orientation", "orientation", 3, "circular"),
+    ), "co_lsp", "LSP orientation: torso pan angle, 3 votes, circular mean and spread"),
+    "cmdp-reorder": Recipe("cmdp-reorder", (
+        StageSpec("reorder", "portrait_reorder", 5, "kemeny"),
+    ), "cmdp", "CMDP: reorder 7 portraits by distance, 5 votes, Kemeny consensus"),
+}
+
+PARAMS = {"min_area", "votes", "k", "pairs_per_pose", "seed", "min_risk", "min_votes", "max_votes", "gold_rate",
+          "lease_seconds", "name"}
+
+
+def _invalid(field_name: str, message: str) -> Invalid:
+    return Invalid([{"loc": ["body", field_name], "msg": message, "type": "value_error"}])
+
+
+def get_recipe(name: str) -> Recipe:
+    if name not in RECIPES:
+        raise _invalid("recipe", f"unknown recipe {name!r}; choose one of {', '.join(sorted(RECIPES))}")
+    return RECIPES[name]
+
+
+# -- sources ------------------------------------------------------------------------------------
+
+def _load_poses(source: Path, images: Path | None) -> tuple[list[dict], list[str]]:
+    """Pose records of any supported pose source, and the joint names."""
+    if source.suffix.lower() == ".mat":
+        poses = exports.load_lsp_joints_mat(source, images_dir=images)
+        return poses, list(exports.LSP_JOINT_NAMES)
+    if source.suffix.lower() == ".json":
+        data = read_json(source)
+        if isinstance(data, dict) and "categories" in data and "annotations" in data and "images" in data:
+            poses = exports.poses_from_coco(exports.load_coco(source))
+            return poses, list(poses[0]["keypoint_names"]) if poses else []
+    poses = exports.load_keypoints(source)
+    return poses, list(poses[0]["keypoint_names"]) if poses else []
+
+
+def _copy_media(files: list[str], src_root: Path, media_root: Path, prefix: str) -> None:
+    dest_root = (media_root / prefix).resolve()
+    for rel in sorted(set(files)):
+        src = (src_root / rel).resolve()
+        if not src.is_relative_to(src_root.resolve()):
+            raise _invalid("source", f"image path {rel!r} escapes the source folder")
+        if not src.is_file():
+            raise _invalid("source", f"image {rel!r} not found in {src_root}")
+        dest = (dest_root / rel).resolve()
+        if not dest.is_relative_to(dest_root):
+            raise _invalid("source", f"image path {rel!r} escapes the media root")
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        if not dest.exists():
+            shutil.copyfile(src, dest)
+
+
+def _stage_payloads(recipe: Recipe, source: Path, images: Path | None, params: dict, media_prefix: str,
+                    media_root: Path) -> tuple[list[dict], dict]:
+    """Stage-1 payloads and what the export needs of the source (kept in the build's state)."""
+    url = f"/media/{media_prefix}/" + "{file_name}"
+    seed = int(params.get("seed", 0))
+    if recipe.name == "coco-a":
+        coco = exports.load_coco(source)
+        root = images or source.parent
+        kind = get_kind("coco_a_interactions")
+        payloads = kind.generate_tasks(coco, image_url=url, min_area=float(params.get("min_area", 1600)))
+        used = {p["image"]["url"].split(f"/media/{media_prefix}/", 1)[1] for p in payloads}
+        _copy_media(sorted(used), root, media_root, media_prefix)
+        return payloads, {}
+    if recipe.name in ("lsp-relative", "lsp-orientation"):
+        poses, joint_names = _load_poses(source, images)
+        if not poses:
+            raise _invalid("source", f"{source}: no poses found")
+        root = images or source.parent
+        _copy_media([p["image"]["file_name"] for p in poses], root, media_root, media_prefix)
+        meta = {"joint_names": joint_names, "poses": [
+            {"im_file": p["image"]["file_name"], "keypoints": [v for xy in p["keypoints"] for v in xy],
+             "visibility": list(p["visibility"]), "is_train": bool(p.get("is_train", True)),
+             "ann_id": p.get("ann_id"), "image_id": p["image"].get("id")} for p in poses]}
+        if recipe.name == "lsp-relative":
+            payloads = get_kind("pairwise_depth").generate_tasks(
+                poses, pairs_per_pose=int(params.get("pairs_per_pose", 5)), seed=seed, image_url=url,
+                require_visible=bool(params.get("require_visible", True)))
+        else:
+            payloads = get_kind("orientation").generate_tasks(poses, image_url=url)
+            for i, payload in enumerate(payloads):
+                payload["pose_index"] = i
+        return payloads, meta
+    if recipe.name == "cmdp-reorder":
+        series = exports.load_cmdp_series(source)
+        _copy_media([p["image"] for s in series for p in s["portraits"]], source, media_root, media_prefix)
+        payloads = get_kind("portrait_reorder").generate_tasks(series, seed=seed,
+                                                               image_url=f"/media/{media_prefix}/" + "{image}")
+        return payloads, {"subjects": series}
+    raise _invalid("recipe", f"recipe {recipe.name!r} has no source loader")  # pragma: no cover
+
+
+def _external_id(kind_name: str, payload: dict, index: int) -> str:
+    module = __import__(f"annotation_tasks.{kind_name}", fromlist=["external_id"])
+    make = getattr(module, "external_id", None)
+    return make(payload) if make else str(index)
+
+
+def _create_stage(session: Session, build: Build, stage: StageSpec, payloads: list[dict], params: dict,
+                  now: datetime) -> Project:
+    votes = int(params.get("votes", stage.redundancy))
+    adaptive = None
+    if stage.adaptive is not None:
+        adaptive = {**stage.adaptive, **{k: params[k] for k in ("min_risk", "min_votes", "max_votes") if k in params}}
+    config = {"gold_rate": float(params["gold_rate"])} if params.get("gold_rate") else {}
+    project = projects.create_project(
+        session, name=f"{params.get('name') or build.recipe} #{build.id}: {stage.name}", kind=stage.kind,
+        redundancy=votes, lease_seconds=int(params.get("lease_seconds", 900)), adaptive=adaptive,
+        instructions=None, config=config, now=now, build_id=build.id, stage=stage.name, commit=False)
+    items, seen = [], set()
+    for i, payload in enumerate(payloads):
+        ext = _external_id(stage.kind, payload, i)
+        if ext in seen:
+            ext = f"{ext}#{i}"
+        seen.add(ext)
+        items.append({"external_id": ext, "payload": payload})
+    if items:
+        projects.add_tasks(session, project, items, now, commit=False)
+    return project
+
+
+def create_build(session: Session, *, recipe_name: str, source: Path, images: Path | None, params: dict,
+                 media_root: Path, now: datetime) -> Build:
+    recipe = get_recipe(recipe_name)
+    unknown = set(params) - PARAMS - {"require_visible"}
+    if unknown:
+        raise _invalid("params", f"unknown parameters {sorted(unknown)}; known: {sorted(PARAMS)}")
+    if not source.exists():
+        raise _invalid("source", f"source {source} does not exist")
+    build = Build(recipe=recipe.name, source=str(source), params=params, status="running", state={},
+                  created_at=now)
+    session.add(build)
+    session.flush()
+    prefix = f"builds/{build.id}"
+    try:
+        payloads, meta = _stage_payloads(recipe, source, images, params, prefix, media_root)
+    except exports.SourceError as exc:
+        session.rollback()
+        raise _invalid("source", str(exc)) from None
+    if not payloads:
+        session.rollback()
+        raise _invalid("source", f"{source}: the source gives no tasks for recipe {recipe.name}")
+    project = _create_stage(session, build, recipe.stages[0], payloads, params, now)
+    build.state = {"stage_index": 0, "stages": [{"name": recipe.stages[0].name, "project_id": project.id}],
+                   "meta": meta, "exports": []}
+    session.commit()
+    return build
+
+
+def get_build(session: Session, build_id: int) -> Build:
+    build = session.get(Build, build_id)
+    if build is None:
+        raise NotFound(f"build {build_id} not found")
+    return build
+
+
+def _lock_build(session: Session, build_id: int) -> Build:
+    stmt = select(Build).where(Build.id == build_id)
+    if session.get_bind().dialect.name == "postgresql":
+        stmt = stmt.with_for_update()
+    build = session.scalars(stmt.execution_options(populate_existing=True)).one()
+    return build
+
+
+def stage_complete(session: Session, project_id: int) -> bool:
+    total, done = session.execute(
+        select(func.count(), func.count().filter(Task.status == "complete")).where(Task.project_id == project_id)
+    ).one()
+    return total > 0 and total == done
+
+
+def advance(session: Session, build_id: int, now: datetime) -> Build:
+    """Consolidate the current stage if it is complete and start the next one (or finish)."""
+    build = _lock_build(session, build_id)
+    if build.status != "running":
+        session.commit()
+        return build
+    recipe = RECIPES[build.recipe]
+    state = dict(build.state)
+    index = state["stage_index"]
+    current = state["stages"][index]
+    if not stage_complete(session, current["project_id"]):
+        session.commit()
+        return build
+    spec = recipe.stages[index]
+    project = session.get(Project, current["project_id"])
+    params = dict(spec.params)
+    if "k" in build.params and spec.method == "kofn":
+        params["k"] = int(build.params["k"])
+    run = consolidate.run_now(session, project, spec.method, params, now)
+    stages = [dict(s) for s in state["stages"]]
+    stages[index]["consolidation_id"] = run.id
+    if index + 1 < len(recipe.stages):
+        nxt = recipe.stages[index + 1]
+        payloads = _next_payloads(session, recipe, index, project, run)
+        next_project = _create_stage(session, build, nxt, payloads, build.params, now)
+        stages.append({"name": nxt.name, "project_id": next_project.id})
+        state.update(stage_index=index + 1, stages=stages)
+        if not payloads:  # e.g. every subject occluded: nothing to ask, move on at once
+            build.state = state
+            session.flush()
+            return advance(session, build_id, now)
+    else:
+        state.update(stages=stages, consolidated_at=now.isoformat())
+        build.status = "consolidated"
+    build.state = state
+    session.commit()
+    return build
+
+
+def _next_payloads(session: Session, recipe: Recipe, index: int, project: Project, run) -> list[dict]:
+    if recipe.name == "coco-a" and index == 0:
+        tasks = consolidate.task_payloads(session, project.id)
+        records = []
+        for task_id in sorted(tasks):
+            result = run.results.get(str(task_id))
+            if result is None:
+                continue
+            records.append({"payload": tasks[task_id].payload, "object_ids": result["object_ids"],
+                            "occluded": result["occluded"]})
+        return coco_a_actions.generate_tasks(records)
+    return []  # pragma: no cover - other recipes have one stage
+
+
+def advance_for_project(session: Session, project_id: int, now: datetime) -> None:
+    """After a task of a build's stage completed: advance the build when its stage is done."""
+    project = session.get(Project, project_id)
+    if project is not None and project.build_id is not None and stage_complete(session, project_id):
+        advance(session, project.build_id, now)
+        return
+    # End the read: on SQLite every transaction holds the write lock, and FastAPI still needs a worker
+    # thread to serialize the response, so an open one here deadlocks a busy server.
+    session.commit()
+
+
+def describe(session: Session, build: Build, now: datetime) -> dict:
+    stages = []
+    for stage in build.state.get("stages", []):
+        project = session.get(Project, stage["project_id"])
+        stages.append({**stage, "kind": project.kind, "status": project.status,
+                       "progress": projects.progress(session, project, now)})
+    return {"id": build.id, "recipe": build.recipe, "source": build.source, "params": build.params,
+            "status": build.status, "stage_index": build.state.get("stage_index", 0), "stages": stages,
+            "project_ids": [s["project_id"] for s in stages], "exports": build.state.get("exports", []),
+            "created_at": build.created_at.isoformat()}

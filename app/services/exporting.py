@@ -1,0 +1,300 @@
+"""Exports: immutable, versioned directories written from consolidations by the `exports/` writers.
+
+Each export is `<exports_root>/project-<id>/<format>-v<version>/` with the dataset file(s),
+`votes.jsonl`/`votes.csv` and `manifest.json`. Dataset files are byte-identical for the same votes and
+parameters; the manifest carries the creation time.
+"""
+from __future__ import annotations
+
+import shutil
+from datetime import datetime
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+import exports
+from consolidation import kendall_tau, position_accuracy
+from app.models import Build, Consolidation, Export, Project, Task
+from app.services import consolidate, projects
+from app.services.errors import Conflict, Invalid, NotFound
+
+FORMAT_OF_KIND = {"coco_a_actions": "cocoa", "coco_a_interactions": "cocoa", "pairwise_depth": "lsp_relative",
+                  "orientation": "co_lsp", "portrait_reorder": "cmdp"}
+FORMATS = set(FORMAT_OF_KIND.values()) | {"votes"}
+
+
+def _votes_for(session: Session, project_ids: list[int], kind_of: dict[int, str]) -> Iterator[dict]:
+    for pid in project_ids:
+        for rec in projects.iter_answer_records(session, pid):
+            yield {k: rec[k] for k in exports.votes.VOTE_FIELDS} | {"task_kind": kind_of[pid]}
+
+
+def _build_of(session: Session, project: Project) -> Build | None:
+    return session.get(Build, project.build_id) if project.build_id else None
+
+
+def _consolidation_for(session: Session, project: Project, consolidation_id: int | None) -> Consolidation:
+    if consolidation_id is not None:
+        return consolidate.get(session, project.id, consolidation_id)
+    run = consolidate.latest(session, project.id)
+    if run is None:
+        run = consolidate.run_now(session, project)
+    return run
+
+
+def _overrides(run: Consolidation) -> dict[str, Any]:
+    return {task: rec["override"] for task, rec in run.results.items() if isinstance(rec, dict) and "override" in rec}
+
+
+def _result(run: Consolidation, task_id: int) -> dict | None:
+    rec = run.results.get(str(task_id))
+    if rec is None:
+        return None
+    return {**rec, **rec["override"]} if "override" in rec else rec
+
+
+# -- one writer per format -------------------------------------------------------------------------
+
+def _write_cocoa(session: Session, project: Project, run: Consolidation, out: Path) -> tuple[dict, list[int]]:
+    build = _build_of(session, project)
+    actions_project, interactions_project = project, None
+    if build is not None:
+        by_stage = {s["name"]: s for s in build.state["stages"]}
+        if project.kind == "coco_a_interactions" and "actions" in by_stage:
+            actions_project = session.get(Project, by_stage["actions"]["project_id"])
+        interactions_project = session.get(Project, by_stage["interactions"]["project_id"])
+    if actions_project.kind != "coco_a_actions":
+        raise Invalid("a cocoa export needs the consolidated actions stage of a COCO-a build")
+    if actions_project is not project:
+        run = _consolidation_for(session, actions_project, None)
+    tasks = consolidate.task_payloads(session, actions_project.id)
+    records = []
+    for task_id in sorted(tasks):
+        result = _result(run, task_id)
+        payload = tasks[task_id].payload
+        obj = payload.get("object")
+        records.append({
+            "image_id": int(payload["image"].get("coco_image_id") or 0),
+            "subject_id": int(payload["subject"]["ann_id"]),
+            "object_id": int(obj["ann_id"]) if obj else -1,
+            "action_votes": (result or {}).get("action_votes", {}),
+            "adverb_votes": (result or {}).get("adverb_votes", {}),
+        })
+    interactions = []
+    project_ids = [actions_project.id]
+    if interactions_project is not None:
+        stage1 = _consolidation_for(session, interactions_project, None)
+        stage1_tasks = consolidate.task_payloads(session, interactions_project.id)
+        for task_id in sorted(stage1_tasks):
+            result = _result(stage1, task_id)
+            if result is None:
+                continue
+            payload = stage1_tasks[task_id].payload
+            interactions.append({
+                "image_id": int(payload["image"].get("coco_image_id") or 0),
+                "subject_id": int(payload["subject"]["ann_id"]),
+                "object_ids": result["object_ids"], "votes": result["votes"], "occluded": result["occluded"],
+                "occluded_votes": result["occluded_votes"], "n_workers": result["n_votes"]})
+        project_ids = [interactions_project.id, actions_project.id]
+    counts = exports.write_cocoa(records, out, interactions=interactions)
+    return counts, project_ids
+
+
+def _write_lsp_relative(session: Session, project: Project, run: Consolidation, out: Path):
+    build = _build_of(session, project)
+    tasks = consolidate.task_payloads(session, project.id)
+    poses: dict[str, dict] = {}
+    joint_names = None
+    if build is not None:
+        joint_names = build.state["meta"]["joint_names"]
+        for pose in build.state["meta"]["poses"]:
+            poses[pose["im_file"]] = {"im_file": pose["im_file"], "keypoints": pose["keypoints"],
+                                      "occluded": [0 if v == 2 else 1 for v in pose["visibility"]],
+                                      "is_train": pose["is_train"], "image_id": pose.get("image_id"), "anns": []}
+    for task_id in sorted(tasks):
+        payload = tasks[task_id].payload
+        im_file = payload["image"]["url"].rsplit("/media/", 1)[-1].split("/", 2)[-1] if build else payload["image"]["url"]
+        joint_names = joint_names or payload["keypoint_names"]
+        image = poses.setdefault(im_file, {
+            "im_file": im_file, "keypoints": [v for xy in payload["keypoints"] for v in xy],
+            "occluded": [0 if v == 2 else 1 for v in payload.get("visibility", [2] * len(payload["keypoints"]))],
+            "is_train": True, "image_id": payload["image"].get("coco_image_id"), "anns": []})
+        result = _result(run, task_id)
+        if result is None:
+            continue
+        kp0, kp1 = payload["pair"]
+        image["anns"].append({"kp0": kp0, "kp1": kp1, "label": int(result["label"]), "prob": float(result["prob"])})
+    for img in poses.values():
+        if img.get("image_id") is None:  # the release keys pairs by image id; a file stem stands in for one
+            img["image_id"] = Path(img["im_file"]).stem.replace("_", "-")
+    counts = exports.write_lsp_relative(list(poses.values()), out, joint_names=joint_names)
+    return counts, [project.id]
+
+
+def _write_co_lsp(session: Session, project: Project, run: Consolidation, out: Path):
+    build = _build_of(session, project)
+    tasks = consolidate.task_payloads(session, project.id)
+    meta_poses = build.state["meta"]["poses"] if build else []
+    annotations = []
+    for n, task_id in enumerate(sorted(tasks), start=1):
+        result = _result(run, task_id)
+        if result is None:
+            continue
+        payload = tasks[task_id].payload
+        pose = meta_poses[payload["pose_index"]] if "pose_index" in payload and meta_poses else None
+        if pose is not None:
+            kps = list(zip(pose["keypoints"][0::2], pose["keypoints"][1::2]))
+            visibility = [1 if v > 0 else 0 for v in pose["visibility"]]
+            image = pose["im_file"]
+        else:
+            kps = payload.get("keypoints", [])
+            visibility = [1] * len(kps)
+            image = payload["image"]["url"]
+        annotations.append(exports.co_lsp_annotation(n, image, kps, visibility, result["angle_avg"],
+                                                     result["angle_dev"]))
+    n_points = len(annotations[0]["visibility"]) if annotations else 14
+    names = (build.state["meta"]["joint_names"] if build else None) or [f"kp{i}" for i in range(n_points)]
+    info = {"description": f"crowdset {project.name}", "method": run.method}
+    kwargs = {}
+    if len(names) != len(exports.co_lsp.CO_LSP_KEYPOINTS):
+        kwargs = {"keypoints": names, "skeleton": []}
+    counts = exports.write_co_lsp(annotations, out, info=info, **kwargs)
+    return counts, [project.id]
+
+
+def _write_cmdp(session: Session, project: Project, run: Consolidation, out: Path):
+    build = _build_of(session, project)
+    subjects = build.state["meta"]["subjects"] if build else []
+    truth = {s["subject_id"]: [p["portrait_id"] for p in sorted(s["portraits"], key=lambda p: p["distance_cm"])]
+             for s in subjects}
+    tasks = consolidate.task_payloads(session, project.id)
+    reorder = []
+    for task_id in sorted(tasks):
+        result = _result(run, task_id)
+        if result is None:
+            continue
+        sid = tasks[task_id].payload["subject_id"]
+        order = result["consensus_order"]
+        true_order = truth.get(sid)
+        reorder.append({"subject_id": sid, "consensus_order": order,
+                        "position_agreement": result["position_agreement"], "n_workers": result["n_workers"],
+                        "accuracy_vs_truth": position_accuracy(order, true_order) if true_order else None,
+                        "kendall_tau": kendall_tau(order, true_order) if true_order else None})
+    records = [{"subject_id": s["subject_id"], "split": s.get("split", "train"),
+                "portraits": [{"portrait_id": p["portrait_id"], "distance_cm": p["distance_cm"],
+                               "image": p["image"], "landmarks": p.get("landmarks")} for p in s["portraits"]]}
+               for s in subjects]
+    counts = exports.write_cmdp(records, out, reorder=reorder)
+    accuracies = [r["accuracy_vs_truth"] for r in reorder if r["accuracy_vs_truth"] is not None]
+    if accuracies:
+        counts["human_position_accuracy"] = sum(accuracies) / len(accuracies)
+    return counts, [project.id]
+
+
+WRITERS: dict[str, Callable] = {"cocoa": _write_cocoa, "lsp_relative": _write_lsp_relative, "co_lsp": _write_co_lsp,
+                                "cmdp": _write_cmdp}
+
+
+# -- the export rows ----------------------------------------------------------------------------------
+
+def start(session: Session, project: Project, fmt: str | None, consolidation_id: int | None,
+          now: datetime) -> Export:
+    fmt = fmt or FORMAT_OF_KIND.get(project.kind)
+    if fmt not in FORMATS:
+        raise Invalid([{"loc": ["body", "format"], "msg": f"unknown format {fmt!r}; choose one of {sorted(FORMATS)}",
+                        "type": "value_error"}])
+    if fmt != "votes" and FORMAT_OF_KIND.get(project.kind) != fmt:
+        raise Invalid([{"loc": ["body", "format"], "msg": f"format {fmt!r} does not fit a {project.kind} project",
+                        "type": "value_error"}])
+    if consolidation_id is not None:
+        consolidate.get(session, project.id, consolidation_id)
+    version = (session.scalar(select(func.max(Export.version)).where(Export.project_id == project.id,
+                                                                      Export.format == fmt)) or 0) + 1
+    export = Export(project_id=project.id, build_id=project.build_id, consolidation_id=consolidation_id, format=fmt,
+                    version=version, status="pending", progress=0.0, manifest={}, created_at=now)
+    session.add(export)
+    session.commit()
+    return export
+
+
+def execute(make_session, export_id: int, exports_root: Path) -> None:
+    """Write the export; on any failure the partial directory is removed and the error recorded."""
+    with make_session() as session:
+        export = session.get(Export, export_id)
+        project = session.get(Project, export.project_id)
+        export.status = "running"
+        session.commit()
+        out = Path(exports_root) / f"project-{project.id}" / f"{export.format}-v{export.version}"
+        partial = out.with_name(out.name + ".partial")
+        shutil.rmtree(partial, ignore_errors=True)
+        try:
+            counts, method, params, project_ids = _write(session, project, export, partial)
+            export.progress = 0.9
+            session.commit()
+            manifest = exports.write_manifest(
+                partial, format=export.format, created_at=export.created_at, source=_source(session, project),
+                project_ids=project_ids, method=method, params=params, counts=counts)
+            if out.exists():
+                raise Conflict(f"{out} exists already: exports are immutable")
+            partial.rename(out)
+        except Exception as exc:  # recorded on the export row for the admin
+            shutil.rmtree(partial, ignore_errors=True)
+            session.rollback()
+            export = session.get(Export, export_id)
+            export.status = "failed"
+            export.error = f"{type(exc).__name__}: {exc}"
+            session.commit()
+            return
+        export.path = str(out)
+        export.manifest = manifest
+        export.status = "done"
+        export.progress = 1.0
+        if project.build_id:
+            build = session.get(Build, project.build_id)
+            build.state = {**build.state, "exports": [*build.state.get("exports", []), export.id]}
+        session.commit()
+
+
+def _source(session: Session, project: Project) -> dict:
+    build = _build_of(session, project)
+    return {"build_id": build.id, "recipe": build.recipe, "source": build.source, "params": build.params} if build \
+        else {"project_id": project.id, "name": project.name}
+
+
+def _write(session: Session, project: Project, export: Export, out: Path):
+    kind_of = {}
+    if export.format == "votes":
+        kind_of[project.id] = project.kind
+        counts = exports.write_votes(_votes_for(session, [project.id], kind_of), out)
+        return counts, None, None, [project.id]
+    run = _consolidation_for(session, project, export.consolidation_id)
+    counts, project_ids = WRITERS[export.format](session, project, run, out)
+    for pid in project_ids:
+        kind_of[pid] = session.get(Project, pid).kind
+    counts.update(exports.write_votes(_votes_for(session, project_ids, kind_of), out))
+    corrections = _overrides(run)
+    if corrections:
+        counts["author_corrections"] = len(corrections)
+    params = {**run.params, "consolidation_id": run.id}
+    if corrections:
+        params["author_corrections"] = corrections
+    return counts, run.method, params, project_ids
+
+
+def get(session: Session, export_id: int) -> Export:
+    export = session.get(Export, export_id)
+    if export is None:
+        raise NotFound(f"export {export_id} not found")
+    return export
+
+
+def zip_file(export: Export) -> Path:
+    if export.status != "done" or not export.path:
+        raise Conflict(f"export {export.id} is {export.status}; the file is there once it is done")
+    directory = Path(export.path)
+    target = directory.with_suffix(".zip")
+    if not target.exists():
+        exports.zip_export(directory, target)
+    return target

@@ -1,0 +1,401 @@
+"""What the admin console shows about a project: pace and ETA, agreement, gold curves and plots.
+
+Statistics come from `consolidation/` over the project's counted votes (the votes a consolidation
+would use); plots are matplotlib figures rendered to SVG on the server (Agg, no pyplot state, so
+concurrent requests do not share a figure).
+"""
+from __future__ import annotations
+
+import io
+import math
+from collections import Counter
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+from typing import Any, Callable
+
+import matplotlib
+
+matplotlib.use("Agg")
+from matplotlib.figure import Figure  # noqa: E402
+from sqlalchemy import func, select  # noqa: E402
+from sqlalchemy.orm import Session  # noqa: E402
+
+import consolidation as cons  # noqa: E402
+from annotation_tasks import get_kind  # noqa: E402
+from app.models import Answer, Assignment, Consolidation, GoldAnswer, Project, Task  # noqa: E402
+from app.services import projects as project_svc  # noqa: E402
+from app.services.consolidate import Votes, counted_votes  # noqa: E402
+
+PACE_WINDOW = timedelta(hours=1)
+LOW_CONFIDENCE = 0.8
+ACCENT = "#2f6db5"
+ACCENT_2 = "#d9534f"
+GREY = "#8a96a3"
+
+
+# ---------------------------------------------------------------- progress and pace
+
+def project_pace(session: Session, project: Project, now: datetime) -> dict[str, Any]:
+    """Progress plus answers still needed and the ETA at the rate of the last hour (or since the start)."""
+    stats = project_svc.progress(session, project, now)
+    remaining = session.scalar(
+        select(func.coalesce(func.sum(Task.required_answers - Task.answers_count), 0))
+        .where(Task.project_id == project.id, Task.status == "open", Task.answers_count < Task.required_answers)
+    ) or 0
+    counted = (Assignment.status.in_(("submitted", "approved")))
+    recent = session.scalar(
+        select(func.count()).select_from(Answer).join(Assignment, Assignment.id == Answer.assignment_id)
+        .where(Answer.project_id == project.id, counted, Answer.submitted_at > now - PACE_WINDOW)) or 0
+    rate = recent / PACE_WINDOW.total_seconds()
+    if rate == 0 and stats["answers_submitted"]:
+        first = session.scalar(select(func.min(Answer.submitted_at)).where(Answer.project_id == project.id))
+        elapsed = (now - first).total_seconds() if first else 0
+        rate = stats["answers_submitted"] / elapsed if elapsed > 0 else 0.0
+    eta = remaining / rate if rate > 0 and remaining else (0.0 if not remaining else None)
+    total = stats["tasks_total"]
+    return {**stats, "answers_remaining": int(remaining), "answers_per_hour": rate * 3600,
+            "eta_seconds": eta, "percent_complete": 100.0 * stats["tasks_complete"] / total if total else 0.0}
+
+
+def format_duration(seconds: float | None) -> str:
+    if seconds is None:
+        return "no answers yet"
+    if seconds <= 0:
+        return "done"
+    minutes = seconds / 60
+    if minutes < 1:
+        return "under a minute"
+    if minutes < 90:
+        return f"{minutes:.0f} min"
+    hours = minutes / 60
+    if hours < 48:
+        return f"{hours:.1f} h"
+    return f"{hours / 24:.1f} days"
+
+
+def redundancy_policy(project: Project) -> str:
+    if project.adaptive:
+        a = project.adaptive
+        return (f"adaptive: stop at risk ≤ {a.get('min_risk', 0.02)}, "
+                f"{a.get('min_votes', 2)} to {a.get('max_votes', 5)} votes")
+    return f"fixed: {project.redundancy} answers per task"
+
+
+# ---------------------------------------------------------------- votes and agreement
+
+def latest_consolidation(session: Session, project_id: int) -> Consolidation | None:
+    return session.scalars(select(Consolidation).where(Consolidation.project_id == project_id,
+                                                       Consolidation.status == "done")
+                           .order_by(Consolidation.id.desc()).limit(1)).first()
+
+
+def gold_answers(session: Session, project_id: int) -> dict[int, dict]:
+    rows = session.execute(select(GoldAnswer.task_id, GoldAnswer.answer).join(Task, Task.id == GoldAnswer.task_id)
+                           .where(Task.project_id == project_id)).all()
+    return {int(t): a for t, a in rows}
+
+
+def _answer_units(kind: str, votes: Votes, payloads: dict[int, dict]) -> tuple[list, list, str]:
+    """(units, values, level) for agreement: one nominal or interval value per vote and unit."""
+    units: list = []
+    values: list = []
+    answer_type = get_kind(kind).answer_type
+    if answer_type == "binary":
+        for task, answer in zip(votes.task_ids, votes.answers):
+            units.append(task)
+            values.append(int(answer.get("closer", answer.get("label", 0))))
+        return units, values, "nominal"
+    if answer_type == "set":
+        # Each candidate of a task is a yes/no question every worker of that task answered.
+        for task, answer in zip(votes.task_ids, votes.answers):
+            chosen = set(answer.get("interactions", []))
+            for cand in payloads.get(task, {}).get("candidates", []):
+                units.append((task, cand["ann_id"]))
+                values.append(int(cand["ann_id"] in chosen))
+        return units, values, "nominal"
+    if answer_type == "multilabel":
+        offered: dict[int, set] = {}
+        for task, answer in zip(votes.task_ids, votes.answers):
+            offered.setdefault(task, set()).update(answer.get("visual_actions", []))
+        for task, answer in zip(votes.task_ids, votes.answers):
+            chosen = set(answer.get("visual_actions", []))
+            for action in sorted(offered[task]):
+                units.append((task, action))
+                values.append(int(action in chosen))
+        return units, values, "nominal"
+    if answer_type == "ranking":
+        for task, answer in zip(votes.task_ids, votes.answers):
+            for position, item in enumerate(answer.get("order", [])):
+                units.append((task, item))
+                values.append(position)
+        return units, values, "interval"
+    return units, values, ""
+
+
+def agreement(session: Session, project: Project, votes: Votes | None = None) -> dict[str, Any]:
+    """Fleiss' kappa and Krippendorff's alpha of the counted votes, with what the units are."""
+    votes = votes if votes is not None else counted_votes(session, project.id)
+    out: dict[str, Any] = {"n_votes": len(votes.task_ids), "n_tasks": len(set(votes.task_ids)),
+                           "fleiss_kappa": None, "krippendorff_alpha": None, "level": None, "note": ""}
+    answer_type = get_kind(project.kind).answer_type
+    if answer_type == "angle":
+        spreads = angle_spreads(votes)
+        out["note"] = "angles are circular: agreement is the spread of each task's angles (below)"
+        if spreads:
+            out["median_angle_spread"] = float(sorted(spreads)[len(spreads) // 2])
+        return out
+    payloads = {t.id: t.payload for t in session.scalars(select(Task).where(Task.project_id == project.id))} \
+        if answer_type == "set" else {}
+    units, values, level = _answer_units(project.kind, votes, payloads)
+    out["level"] = level
+    out["note"] = {
+        "binary": "units: tasks; values: the part chosen as closer",
+        "set": "units: (task, candidate); values: clicked or not",
+        "multilabel": "units: (task, action chosen by anyone); values: chosen or not",
+        "ranking": "units: (task, portrait); values: position in the order (interval)",
+    }.get(answer_type, "")
+    if not units:
+        return out
+    for name, compute in (("fleiss_kappa", lambda: cons.fleiss_kappa(units, values) if level == "nominal" else None),
+                          ("krippendorff_alpha", lambda: cons.krippendorff_alpha(units, values, level=level))):
+        try:
+            value = compute()
+        except ValueError:
+            value = None
+        out[name] = None if value is None or (isinstance(value, float) and math.isnan(value)) else float(value)
+    return out
+
+
+def angle_spreads(votes: Votes) -> list[float]:
+    """Circular std (degrees) of each task's angles, tasks with two or more answers."""
+    by_task: dict[int, list[float]] = {}
+    for task, answer in zip(votes.task_ids, votes.answers):
+        if "angle_deg" in answer:
+            by_task.setdefault(task, []).append(float(answer["angle_deg"]))
+    return [cons.circular_std(a) for a in by_task.values() if len(a) >= 2]
+
+
+def disagreement(kind: str, answers: list[dict]) -> float:
+    """Share of a task's answers that differ from its most common answer (0 = unanimous)."""
+    if len(answers) < 2:
+        return 0.0
+    if get_kind(kind).answer_type == "angle":
+        return min(1.0, cons.circular_std([float(a["angle_deg"]) for a in answers]) / 90.0)
+    keys = Counter(_canonical_key(a) for a in answers)
+    return 1.0 - keys.most_common(1)[0][1] / len(answers)
+
+
+def _canonical_key(value: Any) -> str:
+    import json
+
+    return json.dumps(project_svc._canonical(value), sort_keys=True)
+
+
+def result_confidence(result: dict | None) -> float | None:
+    """One number in [0, 1] for "how sure is the consolidated result", whatever the method."""
+    if not result:
+        return None
+    if result.get("confidence") is not None:
+        return float(result["confidence"])
+    if result.get("risk") is not None:
+        return 1.0 - float(result["risk"])
+    if result.get("position_agreement"):
+        pa = result["position_agreement"]
+        return float(sum(pa) / len(pa))
+    if result.get("angle_dev") is not None:
+        return max(0.0, 1.0 - float(result["angle_dev"]) / 90.0)
+    n = result.get("n_votes")
+    if result.get("votes") and n:
+        # k-of-n sets: how far each candidate's vote share is from a coin flip, averaged.
+        shares = [c / n for c in result["votes"].values()]
+        return float(sum(abs(2 * s - 1) for s in shares) / len(shares)) if shares else 1.0
+    if result.get("action_votes") and n:
+        shares = [c / n for c in result["action_votes"].values()]
+        return float(sum(abs(2 * s - 1) for s in shares) / len(shares)) if shares else 1.0
+    return None
+
+
+# ---------------------------------------------------------------- plots
+
+@dataclass(frozen=True)
+class Plot:
+    name: str
+    title: str
+    caption: str
+
+
+def available_plots(project: Project) -> list[Plot]:
+    answer_type = get_kind(project.kind).answer_type
+    plots: list[Plot] = []
+    if answer_type in ("set", "multilabel"):
+        plots.append(Plot("kofn", "k-of-n rule against gold",
+                          "Precision and recall of keeping an item chosen by at least k workers, on gold tasks."))
+    if answer_type == "binary" or project.adaptive:
+        plots.append(Plot("votes", "Votes used per task", "Counted answers per task (the online model stops early)."))
+        plots.append(Plot("risk", "Risk per task", "Risk of the consolidated label, from the last consolidation."))
+    if answer_type == "binary":
+        plots.append(Plot("skills", "Worker skill", "True-positive vs true-negative rate of each worker, "
+                                                    "from the last consolidation."))
+    if answer_type == "angle":
+        plots.append(Plot("spread", "Angle spread", "Circular standard deviation of each task's angles."))
+    if answer_type == "multilabel":
+        plots.append(Plot("actions", "Visual actions (heavy tail)",
+                          "How often each visual action was chosen, most frequent first (log scale)."))
+    return plots
+
+
+def _figure(width: float = 5.6, height: float = 3.4) -> Figure:
+    fig = Figure(figsize=(width, height), dpi=100, layout="constrained")
+    return fig
+
+
+def _axes(fig: Figure, title: str, xlabel: str, ylabel: str):
+    ax = fig.add_subplot()
+    ax.set_title(title, fontsize=11)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.spines[["top", "right"]].set_visible(False)
+    ax.grid(True, alpha=0.25)
+    return ax
+
+
+def _empty(ax, message: str) -> None:
+    ax.text(0.5, 0.5, message, ha="center", va="center", transform=ax.transAxes, color=GREY)
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def _svg(fig: Figure) -> str:
+    buf = io.StringIO()
+    with matplotlib.rc_context({"svg.fonttype": "none", "svg.hashsalt": "crowdset"}):
+        fig.savefig(buf, format="svg", metadata={"Date": None})
+    return buf.getvalue()
+
+
+def kofn_curve(session: Session, project: Project, votes: Votes | None = None) -> list[dict]:
+    votes = votes if votes is not None else counted_votes(session, project.id)
+    gold = gold_answers(session, project.id)
+    field = "interactions" if get_kind(project.kind).answer_type == "set" else "visual_actions"
+    truth = {t: a.get(field, []) for t, a in gold.items()}
+    pairs = [(t, a.get(field, [])) for t, a in zip(votes.task_ids, votes.answers) if t in truth]
+    if not pairs:
+        return []
+    return cons.set_kofn_precision_recall([t for t, _ in pairs], [s for _, s in pairs], truth)
+
+
+def _plot_kofn(session, project, votes) -> Figure:
+    fig = _figure()
+    ax = _axes(fig, "k-of-n against gold", "k (workers who chose the item)", "")
+    rows = kofn_curve(session, project, votes)
+    if not rows:
+        _empty(ax, "no gold tasks with answers yet")
+        return fig
+    ks = [r["k"] for r in rows]
+    ax.plot(ks, [r["precision"] for r in rows], "o-", color=ACCENT, label="precision")
+    ax.plot(ks, [r["recall"] for r in rows], "s-", color=ACCENT_2, label="recall")
+    chosen = int(project.config.get("k", 3)) if isinstance(project.config, dict) else 3
+    if chosen in ks:
+        ax.axvline(chosen, color=GREY, linestyle="--", linewidth=1)
+        ax.text(chosen, 0.03, f" k = {chosen}", color=GREY)
+    ax.set_ylim(0, 1.05)
+    ax.set_xticks(ks)
+    ax.legend(frameon=False, loc="lower left")
+    return fig
+
+
+def _plot_votes(session, project, votes) -> Figure:
+    fig = _figure()
+    ax = _axes(fig, "Votes used per task", "counted answers", "tasks")
+    counts = Counter(votes.task_ids)
+    if not counts:
+        _empty(ax, "no answers yet")
+        return fig
+    values = list(counts.values())
+    bins = [x - 0.5 for x in range(1, max(values) + 2)]
+    ax.hist(values, bins=bins, color=ACCENT, edgecolor="white")
+    ax.set_xticks(range(1, max(values) + 1))
+    return fig
+
+
+def _plot_risk(session, project, votes) -> Figure:
+    fig = _figure()
+    ax = _axes(fig, "Risk of the consolidated label", "risk", "tasks")
+    run = latest_consolidation(session, project.id)
+    risks = [float(r["risk"]) for r in (run.results.values() if run else []) if r.get("risk") is not None]
+    if not risks:
+        _empty(ax, "no consolidation with risks yet")
+        return fig
+    ax.hist(risks, bins=20, range=(0, 0.5), color=ACCENT, edgecolor="white")
+    if project.adaptive and project.adaptive.get("min_risk") is not None:
+        ax.axvline(float(project.adaptive["min_risk"]), color=ACCENT_2, linestyle="--", linewidth=1,
+                   label="min_risk")
+        ax.legend(frameon=False)
+    return fig
+
+
+def _plot_skills(session, project, votes) -> Figure:
+    fig = _figure(4.6, 4.2)
+    ax = _axes(fig, "Worker skill", "true-negative rate", "true-positive rate")
+    run = latest_consolidation(session, project.id)
+    points = [(s["tnr"], s["tpr"]) for s in (run.worker_skills.values() if run else [])
+              if isinstance(s, dict) and s.get("tpr") is not None and s.get("tnr") is not None]
+    if not points:
+        _empty(ax, "no consolidation with worker rates yet")
+        return fig
+    ax.plot([0, 1], [1, 0], color=GREY, linewidth=1, linestyle=":")
+    ax.scatter([p[0] for p in points], [p[1] for p in points], s=28, color=ACCENT, alpha=0.8, edgecolors="white")
+    ax.set_xlim(0, 1.02)
+    ax.set_ylim(0, 1.02)
+    ax.set_aspect("equal")
+    ax.text(0.02, 0.05, "dotted: random guessing", color=GREY, fontsize=8, transform=ax.transAxes)
+    return fig
+
+
+def _plot_spread(session, project, votes) -> Figure:
+    fig = _figure()
+    ax = _axes(fig, "Angle spread per task", "circular std (degrees)", "tasks")
+    spreads = angle_spreads(votes)
+    if not spreads:
+        _empty(ax, "no task with two answers yet")
+        return fig
+    ax.hist(spreads, bins=18, range=(0, max(90.0, max(spreads))), color=ACCENT, edgecolor="white")
+    return fig
+
+
+def action_frequencies(votes: Votes) -> list[tuple[int, int]]:
+    counts = Counter(a for answer in votes.answers for a in answer.get("visual_actions", []))
+    return sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))
+
+
+def _plot_actions(session, project, votes) -> Figure:
+    from annotation_tasks import vvn
+
+    fig = _figure(6.4, 3.6)
+    ax = _axes(fig, "Visual actions, most frequent first", "rank", "times chosen")
+    freq = action_frequencies(votes)
+    if not freq:
+        _empty(ax, "no answers yet")
+        return fig
+    names = vvn.actions_by_id()
+    ranks = range(1, len(freq) + 1)
+    ax.bar(ranks, [c for _, c in freq], color=ACCENT, width=0.85)
+    ax.set_yscale("log")
+    for rank, (action, count) in list(zip(ranks, freq))[:6]:
+        entry = names.get(action)
+        ax.text(rank, count * 1.08, entry.name if entry else str(action), rotation=60, fontsize=7,
+                ha="left", va="bottom")
+    ax.set_ylim(top=max(c for _, c in freq) * 4)
+    return fig
+
+
+PLOTTERS: dict[str, Callable[[Session, Project, Votes], Figure]] = {
+    "kofn": _plot_kofn, "votes": _plot_votes, "risk": _plot_risk, "skills": _plot_skills,
+    "spread": _plot_spread, "actions": _plot_actions,
+}
+
+
+def plot_svg(session: Session, project: Project, name: str) -> str | None:
+    """The SVG text of one of the project's plots, or None when the project has no such plot."""
+    if name not in {p.name for p in available_plots(project)}:
+        return None
+    return _svg(PLOTTERS[name](session, project, counted_votes(session, project.id)))

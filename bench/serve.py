@@ -1,0 +1,477 @@
+"""Serving benchmark: N simulated annotators doing lease → answer against `crowdset serve`.
+
+Every annotator is one keep-alive connection in ONE asyncio process (bench/common.py's raw HTTP/1.1
+client, far cheaper per request than httpx, so that on 2 cores the load generator is not what
+limits the figure; its CPU is printed). Each configuration (SQLite / PostgreSQL × 1 / 2 server
+processes) gets a fresh database and a `pairwise_depth` project with enough tasks that nobody runs
+out; the figures are taken over a fixed window after a warm-up. In the same run, the same clients
+hit a trivial FastAPI JSON POST on the same stack (uvicorn, same options, same process count): the
+ceiling, and the ratio pairs/s ÷ ceiling requests/s (target ≥ 0.40, p99 < 100 ms at 64 clients).
+
+Two server processes are two `crowdset serve` processes on two ports with the clients split evenly
+(`--mode ports`, the default: the kernel's accept() spreads 64 connections opened at once unevenly
+over uvicorn's `--workers`), or one `crowdset serve --workers N` (`--mode workers`).
+
+    .venv/bin/python bench/serve.py                         # SQLite, 1 and 2 processes, 64 clients, 15 s
+    ./scripts/with-postgres.sh .venv/bin/python bench/serve.py   # SQLite and PostgreSQL
+    .venv/bin/python bench/serve.py --postgres-url postgresql+psycopg://...
+    .venv/bin/python bench/serve.py --tiny                  # a few seconds, a smoke test
+    .venv/bin/python bench/serve.py --profile               # where the time of one lease+answer goes
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import random
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from collections import Counter
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]
+from common import (  # noqa: E402
+    BENCH_DIR, ROOT, Connection, CpuMeter, dumps, free_port, machine_description, percentile, table, wait_http,
+)
+
+HOST = "127.0.0.1"
+TARGET_RATIO = 0.40
+TARGET_P99_MS = 100.0
+TASK_BATCH = 5_000
+# The index proposed for app/models.py + a migration (see docs/benchmarks.md, "Serving"): it lets the
+# lease's candidate query walk tasks in its ORDER BY and stop after LIMIT rows, instead of evaluating
+# its two correlated subqueries for every open task and sorting them all. `--with-index` adds it to the
+# benchmark's throw-away database only, to measure the change before it is made.
+CANDIDATE_INDEX = ("CREATE INDEX IF NOT EXISTS ix_tasks_lease_order "
+                   "ON tasks (project_id, status, answers_count DESC, id)")
+
+
+def depth_payload(i: int) -> dict:
+    """A valid `pairwise_depth` payload (the shape of tests/support.py's), varied per task."""
+    names = ["nose", "left_wrist", "right_wrist", "left_ankle", "right_ankle"]
+    a = i % len(names)
+    return {
+        "image": {"url": f"/media/bench/im{i // 10:06d}.jpg", "width": 640, "height": 480},
+        "keypoints": [[10.0 + 7 * k, 20.0 + 5 * k] for k in range(len(names))],
+        "keypoint_names": names,
+        "pair": [a, (a + 1 + (i // len(names)) % (len(names) - 1)) % len(names)],
+    }
+
+
+# ------------------------------------------------------------------------- servers -----------------
+@dataclass
+class Servers:
+    procs: list[subprocess.Popen]
+    ports: list[int]
+
+    @property
+    def pids(self) -> list[int]:
+        return [p.pid for p in self.procs]
+
+
+@contextmanager
+def start_servers(argv_for_port, processes: int, mode: str, log_dir: Path, name: str, env=None):
+    """`processes` server processes: N commands on N ports, or one command with `--workers N`."""
+    commands = ([(argv_for_port(free_port(), 1))] if mode == "workers" and processes == 1 else
+                [argv_for_port(free_port(), processes)] if mode == "workers" else
+                [argv_for_port(free_port(), 1) for _ in range(processes)])
+    procs, ports = [], []
+    try:
+        for i, (argv, port) in enumerate(commands):
+            log = open(log_dir / f"{name}-{i}.log", "w")
+            procs.append(subprocess.Popen(argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                          start_new_session=True))
+            ports.append(port)
+        for proc, port in zip(procs, ports):
+            wait_http(HOST, port, "/healthz", proc=proc)
+        yield Servers(procs, ports)
+    except Exception:
+        for i in range(len(procs)):
+            sys.stderr.write((log_dir / f"{name}-{i}.log").read_text()[-3000:])
+        raise
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.terminate()
+        for proc in procs:
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def crowdset_argv(database_url: str):
+    def argv(port: int, workers: int):
+        return ([sys.executable, "-m", "app.cli", "serve", "--host", HOST, "--port", str(port),
+                 "--database-url", database_url, "--workers", str(workers), "--no-access-log",
+                 "--log-level", "warning"], port)
+    return argv
+
+
+def ceiling_argv(port: int, workers: int):
+    return ([sys.executable, "-m", "uvicorn", "common:ceiling_app", "--factory", "--app-dir", str(BENCH_DIR),
+             "--host", HOST, "--port", str(port), "--workers", str(workers), "--no-access-log",
+             "--log-level", "warning"], port)
+
+
+def migrate_and_token(database_url: str, with_index: bool = False) -> str:
+    """Migrate the database and create an admin token, in this process (cheaper than two CLI runs)."""
+    from app.clock import utcnow
+    from app.db import make_engine, make_sessionmaker
+    from app.migrate import upgrade_to_head
+    from app.tokens import create_token
+
+    upgrade_to_head(database_url)
+    engine = make_engine(database_url)
+    if with_index:
+        add_candidate_index(engine)
+    try:
+        with make_sessionmaker(engine)() as session:
+            return create_token(session, f"bench-{uuid.uuid4().hex[:6]}", utcnow())
+    finally:
+        engine.dispose()
+
+
+def add_candidate_index(engine) -> None:
+    from sqlalchemy import text
+
+    with engine.begin() as conn:
+        conn.execute(text(CANDIDATE_INDEX))
+
+
+# ------------------------------------------------------------------------- databases ---------------
+@contextmanager
+def fresh_database(backend: str, tmp: Path, postgres_url: str | None, label: str):
+    """A migrated, empty database for one configuration (dropped afterwards on PostgreSQL)."""
+    if backend == "sqlite":
+        yield f"sqlite:///{tmp / f'{label}.db'}"
+        return
+    import sqlalchemy as sa
+
+    base = sa.engine.make_url(postgres_url)
+    name = f"crowdset_bench_{uuid.uuid4().hex[:10]}"
+    admin = sa.create_engine(base.set(database="postgres"), isolation_level="AUTOCOMMIT",
+                             poolclass=sa.pool.NullPool)
+    with admin.connect() as conn:
+        conn.exec_driver_sql(f"CREATE DATABASE {name}")
+    url = base.set(database=name).render_as_string(hide_password=False)
+    try:
+        yield url
+    finally:
+        with admin.connect() as conn:
+            conn.exec_driver_sql(f"DROP DATABASE IF EXISTS {name} WITH (FORCE)")
+        admin.dispose()
+
+
+def make_project(port: int, token: str, n_tasks: int, redundancy: int) -> tuple[int, float]:
+    """A `pairwise_depth` project with n_tasks tasks, through the admin API; (id, upload seconds)."""
+    import httpx
+
+    t0 = time.perf_counter()
+    with httpx.Client(base_url=f"http://{HOST}:{port}", headers={"Authorization": f"Bearer {token}"},
+                      timeout=300) as client:
+        r = client.post("/api/v1/projects", json={"name": "bench depth", "kind": "pairwise_depth",
+                                                  "redundancy": redundancy, "lease_seconds": 3600})
+        r.raise_for_status()
+        pid = r.json()["id"]
+        for start in range(0, n_tasks, TASK_BATCH):
+            tasks = [{"external_id": f"t{i}", "payload": depth_payload(i)}
+                     for i in range(start, min(n_tasks, start + TASK_BATCH))]
+            r = client.post(f"/api/v1/projects/{pid}/tasks", json={"tasks": tasks})
+            if r.status_code != 201:
+                raise RuntimeError(f"task upload failed: {r.status_code} {r.text[:500]}")
+    return pid, time.perf_counter() - t0
+
+
+# ------------------------------------------------------------------------- load ---------------------
+@dataclass
+class Window:
+    start: float = float("inf")
+    end: float = float("inf")
+    stop: bool = False
+
+    def inside(self, t: float) -> bool:
+        return self.start <= t <= self.end
+
+
+@dataclass
+class Record:
+    lease_ms: list[float] = field(default_factory=list)
+    answer_ms: list[float] = field(default_factory=list)
+    request_ms: list[float] = field(default_factory=list)
+    pairs: int = 0
+    errors: Counter = field(default_factory=Counter)
+    ran_out: int = 0
+
+
+async def annotator(i: int, conn: Connection, pid: int, prefix: str, window: Window, rec: Record) -> None:
+    rng = random.Random(i)
+    lease_path = f"/api/v1/projects/{pid}/assignments"
+    lease_body = dumps({"worker_id": f"{prefix}-{i}"})
+    clock = time.perf_counter
+    while not window.stop:
+        t0 = clock()
+        status, body = await conn.request("POST", lease_path, lease_body)
+        t1 = clock()
+        if status == 204:
+            rec.ran_out += 1
+            return
+        if status != 201:
+            rec.errors[f"lease {status}"] += 1
+            continue
+        if window.inside(t1):
+            rec.lease_ms.append((t1 - t0) * 1000)
+        lease = json.loads(body)
+        answer = dumps({"submit_token": lease["submit_token"], "answer": {"closer": rng.randint(0, 1)},
+                        "client_submission_id": lease["assignment_id"], "active_ms": 2500})
+        status, _ = await conn.request("POST", f"/api/v1/assignments/{lease['assignment_id']}/answer", answer)
+        t2 = clock()
+        if status != 200:
+            rec.errors[f"answer {status}"] += 1
+            continue
+        if window.inside(t2):
+            rec.answer_ms.append((t2 - t1) * 1000)
+            rec.pairs += 1
+
+
+async def trivial_client(i: int, conn: Connection, window: Window, rec: Record) -> None:
+    body = dumps({"worker_id": f"c-{i}"})
+    clock = time.perf_counter
+    while not window.stop:
+        t0 = clock()
+        status, _ = await conn.request("POST", "/echo", body)
+        t1 = clock()
+        if status != 200:
+            rec.errors[f"echo {status}"] += 1
+        elif window.inside(t1):
+            rec.request_ms.append((t1 - t0) * 1000)
+
+
+async def drive(ports: list[int], clients: int, warmup: float, duration: float, server_pids: list[int],
+                make_worker) -> tuple[Record, dict]:
+    """Run `clients` connections (split evenly over `ports`); measure over [warmup, warmup + duration]."""
+    conns = [Connection(HOST, ports[i % len(ports)]) for i in range(clients)]
+    await asyncio.gather(*(c.connect() for c in conns))
+    window, rec = Window(), Record()
+    workers = [asyncio.create_task(make_worker(i, conn, window, rec)) for i, conn in enumerate(conns)]
+    await asyncio.sleep(warmup)
+    meter = CpuMeter(server_pids)
+    meter.start()
+    window.start = time.perf_counter()
+    window.end = window.start + duration
+    await asyncio.sleep(duration)
+    cpu = meter.stop()
+    window.stop = True
+    done, pending = await asyncio.wait(workers, timeout=30)
+    for task in pending:
+        task.cancel()
+    for task in done:
+        if task.exception() is not None:
+            raise task.exception()
+    await asyncio.gather(*(c.close() for c in conns))
+    cpu["window_s"] = duration
+    return rec, cpu
+
+
+# ------------------------------------------------------------------------- configurations ----------
+def run_ceiling(args, processes: int, tmp: Path) -> dict:
+    with start_servers(ceiling_argv, processes, args.mode, tmp, f"ceiling-{processes}") as servers:
+        rec, cpu = asyncio.run(drive(servers.ports, args.clients, args.warmup, args.duration, servers.pids,
+                                     trivial_client))
+    lat = sorted(rec.request_ms)
+    return {"rps": len(lat) / args.duration, "p50": percentile(lat, 50), "p95": percentile(lat, 95),
+            "p99": percentile(lat, 99), "errors": dict(rec.errors), **cpu}
+
+
+def run_crowdset(args, backend: str, processes: int, tmp: Path) -> dict:
+    label = f"{backend}-{processes}"
+    env = {**os.environ, "CROWDSET_MEDIA_ROOT": str(tmp / "media"), "CROWDSET_EXPORTS_ROOT": str(tmp / "exports")}
+    with fresh_database(backend, tmp, args.postgres_url, label) as url:
+        token = migrate_and_token(url, args.with_index)
+        with start_servers(crowdset_argv(url), processes, args.mode, tmp, f"crowdset-{label}", env=env) as servers:
+            pid, upload_s = make_project(servers.ports[0], token, args.tasks, args.redundancy)
+            rec, cpu = asyncio.run(drive(
+                servers.ports, args.clients, args.warmup, args.duration, servers.pids,
+                lambda i, conn, window, rec: annotator(i, conn, pid, "bench", window, rec)))
+    lease, answer = sorted(rec.lease_ms), sorted(rec.answer_ms)
+    return {"backend": backend, "processes": processes, "pairs_per_s": rec.pairs / args.duration,
+            "lease": [percentile(lease, q) for q in (50, 95, 99)],
+            "answer": [percentile(answer, q) for q in (50, 95, 99)],
+            "errors": dict(rec.errors), "ran_out": rec.ran_out, "upload_s": upload_s, **cpu}
+
+
+def report(args, results: list[dict], ceilings: dict[int, dict]) -> None:
+    ms = lambda v: f"{v:.0f}" if v >= 10 else f"{v:.1f}"  # noqa: E731
+    print(f"\nmachine: {machine_description()}; {args.clients} clients in one asyncio process; "
+          f"{args.duration:g} s window after {args.warmup:g} s warm-up; {args.tasks} tasks, "
+          f"redundancy {args.redundancy}; server processes: {args.mode}"
+          + ("; WITH the proposed lease-order index (experiment)" if args.with_index else ""))
+    print("\nCeiling (trivial FastAPI JSON POST, same uvicorn options):\n")
+    per_request = lambda cpu, rate: f"{cpu / rate * 1000:.2f}" if rate else "-"  # noqa: E731
+    print(table(["processes", "req/s", "p50 ms", "p95 ms", "p99 ms", "client CPU", "server CPU",
+                 "server CPU ms/req", "machine CPU"],
+                [[p, f"{c['rps']:.0f}", ms(c["p50"]), ms(c["p95"]), ms(c["p99"]), f"{c['client_cpu']:.2f}",
+                  f"{c['server_cpu']:.2f}", per_request(c["server_cpu"], c["rps"]),
+                  f"{c['machine_cpu']:.2f}/{c['cores']}"]
+                 for p, c in sorted(ceilings.items())]))
+    print("\nLease → answer (pairs/s; latency of each request; CPU in cores):\n")
+    rows = []
+    for r in results:
+        ceiling = ceilings[r["processes"]]["rps"]
+        ratio = r["pairs_per_s"] / ceiling if ceiling else float("nan")
+        worst_p99 = max(r["lease"][2], r["answer"][2])
+        verdict = "ok" if ratio >= TARGET_RATIO and worst_p99 < TARGET_P99_MS else "MISSED"
+        rows.append([r["backend"], r["processes"], f"{r['pairs_per_s']:.0f}", f"{2 * r['pairs_per_s']:.0f}",
+                     f"{ratio:.2f}", "/".join(ms(v) for v in r["lease"]), "/".join(ms(v) for v in r["answer"]),
+                     f"{r['client_cpu']:.2f}", f"{r['server_cpu']:.2f}",
+                     per_request(r["server_cpu"], 2 * r["pairs_per_s"]), f"{r['machine_cpu']:.2f}/{r['cores']}",
+                     sum(r["errors"].values()) + r["ran_out"], verdict])
+    print(table(["db", "processes", "pairs/s", "req/s", "pairs/ceiling", "lease p50/p95/p99 ms",
+                 "answer p50/p95/p99 ms", "client CPU", "server CPU", "server CPU ms/req", "machine CPU", "errors",
+                 "target"], rows))
+    print(f"\ntarget: pairs/s >= {TARGET_RATIO:.0%} of the ceiling's req/s at the same process count, "
+          f"p99 < {TARGET_P99_MS:.0f} ms (lease and answer)")
+    for r in results:
+        if r["errors"] or r["ran_out"]:
+            print(f"{r['backend']} × {r['processes']}: errors {r['errors']}, workers out of tasks {r['ran_out']}")
+    if any(r["ran_out"] for r in results):
+        print("some annotators ran out of tasks: raise --tasks")
+
+
+# ------------------------------------------------------------------------- profile ------------------
+def profile(args) -> None:
+    """One process, no HTTP: lease_next + submit_answer in a loop, under cProfile, with the SQL timed."""
+    import cProfile
+    import pstats
+    from collections import defaultdict
+
+    from sqlalchemy import event
+
+    from app.clock import Clock
+    from app.db import make_engine, make_sessionmaker
+    from app.migrate import upgrade_to_head
+    from app.services import projects as project_svc
+    from app.services import scheduling
+
+    with tempfile.TemporaryDirectory(prefix="crowdset-bench-") as tmp:
+        url = args.postgres_url if args.postgres_url else f"sqlite:///{Path(tmp) / 'profile.db'}"
+        upgrade_to_head(url)
+        engine = make_engine(url)
+        if args.with_index:
+            add_candidate_index(engine)
+        make_session = make_sessionmaker(engine)
+        now = Clock()()
+        with make_session() as session:
+            project = project_svc.create_project(
+                session, name=f"profile {uuid.uuid4().hex[:6]}", kind="pairwise_depth",
+                redundancy=args.redundancy, lease_seconds=3600, adaptive=None, instructions=None, config={}, now=now)
+            for start in range(0, args.tasks, TASK_BATCH):
+                project_svc.add_tasks(session, project, [{"external_id": f"t{i}", "payload": depth_payload(i)}
+                                                         for i in range(start, min(args.tasks, start + TASK_BATCH))],
+                                      now)
+            pid = project.id
+        pairs = args.profile_pairs
+        counter = iter(range(10**9))
+
+        def run_pairs() -> tuple[float, float]:
+            """(wall, CPU) seconds of `pairs` lease+answer pairs by 64 rotating workers."""
+            w0, c0 = time.perf_counter(), time.process_time()
+            for _ in range(pairs):
+                i = next(counter)
+                with make_session() as session:
+                    got = scheduling.lease_next(session, pid, "local", f"p{i % args.clients}", now)
+                with make_session() as session:
+                    scheduling.submit_answer(session, got.assignment_id, got.submit_token, {"closer": i % 2},
+                                             got.assignment_id, 2500, now)
+            return time.perf_counter() - w0, time.process_time() - c0
+
+        run_pairs()  # warm-up: caches, prepared statements, the first tasks' answers
+        plain_wall, plain_cpu = run_pairs()
+
+        sql_time: dict[str, list[float]] = defaultdict(lambda: [0, 0.0])
+
+        @event.listens_for(engine, "before_cursor_execute")
+        def _before(conn, cursor, statement, parameters, context, executemany):
+            conn.info["t0"] = time.perf_counter()
+
+        @event.listens_for(engine, "after_cursor_execute")
+        def _after(conn, cursor, statement, parameters, context, executemany):
+            entry = sql_time[" ".join(statement.split())[:110]]
+            entry[0] += 1
+            entry[1] += time.perf_counter() - conn.info["t0"]
+
+        sql_wall, _ = run_pairs()
+        event.remove(engine, "before_cursor_execute", _before)
+        event.remove(engine, "after_cursor_execute", _after)
+        profiler = cProfile.Profile()
+        profiler.enable()
+        run_pairs()
+        profiler.disable()
+        dialect = engine.dialect.name
+        engine.dispose()
+    total_sql = sum(t for _, t in sql_time.values())
+    print(f"\n{pairs} lease+answer pairs in one thread, no HTTP, {args.tasks} tasks, redundancy {args.redundancy} "
+          f"({dialect}{', with the proposed index' if args.with_index else ''}):")
+    print(f"  plain: {plain_wall / pairs * 1000:.2f} ms wall, {plain_cpu / pairs * 1000:.2f} ms CPU per pair "
+          f"({pairs / plain_wall:.0f} pairs/s in one thread)")
+    print(f"  SQL (cursor.execute): {total_sql / pairs * 1000:.2f} ms per pair, {total_sql / sql_wall:.0%} of the "
+          f"wall time\n")
+    rows = sorted(sql_time.items(), key=lambda kv: -kv[1][1])[:12]
+    print(table(["statement", "calls/pair", "ms/pair"],
+                [[s, f"{n / pairs:.2f}", f"{t / pairs * 1000:.3f}"] for s, (n, t) in rows]))
+    print("\ncProfile (one more round):")
+    pstats.Stats(profiler).sort_stats("cumulative").print_stats(25)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--clients", type=int, default=64)
+    parser.add_argument("--duration", type=float, default=15.0, help="measured seconds, after the warm-up")
+    parser.add_argument("--warmup", type=float, default=3.0)
+    parser.add_argument("--tasks", type=int, default=20_000)
+    parser.add_argument("--redundancy", type=int, default=3)
+    parser.add_argument("--processes", default="1,2", help="server process counts, e.g. 1,2")
+    parser.add_argument("--mode", choices=["ports", "workers"], default="ports")
+    parser.add_argument("--backends", default=None, help="sqlite,postgres (default: sqlite, and postgres "
+                                                         "when a PostgreSQL URL is given)")
+    parser.add_argument("--postgres-url", default=os.environ.get("CROWDSET_TEST_POSTGRES_URL"),
+                        help="default $CROWDSET_TEST_POSTGRES_URL")
+    parser.add_argument("--with-index", action="store_true",
+                        help="experiment: add the proposed lease-order index to the throw-away databases")
+    parser.add_argument("--tiny", action="store_true", help="seconds, not minutes: a smoke test")
+    parser.add_argument("--profile", action="store_true", help="cProfile the service calls instead")
+    parser.add_argument("--profile-pairs", type=int, default=500)
+    args = parser.parse_args(argv)
+    if args.tiny:
+        args.clients, args.duration, args.warmup, args.tasks = min(args.clients, 8), 1.0, 0.3, 200
+        args.profile_pairs = 50
+    if args.profile:
+        profile(args)
+        return 0
+    backends = (args.backends.split(",") if args.backends else
+                ["sqlite", "postgres"] if args.postgres_url else ["sqlite"])
+    if "postgres" in backends and not args.postgres_url:
+        parser.error("postgres needs --postgres-url or $CROWDSET_TEST_POSTGRES_URL")
+    processes = [int(p) for p in args.processes.split(",")]
+    results, ceilings = [], {}
+    with tempfile.TemporaryDirectory(prefix="crowdset-bench-") as tmp:
+        for n in processes:
+            ceilings[n] = run_ceiling(args, n, Path(tmp))
+            print(f"ceiling × {n}: {ceilings[n]['rps']:.0f} req/s", flush=True)
+            for backend in backends:
+                results.append(run_crowdset(args, backend, n, Path(tmp)))
+                print(f"{backend} × {n}: {results[-1]['pairs_per_s']:.0f} pairs/s "
+                      f"(tasks uploaded in {results[-1]['upload_s']:.1f} s)", flush=True)
+    report(args, results, ceilings)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,106 @@
+"""The keypoints page through a real browser and server (same pattern as tests/browser/)."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.browser
+
+ROOT = Path(__file__).resolve().parents[2]
+SHARED_DATA = ROOT / ".." / "shared" / "data"
+CHROMIUM = "/usr/bin/chromium"
+SCREENSHOTS = ROOT / "test-output" / "screenshots"
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    if not Path(CHROMIUM).exists():
+        pytest.fail(f"{CHROMIUM} is missing: apt-get install -y chromium")
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox", "--disable-background-networking"])
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def page(browser):
+    context = browser.new_context(viewport={"width": 1280, "height": 800})
+    pg = context.new_page()
+    errors: list[str] = []
+    pg.on("pageerror", lambda exc: errors.append(str(exc)))
+    pg.on("response", lambda r: errors.append(f"HTTP {r.status}: {r.url}") if r.status >= 400 else None)
+    pg.js_errors = errors
+    yield pg
+    context.close()
+    assert not errors, f"errors in the page: {errors}"
+
+
+def scene_point(page, x: float, y: float) -> tuple[float, float]:
+    box = page.locator("#scene").bounding_box()
+    vb = page.eval_on_selector("#scene", "s => [s.viewBox.baseVal.width, s.viewBox.baseVal.height]")
+    scale = min(box["width"] / vb[0], box["height"] / vb[1])
+    return (box["x"] + (box["width"] - vb[0] * scale) / 2 + x * scale,
+            box["y"] + (box["height"] - vb[1] * scale) / 2 + y * scale)
+
+
+def test_clicking_every_part_stores_a_coco_answer(page, live_server):
+    sample = json.loads((SHARED_DATA / "coco_sample" / "test_coco.json").read_text())
+    image = sample["images"][0]
+    ann = next(a for a in sample["annotations"] if a["image_id"] == image["id"])
+    dest = live_server.media_root / "coco" / image["file_name"]
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copy(SHARED_DATA / "coco_sample" / image["file_name"], dest)
+    payload = {"image": {"url": f"coco/{image['file_name']}", "width": image["width"], "height": image["height"]},
+               "bbox": ann["bbox"], "segmentation": ann["segmentation"], "ann_id": ann["id"]}
+    res = live_server.admin.post("/api/v1/projects", json={"name": "kp", "kind": "keypoints", "redundancy": 1})
+    assert res.status_code == 201, res.text
+    project_id = res.json()["id"]
+    res = live_server.admin.post(f"/api/v1/projects/{project_id}/tasks", json={"tasks": [{"payload": payload}]})
+    assert res.status_code == 201, res.text
+
+    page.goto(f"{live_server.url}/annotate/{project_id}?worker_id=alice")
+    page.wait_for_selector("body[data-ready]", state="attached")
+    page.click("#start-button")
+    kps = ann["keypoints"]
+    truth = [(kps[3 * j], kps[3 * j + 1]) for j in range(17)]
+    assert page.locator("#submit-button").is_disabled()
+    assert page.inner_text("#current-part") == "Nose"
+    for j in range(15):
+        if j == 3:
+            page.keyboard.press("o")            # left ear: occluded
+        if j == 4:
+            page.keyboard.press("v")
+        page.mouse.click(*scene_point(page, *truth[j]))
+    page.keyboard.press("n")                    # left ankle: not in the image
+    page.mouse.click(*scene_point(page, 10, 10))  # a slip on the right ankle ...
+    page.keyboard.press("u")                    # ... undone
+    assert page.inner_text("#current-part") == "Right ankle"
+    page.mouse.click(*scene_point(page, *truth[16]))
+    assert page.locator(".limb").count() > 10
+    # drag the nose a little to the right
+    start = scene_point(page, *truth[0])
+    page.mouse.move(*start)
+    page.mouse.down()
+    page.mouse.move(*scene_point(page, truth[0][0] + 20, truth[0][1]), steps=4)
+    page.mouse.up()
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(SCREENSHOTS / "keypoints.png"), full_page=True)
+    assert page.locator("#submit-button").is_enabled()
+    page.click("#submit-button")
+    page.wait_for_function("() => document.getElementById('progress-count').textContent === '1'"
+                           " || !!document.getElementById('done')")
+
+    res = live_server.admin.get(f"/api/v1/projects/{project_id}/answers", params={"format": "jsonl"})
+    answers = [json.loads(line) for line in res.text.splitlines() if line.strip()]
+    assert len(answers) == 1
+    got = answers[0]["answer"]["keypoints"]
+    assert [p[2] for p in got] == [2, 2, 2, 1] + [2] * 11 + [0, 2]
+    assert got[15] == [0, 0, 0]
+    assert got[0][0] == pytest.approx(truth[0][0] + 20, abs=2.5)
+    for j in range(1, 15):
+        assert got[j][0] == pytest.approx(truth[j][0], abs=1.5) and got[j][1] == pytest.approx(truth[j][1], abs=1.5)

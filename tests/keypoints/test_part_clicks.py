@@ -1,0 +1,134 @@
+"""PartClicks: recovers planted keypoints from simulated clicks with outliers; risk and stopping."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from consolidation import PartClicks
+
+W, H, K = 640, 480, 17
+
+
+def simulate(seed=0, n_persons=40, n_workers=12, per_person=5, bad_worker_mistake=0.5):
+    rng = np.random.default_rng(seed)
+    truth = rng.uniform(100, 400, (n_persons, K, 2))
+    vis = rng.choice([0, 1, 2], (n_persons, K), p=[0.1, 0.2, 0.7])
+    spread = rng.uniform(0.5, 2.0, n_workers)
+    mistake = np.full(n_workers, 0.03)
+    mistake[0] = bad_worker_mistake                  # one careless worker
+    tasks, workers, clicks = [], [], []
+    for t in range(n_persons):
+        for w in rng.choice(n_workers, per_person, replace=False):
+            c = np.zeros((K, 3))
+            for k in range(K):
+                v = vis[t, k] if rng.random() > 0.05 else rng.choice([0, 1, 2])
+                if v == 0:
+                    continue
+                if vis[t, k] > 0 and rng.random() > mistake[w]:
+                    xy = truth[t, k] + rng.normal(0, 3 * spread[w], 2)
+                else:
+                    xy = rng.uniform(0, [W, H])
+                c[k] = [np.clip(xy[0], 0, W), np.clip(xy[1], 0, H), v]
+            tasks.append(f"p{t:03d}")
+            workers.append(f"w{w}")
+            clicks.append(c)
+    return truth, vis, spread, mistake, tasks, workers, np.array(clicks)
+
+
+def fitted(sim, **params):
+    truth, vis, spread, mistake, tasks, workers, clicks = sim
+    return PartClicks(**params).fit(tasks, workers, clicks, image_sizes=np.tile([W, H], (len(tasks), 1)),
+                                    scales=np.full(len(tasks), 150.0))
+
+
+def test_planted_keypoints_are_recovered_despite_outliers():
+    sim = simulate()
+    truth, vis, *_ , tasks, workers, clicks = sim
+    model = fitted(sim)
+    assert list(model.tasks_) == sorted(set(tasks))
+    assert (model.visibility_ == vis).mean() > 0.97
+    err = np.linalg.norm(model.location_ - truth, axis=2)[vis > 0]
+    assert np.median(err) < 3.0
+    assert (err < 7.5).mean() > 0.97
+    # better than the per-part median of the clicks, which the careless worker drags around
+    med = np.full_like(truth, np.nan)
+    codes = {t: i for i, t in enumerate(model.tasks_)}
+    for t in codes:
+        rows = clicks[[i for i, x in enumerate(tasks) if x == t]]
+        for k in range(K):
+            sel = rows[:, k, 2] > 0
+            if sel.any():
+                med[codes[t], k] = np.median(rows[sel, k, :2], axis=0)
+    med_err = np.linalg.norm(med - truth, axis=2)[vis > 0]
+    assert np.nanmean(err) < np.nanmean(med_err)
+    keypoints = model.keypoints_
+    assert keypoints.shape == (len(model.tasks_), K, 3)
+    assert np.all(keypoints[model.visibility_ == 0][:, :2] == 0)
+
+
+def test_worker_spread_and_mistakes_are_learned():
+    sim = simulate(seed=1)
+    model = fitted(sim)
+    spread, mistake = sim[2], sim[3]
+    order = [int(w[1:]) for w in model.workers_]
+    assert np.corrcoef(model.worker_spread_, spread[order])[0, 1] > 0.8
+    assert model.worker_mistake_[order.index(0)] == model.worker_mistake_.max()
+
+
+def test_risk_is_calibrated_and_flags_uncertain_parts():
+    sim = simulate(seed=2)
+    truth, vis = sim[0], sim[1]
+    model = fitted(sim, radius=0.05)
+    wrong = (model.visibility_ != vis) | ((np.linalg.norm(model.location_ - truth, axis=2) > 7.5) & (vis > 0))
+    assert abs(model.risk_.mean() - wrong.mean()) < 0.03
+    if wrong.any():
+        assert model.risk_[wrong].mean() > model.risk_[~wrong].mean()
+
+
+def test_one_click_is_never_sure_and_agreement_makes_it_so():
+    one = PartClicks(min_risk=0.05, min_votes=1).fit(["a"], ["w1"], np.array([[[100, 100, 2]] * 3]),
+                                                      image_sizes=[[W, H]], scales=[150.0])
+    assert np.all(one.risk_ >= one.worker_mistake_[0] - 1e-9)
+    assert not one.is_finished()[0]
+    clicks = np.array([[[100 + d, 100 - d, 2]] * 3 for d in (0.0, 1.0, -1.0, 0.5)])
+    many = PartClicks(min_risk=0.05).fit(["a"] * 4, ["w1", "w2", "w3", "w4"], clicks,
+                                          image_sizes=[[W, H]] * 4, scales=[150.0] * 4)
+    assert np.all(many.risk_ < 0.05)
+    assert many.is_finished()[0]
+
+
+def test_disagreeing_clicks_keep_the_person_open():
+    clicks = np.array([[[100, 100, 2], [50, 50, 2]], [[400, 300, 2], [51, 50, 2]]])
+    model = PartClicks(min_risk=0.05, max_votes=None).fit(["a", "a"], ["w1", "w2"], clicks,
+                                                           image_sizes=[[W, H]] * 2, scales=[150.0] * 2)
+    assert model.risk_[0, 0] > 0.5
+    assert model.risk_[0, 1] < model.risk_[0, 0]
+    assert not model.is_finished()[0]
+    assert model.is_finished(6, [0.01, 0.2]) is False
+    assert model.is_finished(6, [0.01, 0.02]) is True
+
+
+def test_bad_input_is_refused():
+    with pytest.raises(ValueError, match="shape"):
+        PartClicks().fit(["a"], ["w"], np.zeros((1, 17, 2)))
+    with pytest.raises(ValueError, match="visibility"):
+        PartClicks().fit(["a"], ["w"], np.full((1, 17, 3), 3.0))
+    with pytest.raises(ValueError, match="one row per answer"):
+        PartClicks().fit(["a", "b"], ["w"], np.zeros((1, 17, 3)))
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000), st.permutations(list(range(6))))
+def test_the_order_of_answers_does_not_matter(seed, order):
+    rng = np.random.default_rng(seed)
+    clicks = np.concatenate([rng.uniform(0, 300, (6, 4, 2)), rng.choice([0, 1, 2], (6, 4, 1))], axis=2)
+    clicks[clicks[:, :, 2] == 0, :2] = 0
+    tasks = ["a", "a", "a", "b", "b", "b"]
+    workers = ["x", "y", "z", "x", "y", "z"]
+    base = PartClicks().fit(tasks, workers, clicks)
+    perm = PartClicks().fit([tasks[i] for i in order], [workers[i] for i in order], clicks[order])
+    np.testing.assert_allclose(base.risk_, perm.risk_, atol=1e-6)
+    np.testing.assert_allclose(base.keypoints_, perm.keypoints_, atol=1e-6)
+    assert np.all((base.risk_ >= 0) & (base.risk_ <= 1))
