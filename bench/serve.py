@@ -437,7 +437,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warmup", type=float, default=3.0)
     parser.add_argument("--tasks", type=int, default=20_000)
     parser.add_argument("--redundancy", type=int, default=3)
-    parser.add_argument("--processes", default="1,2", help="server process counts, e.g. 1,2")
+    parser.add_argument("--processes", help="server process counts (default 1,2; --tiny: 1)")
     parser.add_argument("--mode", choices=["ports", "workers"], default="ports")
     parser.add_argument("--backends", default=None, help="sqlite,postgres (default: sqlite, and postgres "
                                                          "when a PostgreSQL URL is given)")
@@ -459,7 +459,7 @@ def main(argv: list[str] | None = None) -> int:
                 ["sqlite", "postgres"] if args.postgres_url else ["sqlite"])
     if "postgres" in backends and not args.postgres_url:
         parser.error("postgres needs --postgres-url or $CROWDSET_TEST_POSTGRES_URL")
-    processes = [int(p) for p in args.processes.split(",")]
+    processes = [int(p) for p in (args.processes or ("1" if args.tiny else "1,2")).split(",")]
     results, ceilings = [], {}
     with tempfile.TemporaryDirectory(prefix="crowdset-bench-") as tmp:
         for n in processes:

@@ -288,3 +288,24 @@ class PartClicks:
         if not hits.size:
             raise KeyError(f"unknown task {task!r}")
         return int(hits[0])
+
+
+def part_clicks_results(task_ids: Sequence[Any], workers: Sequence[Any], answers: Sequence[dict], *,
+                        image_sizes=None, scales=None, **params) -> tuple[dict, PartClicks]:
+    """Fit on keypoints answers (`{"keypoints": [[x, y, v], ...]}`) and return JSON-ready results
+    per task: keypoints [[x, y, v]], risk per part, n_votes and whether the task is finished."""
+    clicks = np.array([np.asarray(a["keypoints"], dtype=float) for a in answers])
+    if clicks.ndim != 3:
+        raise ValueError("every answer must have the same number of [x, y, v] keypoints")
+    model = PartClicks(**params).fit(task_ids, workers, clicks, image_sizes=image_sizes, scales=scales)
+    finished = np.atleast_1d(model.is_finished())
+    results = {}
+    for i, task in enumerate(np.asarray(model.tasks_).tolist()):
+        results[task] = {
+            "keypoints": [[float(x), float(y), int(v)] for x, y, v in model.keypoints_[i]],
+            "risk": [float(r) for r in model.risk_[i]],
+            "max_risk": float(model.risk_[i].max()),
+            "n_votes": int(model.n_votes_[i]),
+            "finished": bool(finished[i]),
+        }
+    return results, model

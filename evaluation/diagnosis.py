@@ -160,7 +160,7 @@ def diagnose(gt: Mapping[str, Any], detections: Sequence[Mapping[str, Any]], *, 
     matched_gt: dict[Any, Any] = {}
     for e in loc:
         persons = data.gts.get((e.image_id, e.category_id))
-        if persons is None:
+        if persons is None or (e.image_id, e.category_id) not in data.dts:
             continue
         index = {gid: i for i, gid in enumerate(persons.ids.tolist())}
         dts = data.dts[(e.image_id, e.category_id)]

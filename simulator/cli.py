@@ -113,7 +113,7 @@ def service_results(client: httpx.Client, project_id, method: str, timeout_s: fl
         time.sleep(0.5)
     results = body.get("results") or body.get("tasks") or []
     if isinstance(results, dict):
-        return {k: v for k, v in results.items()}
+        return {int(k) if str(k).isdigit() else k: v for k, v in results.items()}
     return {item["task_id"]: item.get("result", item) for item in results}
 
 

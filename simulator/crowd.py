@@ -221,7 +221,7 @@ class Crowd:
                 runs.setdefault(project_id, CrowdRun(project_id))
                 self.run_project(project_id, deadline, runs[project_id])
             after = sum(run.counts["submitted"] for run in runs.values())
-            if str(build.get("status", "")).lower() in {"complete", "completed", "done", "failed", "exported"}:
+            if str(build.get("status", "")).lower() in {"complete", "completed", "consolidated", "done", "failed", "exported"}:
                 break
             idle_rounds = idle_rounds + 1 if after == before else 0
             if idle_rounds >= 5:

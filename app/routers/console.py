@@ -223,10 +223,8 @@ def worker_page(worker_id: int, request: Request, console: ConsoleDep, session: 
         stmt = stmt.where(Answer.project_id == project)
     answers = []
     for answer, status, project_name, kind in session.execute(stmt):
-        seconds = (answer.active_ms / 1000 if answer.active_ms is not None
-                   else (answer.submitted_at - answer.started_at).total_seconds())
         answers.append({"answer": answer, "status": status, "project_name": project_name, "kind": kind,
-                        "seconds": seconds, "summary": summarize_answer(kind, answer.answer)})
+                        "seconds": _seconds(answer), "summary": summarize_answer(kind, answer.answer)})
     skills = {pid: _skill_text(s) for pid, s in sorted((worker.skill or {}).items())}
     return _page(request, console, "worker.html", worker=worker, answers=answers, skills=skills,
                  project_filter=project)
@@ -260,12 +258,31 @@ def plot(project_id: int, name: str, console: ConsoleDep, session: SessionDep) -
 
 # ---------------------------------------------------------------- results
 
-def summarize_answer(kind: str, answer: dict | None) -> str:
+OVERRIDE_HINTS = {"binary": '{"label": 1}', "set": '{"object_ids": [12, 34], "occluded": false}',
+                  "multilabel": '{"action_votes": {"18": 3}}', "angle": '{"angle_avg": 90.0}',
+                  "ranking": '{"consensus_order": ["p1", "p2"]}'}
+
+
+def _seconds(answer: Answer) -> float:
+    """Active time on the task when the page measured it, else the time from lease to submit."""
+    if answer.active_ms is not None:
+        return answer.active_ms / 1000
+    return (answer.submitted_at - answer.started_at).total_seconds()
+
+def _part_name(payload: dict | None, which: int) -> str:
+    names = (payload or {}).get("keypoint_names") or []
+    pair = (payload or {}).get("pair") or [0, 1]
+    if which in (0, 1) and len(pair) == 2 and len(names) > max(pair):
+        return names[pair[which]].replace("_", " ")
+    return f"part {which + 1}"
+
+
+def summarize_answer(kind: str, answer: dict | None, payload: dict | None = None) -> str:
     if not answer:
         return "–"
     answer_type = get_kind(kind).answer_type
     if answer_type == "binary" and "closer" in answer:
-        return f"part {answer['closer'] + 1} closer"
+        return f"{_part_name(payload, int(answer['closer']))} closer"
     if answer_type == "set":
         return "occluded" if answer.get("occluded") else \
             ("objects " + ", ".join(map(str, answer.get("interactions", []))) if answer.get("interactions") else "none")
@@ -286,11 +303,7 @@ def summarize_result(kind: str, result: dict | None, payload: dict | None = None
     merged = {**result, **result.get("override", {})}
     answer_type = get_kind(kind).answer_type
     if answer_type == "binary" and merged.get("label") is not None:
-        names = (payload or {}).get("keypoint_names") or []
-        pair = (payload or {}).get("pair") or [0, 1]
-        label = int(merged["label"])
-        which = names[pair[label]] if len(names) > max(pair) else f"part {label + 1}"
-        return f"{which.replace('_', ' ')} closer"
+        return f"{_part_name(payload, int(merged['label']))} closer"
     if answer_type == "set":
         if merged.get("occluded"):
             return "occluded"
@@ -366,7 +379,8 @@ def task_page(project_id: int, task_id: int, request: Request, console: ConsoleD
     result = (run.results.get(str(task_id)) if run else None)
     answers = _task_answers(session, project_id, [task_id]).get(task_id, [])
     for a in answers:
-        a["summary"] = summarize_answer(project.kind, a["answer"].answer)
+        a["summary"] = summarize_answer(project.kind, a["answer"].answer, task.payload)
+        a["seconds"] = _seconds(a["answer"])
     from app.models import GoldAnswer
 
     gold = session.get(GoldAnswer, task_id)
@@ -377,7 +391,8 @@ def task_page(project_id: int, task_id: int, request: Request, console: ConsoleD
                  override_json=_json(result["override"]) if result and "override" in result else "",
                  summary=summarize_result(project.kind, result, task.payload),
                  confidence=quality.result_confidence(result), answers=answers, scene=scene,
-                 gold=gold, gold_summary=summarize_answer(project.kind, gold.answer) if gold else None,
+                 gold=gold, gold_summary=summarize_answer(project.kind, gold.answer, task.payload) if gold else None,
+                 override_hint=OVERRIDE_HINTS.get(get_kind(project.kind).answer_type, '{"label": 1}'),
                  payload_json=_json(task.payload))
 
 
@@ -437,7 +452,8 @@ def build_scene(kind: str, payload: dict, answers: list[dict], result: dict | No
     """Shapes to draw over the task's image: the payload as shown, the votes, the consolidated result."""
     image = payload.get("image") or {}
     width, height = image.get("width", 640), image.get("height", 480)
-    scale = max(width, height) / 500.0
+    # Marks keep about the same size on screen whatever the image's resolution.
+    scale = max(width, height) / 420.0
     scene: dict[str, Any] = {"width": width, "height": height, "href": media_href(image.get("url")),
                              "polygons": [], "circles": [], "texts": [], "lines": [], "legend": [],
                              "portraits": [], "dial": None}
@@ -452,9 +468,9 @@ def build_scene(kind: str, payload: dict, answers: list[dict], result: dict | No
         for i, colour in zip((0, 1), (GREEN, PINK)):
             x, y = points[pair[i]]
             chosen = merged.get("label") == i
-            scene["circles"].append({"x": x, "y": y, "r": 9 * scale, "stroke": colour, "fill": "none",
+            scene["circles"].append({"x": x, "y": y, "r": 11 * scale, "stroke": colour, "fill": "none",
                                      "width": (5 if chosen else 3) * scale})
-            scene["texts"].append({"x": x + 12 * scale, "y": y + 4 * scale, "size": 13 * scale, "fill": colour,
+            scene["texts"].append({"x": x + 12 * scale, "y": y + 4 * scale, "size": 16 * scale, "fill": colour,
                                    "text": f"{votes[i]}/{n}"})
             label = names[pair[i]].replace("_", " ") if len(names) > pair[i] else f"part {i + 1}"
             scene["legend"].append({"colour": colour, "text": f"{label}: {votes[i]} of {n} votes"
@@ -463,8 +479,8 @@ def build_scene(kind: str, payload: dict, answers: list[dict], result: dict | No
         subject = payload.get("subject")
         if subject:
             for pts in _polygon_points(subject):
-                scene["polygons"].append({"points": pts, "stroke": BLUE, "fill": BLUE, "opacity": 0.35,
-                                          "width": 2 * scale})
+                scene["polygons"].append({"points": pts, "stroke": BLUE, "fill": BLUE, "opacity": 0.45,
+                                          "width": 3 * scale})
             scene["legend"].append({"colour": BLUE, "text": f"subject {subject.get('ann_id')}"})
         if answer_type == "set":
             kept = set(merged.get("object_ids", []))
@@ -476,7 +492,7 @@ def build_scene(kind: str, payload: dict, answers: list[dict], result: dict | No
                                               "opacity": 0.12 + 0.5 * clicks / max(n, 1) if clicks else 0,
                                               "width": (3 if colour == GREEN else 1.5) * scale})
                 x, y = cand["bbox"][0], cand["bbox"][1]
-                scene["texts"].append({"x": x + 3 * scale, "y": y + 14 * scale, "size": 13 * scale, "fill": YELLOW,
+                scene["texts"].append({"x": x + 3 * scale, "y": y + 14 * scale, "size": 15 * scale, "fill": YELLOW,
                                        "text": f"{cand.get('category', '')} {clicks}/{n}"})
             scene["legend"].append({"colour": GREEN, "text": "kept by the consolidation (fill: share of clicks)"})
             scene["legend"].append({"colour": WHITE, "text": "candidate not kept"})
@@ -506,7 +522,7 @@ def build_scene(kind: str, payload: dict, answers: list[dict], result: dict | No
                 x, y = ray(float(a["angle_deg"]), 80)
                 dial["rays"].append({"x": x, "y": y, "text": f"{float(a['angle_deg']):.0f}°"})
         if merged.get("angle_avg") is not None:
-            x, y = ray(float(merged["angle_avg"]), 90)
+            x, y = ray(float(merged["angle_avg"]), 88)
             dial["mean"] = {"x": x, "y": y, "text": f"{merged['angle_avg']:.0f}°"}
         scene["dial"] = dial
     elif answer_type == "ranking":

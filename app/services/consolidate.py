@@ -126,9 +126,10 @@ def _interactions_kofn(kind: str, votes: Votes, params: dict) -> tuple[dict, dic
 
 
 def _actions_agreement(kind: str, votes: Votes, params: dict) -> tuple[dict, dict]:
-    actions = cons.MultiLabelAgreement(k=int(params.get("k", 2))).fit(
+    k = int(params.get("k", 2))
+    actions = cons.MultiLabelAgreement(k=k).fit(
         votes.task_ids, votes.workers, [a.get("visual_actions", []) for a in votes.answers])
-    adverbs = cons.MultiLabelAgreement(k=int(params.get("k", 2))).fit(
+    adverbs = cons.MultiLabelAgreement(k=k).fit(
         votes.task_ids, votes.workers, [a.get("adverbs", []) for a in votes.answers])
     adverb_index = {t: i for i, t in enumerate(np.asarray(adverbs.tasks_).tolist())}
     results = {}
@@ -138,6 +139,10 @@ def _actions_agreement(kind: str, votes: Votes, params: dict) -> tuple[dict, dic
             "n_votes": int(actions.n_votes_[i]),
             "action_votes": {str(key): int(c) for key, c in sorted(actions.counts_[i].items())},
             "adverb_votes": {str(key): int(c) for key, c in sorted(adverbs.counts_[j].items())},
+            # The ids at the chosen agreement level k (default: 2 of 3); the export keeps every level.
+            "visual_actions": [int(x) for x in actions.labels_[i]],
+            "adverbs": [int(x) for x in adverbs.labels_[j]],
+            "k": k,
         }
     return results, _skills(actions)
 

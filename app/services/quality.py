@@ -293,7 +293,8 @@ def _plot_kofn(session, project, votes) -> Figure:
     ks = [r["k"] for r in rows]
     ax.plot(ks, [r["precision"] for r in rows], "o-", color=ACCENT, label="precision")
     ax.plot(ks, [r["recall"] for r in rows], "s-", color=ACCENT_2, label="recall")
-    chosen = int(project.config.get("k", 3)) if isinstance(project.config, dict) else 3
+    run = latest_consolidation(session, project.id)
+    chosen = int((run.params or {}).get("k", 3)) if run else 3
     if chosen in ks:
         ax.axvline(chosen, color=GREY, linestyle="--", linewidth=1)
         ax.text(chosen, 0.03, f" k = {chosen}", color=GREY)

@@ -37,6 +37,11 @@ def figures(page, scope: str) -> dict[str, str]:
         f"{scope} [data-figure]", "els => Object.fromEntries(els.map(e => [e.dataset.figure, e.textContent.trim()]))")
 
 
+def wait_export(page) -> None:
+    page.wait_for_selector("#download, .status-failed", timeout=20_000)
+    assert not page.locator(".status-failed").count(), page.inner_text("main")
+
+
 def wait_images(page) -> None:
     page.wait_for_function("() => [...document.images].every(i => i.complete && i.naturalWidth > 0)")
 
@@ -141,7 +146,7 @@ def test_depth_project_pages_match_the_api(page, live_server, helpers):
     page.goto(f"{live.url}/admin/projects/{pid}")
     page.select_option("#export-form select[name=format]", "votes")
     page.click("#export-form button")
-    page.wait_for_selector("#download", timeout=20_000)
+    wait_export(page)
     export_id = int(re.search(r"/admin/exports/(\d+)", page.url).group(1))
     manifest = live.admin.get(f"/api/v1/exports/{export_id}").json()["manifest"]
     for key, value in manifest["counts"].items():
@@ -209,18 +214,6 @@ def test_coco_a_interactions_quality_shows_the_kofn_curve_against_gold(page, liv
     assert "objects 2" in page.inner_text("#result-summary")
     helpers.screenshot(page, "task-interactions")
 
-    # An author correction reaches the COCO-a export's manifest.
-    page.fill("#override-result", '{"object_ids": [2, 3]}')
-    page.click("#override-save")
-    page.wait_for_selector("#override-notice")
-    page.goto(f"{live.url}/admin/projects/{pid}")
-    page.click("#export-form button")
-    page.wait_for_selector("#download", timeout=20_000)
-    export_id = int(re.search(r"/admin/exports/(\d+)", page.url).group(1))
-    manifest = live.admin.get(f"/api/v1/exports/{export_id}").json()["manifest"]
-    assert manifest["counts"]["author_corrections"] == 1
-    assert page.inner_text("[data-count=author_corrections]") == "1"
-
 
 def test_orientation_and_actions_plots_render(page, live_server, helpers):
     live = live_server
@@ -228,7 +221,8 @@ def test_orientation_and_actions_plots_render(page, live_server, helpers):
     res = live.admin.post("/api/v1/projects", json={"name": "Orientation", "kind": "orientation", "redundancy": 3})
     orient = res.json()["id"]
     live.admin.post(f"/api/v1/projects/{orient}/tasks", json={"tasks": [
-        {"payload": {"image": {"url": url, "width": 320, "height": 240}, "bbox": [40, 60, 80, 160]}}
+        {"payload": {"image": {"url": url, "width": 320, "height": 240}, "bbox": [40, 60, 80, 160],
+                     "keypoints": [[50.0 + 4 * j, 70.0 + 9 * j] for j in range(14)]}}
         for _ in range(5)]})
     angles = {"a": 10.0, "b": 350.0, "c": 40.0}
     helpers.answer_all(live.admin, orient, {w: (lambda t, x=x: {"angle_deg": x}) for w, x in angles.items()})
@@ -257,6 +251,21 @@ def test_orientation_and_actions_plots_render(page, live_server, helpers):
     page.goto(f"{live.url}/admin/projects/{orient}/tasks/{first_task}")
     assert page.locator("#dial line").count() == 4  # three workers and the mean
     helpers.screenshot(page, "task-orientation")
+
+    # An author correction reaches the CO_LSP export and its manifest.
+    page.fill("#override-result", '{"angle_avg": 15.0}')
+    page.fill("#override-note", "the torso turns right")
+    page.click("#override-save")
+    page.wait_for_selector("#override-notice")
+    assert page.inner_text("#result-summary").startswith("15°")
+    page.goto(f"{live.url}/admin/projects/{orient}")
+    page.select_option("#export-form select[name=format]", "co_lsp")
+    page.click("#export-form button")
+    wait_export(page)
+    export_id = int(re.search(r"/admin/exports/(\d+)", page.url).group(1))
+    manifest = live.admin.get(f"/api/v1/exports/{export_id}").json()["manifest"]
+    assert manifest["counts"]["author_corrections"] == 1
+    assert page.inner_text("[data-count=author_corrections]") == "1"
 
     page.goto(f"{live.url}/admin/projects/{actions}/quality")
     wait_images(page)

@@ -162,3 +162,14 @@ def test_cli_writes_report_and_plots(tmp_path, coco_gt, make_detections, capsys)
     assert "AP=" in capsys.readouterr().out
     dt_path.write_text("{not json")
     assert main(["evaluate", "keypoints", "--gt", str(gt_path), "--dt", str(dt_path), "--out", str(out)]) == 2
+
+
+def test_images_without_detections_are_false_negatives(coco_gt):
+    first = coco_gt["images"][0]["id"]
+    dts = [{"image_id": a["image_id"], "category_id": 1, "keypoints": a["keypoints"], "score": 1.0}
+           for a in coco_gt["annotations"] if a["image_id"] != first and a["num_keypoints"]]
+    report = diagnose(coco_gt, dts)
+    assert report["false_negatives"]["count"] == sum(
+        1 for a in coco_gt["annotations"] if a["image_id"] == first and a["num_keypoints"] and a["area"] >= 32 ** 2)
+    assert report["keypoint_errors"]["counts"]["good"] > 0
+    assert report["correction_steps"][-1]["AP"] == pytest.approx(1.0)

@@ -132,3 +132,17 @@ def test_the_order_of_answers_does_not_matter(seed, order):
     np.testing.assert_allclose(base.risk_, perm.risk_, atol=1e-6)
     np.testing.assert_allclose(base.keypoints_, perm.keypoints_, atol=1e-6)
     assert np.all((base.risk_ >= 0) & (base.risk_ <= 1))
+
+
+def test_answers_from_the_service_become_json_results():
+    from consolidation.part_clicks import part_clicks_results
+
+    sim = simulate(seed=3, n_persons=5)
+    tasks, workers, clicks = sim[4], sim[5], sim[6]
+    answers = [{"keypoints": c.tolist()} for c in clicks]
+    results, model = part_clicks_results(tasks, workers, answers, scales=[150.0] * len(tasks))
+    assert set(results) == set(tasks)
+    first = results[model.tasks_[0]]
+    assert len(first["keypoints"]) == 17 and len(first["risk"]) == 17
+    assert first["n_votes"] == 5
+    assert first["max_risk"] == max(first["risk"])

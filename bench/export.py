@@ -1,0 +1,378 @@
+"""Export benchmark: COCO-a, LSP relative depth and raw votes of a project with 10^5 / 10^6 votes.
+
+Every (step, size) runs in its own subprocess, so that its peak memory (ru_maxrss) is its own; the
+input is a generator, so the records themselves never sit in memory and any growth with the number
+of votes is the writer's. "growth" is the peak minus the process's RSS just before the step.
+
+Writers (exports/, synthetic records):
+- votes: `write_votes` of N votes (pairwise_depth answers, 5 per task, in submission order);
+- cocoa: `write_cocoa` of the N/3 (image, subject, object) records that N votes of 3 workers make,
+  with N/6 interactions subjects;
+- lsp_relative: `write_lsp_relative` of N/5 pairs (5 votes each), 10 pairs per image, 14 joints;
+- zip(votes): `zip_export` of the votes export (what `GET /exports/{id}/file` serves);
+Service (app/services/exporting.py, SQLite with the votes inserted in bulk, seeded in a separate
+process): `start` + `execute` of an `lsp_relative` export (consolidation, dataset, votes, manifest).
+
+    .venv/bin/python bench/export.py                      # 10^5 and 10^6 votes, writers and service
+    .venv/bin/python bench/export.py --sizes 1e5 --no-service
+    .venv/bin/python bench/export.py --tiny               # seconds: a smoke test
+    .venv/bin/python bench/export.py --profile            # cProfile of write_votes at 10^5 votes
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import random
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import datetime, timedelta, timezone
+from pathlib import Path
+
+sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]
+from common import ROOT, machine_description, table  # noqa: E402
+
+VOTES_PER_PAIR = 5
+VOTES_PER_RECORD = 3
+PAIRS_PER_IMAGE = 10
+N_JOINTS = 14
+T0 = datetime(2026, 1, 5, 9, 0, 0, tzinfo=timezone.utc)
+WRITER_STEPS = ("votes", "cocoa", "lsp_relative", "zip_votes")
+SERVICE_STEPS = ("service_lsp_relative",)
+
+
+# ------------------------------------------------------------------------- synthetic input ---------
+def synthetic_votes(n: int, seed: int = 0):
+    """pairwise_depth votes in submission order: task ids interleaved as a crowd answers them."""
+    rng = random.Random(seed)
+    n_tasks = max(1, n // VOTES_PER_PAIR)
+    for i in range(n):
+        task = (i * 7919) % n_tasks + 1  # 7919 is prime: every task gets its 5 votes, spread in time
+        yield {
+            "project_id": 1, "task_id": task, "task_external_id": f"im{task // PAIRS_PER_IMAGE:06d}_{task % 91}",
+            "worker_id": f"w{rng.randrange(2000)}", "worker_source": "local",
+            "answer": {"closer": rng.randint(0, 1)}, "started_at": T0 + timedelta(seconds=i),
+            "submitted_at": T0 + timedelta(seconds=i + 3), "active_ms": 2500 + rng.randrange(5000),
+            "assignment_id": f"{i:032x}", "status": "submitted", "task_kind": "pairwise_depth",
+        }
+
+
+def synthetic_cocoa(n_votes: int, seed: int = 0):
+    """(records, interactions) of a COCO-a project whose actions stage got n_votes votes."""
+    from annotation_tasks import vvn
+
+    actions, adverbs = sorted(vvn.actions_by_id()), sorted(vvn.adverbs_by_id())
+    n_records = max(1, n_votes // VOTES_PER_RECORD)
+
+    def records():
+        rng = random.Random(seed)
+        for r in range(n_records):
+            votes: dict[int, int] = {}
+            adverb_votes: dict[int, int] = {}
+            for _ in range(VOTES_PER_RECORD):  # each worker picks 1 to 3 actions and maybe an adverb
+                for vid in rng.sample(actions[:40], rng.randint(1, 3)):
+                    votes[vid] = votes.get(vid, 0) + 1
+                if rng.random() < 0.5:
+                    vid = rng.choice(adverbs)
+                    adverb_votes[vid] = adverb_votes.get(vid, 0) + 1
+            # Reverse order of the sort key, so the writer really has to sort.
+            image = (n_records - r) // 2
+            yield {"image_id": image, "subject_id": 10 * image + 1, "object_id": -1 if r % 2 else 10 * image + 2,
+                   "action_votes": {str(k): v for k, v in votes.items()}, "adverb_votes": adverb_votes}
+
+    def interactions():
+        rng = random.Random(seed + 1)
+        for s in range(max(1, n_records // 2)):
+            image = n_records // 2 - s
+            yield {"image_id": image, "subject_id": 10 * image + 1, "object_ids": [10 * image + 2],
+                   "votes": {str(10 * image + 2): rng.randint(0, 3)}, "occluded": False, "occluded_votes": 0,
+                   "n_workers": 3}
+
+    return records(), interactions()
+
+
+def synthetic_lsp(n_votes: int, seed: int = 0):
+    """Image records of an LSP relative-depth export whose pairs got n_votes votes (5 each)."""
+    rng = random.Random(seed)
+    pairs = list(itertools.combinations(range(N_JOINTS), 2))
+    n_images = max(1, n_votes // VOTES_PER_PAIR // PAIRS_PER_IMAGE)
+    for i in range(n_images):
+        anns = []
+        for kp0, kp1 in rng.sample(pairs, PAIRS_PER_IMAGE):
+            prob = rng.random()
+            anns.append({"kp0": kp0, "kp1": kp1, "label": int(prob >= 0.5), "prob": prob})
+        yield {"image_id": n_images - i, "im_file": f"images/im{n_images - i:06d}.jpg",
+               "keypoints": [round(rng.uniform(0, 300), 2) for _ in range(2 * N_JOINTS)],
+               "occluded": [int(rng.random() < 0.2) for _ in range(N_JOINTS)], "is_train": i % 5 != 0,
+               "anns": anns}
+
+
+# ------------------------------------------------------------------------- child: one step ---------
+def _rss_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _peak_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _sizes(directory: Path) -> dict[str, int]:
+    return {p.relative_to(directory).as_posix(): p.stat().st_size for p in sorted(directory.rglob("*")) if p.is_file()}
+
+
+def _consume(iterable) -> int:
+    return sum(1 for _ in iterable)
+
+
+def child(step: str, n: int, out: Path, db: str | None) -> dict:
+    import exports
+
+    out.mkdir(parents=True, exist_ok=True)
+    result: dict = {"step": step, "votes": n}
+    if step == "votes":
+        t = time.perf_counter()
+        _consume(synthetic_votes(n))
+        gen = time.perf_counter() - t
+        before = _rss_mb()
+        t = time.perf_counter()
+        counts = exports.write_votes(synthetic_votes(n), out)
+        exports.write_manifest(out, format="votes", created_at=T0, counts=counts)
+    elif step == "cocoa":
+        t = time.perf_counter()
+        records, interactions = synthetic_cocoa(n)
+        _consume(records), _consume(interactions)
+        gen = time.perf_counter() - t
+        before = _rss_mb()
+        t = time.perf_counter()
+        records, interactions = synthetic_cocoa(n)
+        counts = exports.write_cocoa(records, out, interactions=interactions)
+        exports.write_manifest(out, format="cocoa", created_at=T0, counts=counts)
+    elif step == "lsp_relative":
+        t = time.perf_counter()
+        _consume(synthetic_lsp(n))
+        gen = time.perf_counter() - t
+        before = _rss_mb()
+        t = time.perf_counter()
+        counts = exports.write_lsp_relative(synthetic_lsp(n), out)
+        exports.write_manifest(out, format="lsp_relative", created_at=T0, counts=counts)
+    elif step == "zip_votes":
+        exports.write_votes(synthetic_votes(n), out / "export")
+        # The votes step's own peak is already in ru_maxrss: measure the zip alone with tracemalloc
+        # on top of what it reads (the zip's buffers are Python bytes objects, so they are traced).
+        import tracemalloc
+
+        gen, before = 0.0, _rss_mb()
+        tracemalloc.start()
+        t = time.perf_counter()
+        exports.zip_export(out / "export", out / "export.zip")
+        elapsed = time.perf_counter() - t
+        _, traced = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        result.update(seconds=elapsed, gen_seconds=0.0, before_mb=before, peak_mb=float("nan"),
+                      growth_mb=traced / 2**20, growth_how="tracemalloc peak",
+                      files={"export.zip": (out / "export.zip").stat().st_size}, counts={})
+        return result
+    elif step == "service_lsp_relative":
+        return service_child(n, out, db, result)
+    else:
+        raise SystemExit(f"unknown step {step!r}")
+    elapsed = time.perf_counter() - t
+    result.update(seconds=elapsed - gen, gen_seconds=gen, before_mb=before, peak_mb=_peak_mb(),
+                  growth_mb=_peak_mb() - before, growth_how="ru_maxrss − RSS before", files=_sizes(out),
+                  counts=counts)
+    return result
+
+
+# ------------------------------------------------------------------------- service ------------------
+def seed_database(db: str, n_votes: int) -> dict:
+    """A pairwise_depth project with n_votes submitted answers (5 per task), inserted in bulk with Core."""
+    from sqlalchemy import insert
+
+    from app.db import make_engine
+    from app.migrate import upgrade_to_head
+    from app.models import Answer, Assignment, Project, Task, Worker
+
+    upgrade_to_head(db)
+    engine = make_engine(db)
+    n_tasks = max(1, n_votes // VOTES_PER_PAIR)
+    n_workers = 2000
+    t = time.perf_counter()
+    rng = random.Random(0)
+    pair_list = list(itertools.combinations(range(N_JOINTS), 2))
+    names = [f"j{k}" for k in range(N_JOINTS)]
+    with engine.begin() as conn:
+        conn.execute(insert(Project).values(id=1, name="bench export", kind="pairwise_depth", redundancy=5,
+                                            lease_seconds=900, adaptive=None, instructions="", config={},
+                                            status="active", created_at=T0))
+        conn.execute(insert(Worker), [dict(id=w + 1, source="local", external_id=f"w{w}", blocked=False,
+                                           flagged=False, skill={}, created_at=T0) for w in range(n_workers)])
+        for start in range(0, n_tasks, 20_000):
+            rows = []
+            for task in range(start, min(n_tasks, start + 20_000)):
+                image = task // PAIRS_PER_IMAGE
+                kp0, kp1 = pair_list[(task * 37) % len(pair_list)]
+                rows.append(dict(
+                    id=task + 1, project_id=1, external_id=f"im{image:06d}_{kp0},{kp1}", status="complete",
+                    required_answers=VOTES_PER_PAIR, answers_count=VOTES_PER_PAIR, is_gold=False, created_at=T0,
+                    payload={"image": {"url": f"images/im{image:06d}.jpg", "width": 300, "height": 300},
+                             "keypoints": [[float(3 * k + image % 50), float(5 * k)] for k in range(N_JOINTS)],
+                             "keypoint_names": names, "pair": [kp0, kp1], "visibility": [2] * N_JOINTS}))
+            conn.execute(insert(Task), rows)
+    for start in range(0, n_votes, 50_000):
+        assignments, answers = [], []
+        for i in range(start, min(n_votes, start + 50_000)):
+            task = (i * 7919) % n_tasks + 1
+            worker = (task * VOTES_PER_PAIR + i // n_tasks) % n_workers + 1  # 5 different workers per task
+            aid = f"{i:032x}"
+            at = T0 + timedelta(seconds=i)
+            assignments.append(dict(id=aid, project_id=1, task_id=task, worker_id=worker, status="submitted",
+                                    submit_token_hash=f"{i:064x}", leased_at=at, expires_at=at + timedelta(hours=1),
+                                    submitted_at=at + timedelta(seconds=3)))
+            answers.append(dict(assignment_id=aid, project_id=1, task_id=task, worker_id=worker,
+                                answer={"closer": rng.randint(0, 1)}, client_submission_id=None, started_at=at,
+                                submitted_at=at + timedelta(seconds=3), active_ms=2500, flagged_fast=False))
+        with engine.begin() as conn:
+            conn.execute(insert(Assignment), assignments)
+            conn.execute(insert(Answer), answers)
+    engine.dispose()
+    return {"seed_seconds": time.perf_counter() - t, "tasks": n_tasks}
+
+
+def service_child(n: int, out: Path, db: str, result: dict) -> dict:
+    from app.clock import utcnow
+    from app.db import make_engine, make_sessionmaker
+    from app.models import Export, Project
+    from app.services import exporting
+
+    engine = make_engine(db)
+    make_session = make_sessionmaker(engine)
+    before = _rss_mb()
+    t = time.perf_counter()
+    with make_session() as session:
+        export = exporting.start(session, session.get(Project, 1), "lsp_relative", None, utcnow())
+        export_id = export.id
+    exporting.execute(make_session, export_id, out)
+    elapsed = time.perf_counter() - t
+    with make_session() as session:
+        export = session.get(Export, export_id)
+        status, error, path = export.status, export.error, export.path
+    engine.dispose()
+    if status != "done":
+        raise SystemExit(f"the export failed: {error}")
+    result.update(seconds=elapsed, gen_seconds=0.0, before_mb=before, peak_mb=_peak_mb(),
+                  growth_mb=_peak_mb() - before, growth_how="ru_maxrss − RSS before", files=_sizes(Path(path)),
+                  counts=export.manifest.get("counts", {}))
+    return result
+
+
+# ------------------------------------------------------------------------- parent -------------------
+def run_child(step: str, n: int, tmp: Path, db: str | None = None) -> dict:
+    out = tmp / f"{step}-{n}"
+    argv = [sys.executable, __file__, "--child", step, "--n", str(n), "--out", str(out)]
+    if db:
+        argv += ["--db", db]
+    proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{step} at {n} votes failed:\n{proc.stderr[-3000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _mb(n_bytes: float) -> str:
+    return f"{n_bytes / 2**20:.1f}"
+
+
+def report(results: list[dict], seeds: dict[int, dict]) -> None:
+    print(f"\nmachine: {machine_description()}; one subprocess per row; times exclude generating the input")
+    rows = []
+    for r in results:
+        files = ", ".join(f"{name} {_mb(size)}" for name, size in r["files"].items() if name != "manifest.json")
+        rows.append([r["step"].replace("_votes", "(votes)").replace("service_", "service: "), f"{r['votes']:,}",
+                     f"{r['seconds']:.1f}", f"{r['votes'] / r['seconds']:,.0f}" if r["seconds"] else "-",
+                     f"{r['peak_mb']:.0f}" if r["peak_mb"] == r["peak_mb"] else "-", f"{r['growth_mb']:.0f}",
+                     files])
+    print("\n" + table(["step", "votes", "seconds", "votes/s", "peak RSS MB", "growth MB", "files (MB)"], rows))
+    print("\ngrowth: ru_maxrss minus the RSS just before the step (zip: tracemalloc peak of the zip alone)")
+    for n, seed in sorted(seeds.items()):
+        print(f"service database at {n:,} votes: {seed['tasks']:,} tasks, seeded in bulk in "
+              f"{seed['seed_seconds']:.0f} s (not counted)")
+    by_step: dict[str, list[dict]] = {}
+    for r in results:
+        by_step.setdefault(r["step"], []).append(r)
+    for step, rs in by_step.items():
+        if len(rs) > 1:
+            lo, hi = rs[0], rs[-1]
+            print(f"{step}: ×{hi['votes'] / lo['votes']:.0f} votes → memory growth ×"
+                  f"{hi['growth_mb'] / max(lo['growth_mb'], 1e-9):.1f}, time ×{hi['seconds'] / max(lo['seconds'], 1e-9):.1f}")
+
+
+def profile(n: int) -> None:
+    import cProfile
+    import pstats
+
+    import exports
+
+    with tempfile.TemporaryDirectory(prefix="crowdset-bench-") as tmp:
+        votes = list(synthetic_votes(n))
+        profiler = cProfile.Profile()
+        t = time.perf_counter()
+        profiler.enable()
+        exports.write_votes(votes, tmp)
+        profiler.disable()
+        print(f"write_votes of {n:,} votes: {time.perf_counter() - t:.1f} s under cProfile\n")
+        pstats.Stats(profiler).sort_stats("tottime").print_stats(20)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--sizes", default="1e5,1e6", help="numbers of votes, comma-separated")
+    parser.add_argument("--steps", default=",".join(WRITER_STEPS + SERVICE_STEPS))
+    parser.add_argument("--no-service", action="store_true", help="writers only")
+    parser.add_argument("--tiny", action="store_true", help="seconds, not minutes: a smoke test")
+    parser.add_argument("--profile", action="store_true", help="cProfile write_votes instead")
+    parser.add_argument("--child", help=argparse.SUPPRESS)
+    parser.add_argument("--n", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--out", help=argparse.SUPPRESS)
+    parser.add_argument("--db", help=argparse.SUPPRESS)
+    parser.add_argument("--seed-db", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.seed_db:
+        print(json.dumps(seed_database(args.db, args.n)))
+        return 0
+    if args.child:
+        print(json.dumps(child(args.child, args.n, Path(args.out), args.db)))
+        return 0
+    if args.profile:
+        profile(2_000 if args.tiny else 100_000)
+        return 0
+    sizes = [1_000, 3_000] if args.tiny else [int(float(s)) for s in args.sizes.split(",")]
+    steps = [s for s in args.steps.split(",") if not (args.no_service and s.startswith("service_"))]
+    results, seeds = [], {}
+    with tempfile.TemporaryDirectory(prefix="crowdset-bench-export-") as tmp:
+        tmp = Path(tmp)
+        for step in steps:
+            for n in sizes:
+                db = None
+                if step.startswith("service_"):
+                    db = f"sqlite:///{tmp / f'service-{n}.db'}"
+                    if n not in seeds:
+                        proc = subprocess.run([sys.executable, __file__, "--seed-db", "--db", db, "--n", str(n)],
+                                              cwd=ROOT, capture_output=True, text=True)
+                        if proc.returncode != 0:
+                            raise RuntimeError(f"seeding {n} votes failed:\n{proc.stderr[-3000:]}")
+                        seeds[n] = json.loads(proc.stdout.strip().splitlines()[-1])
+                results.append(run_child(step, n, tmp, db))
+                r = results[-1]
+                print(f"{step} × {n:,}: {r['seconds']:.1f} s, growth {r['growth_mb']:.0f} MB", flush=True)
+    report(results, seeds)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
