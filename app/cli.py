@@ -94,7 +94,7 @@ def cmd_token_revoke(args) -> int:
 COMMAND_MODULES = {
     "aggregate": "consolidation.cli", "replay": "consolidation.cli",
     "train": "training.cli",
-    "simulate": "simulator.cli",
+    "simulate": "simulator.cli", "synth": "simulator.cli",
     "build": "app.builder_cli", "export": "app.builder_cli",
     "demo": "app.demo",
     "backup": "app.backup", "restore": "app.backup",

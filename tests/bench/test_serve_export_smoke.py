@@ -3,6 +3,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -24,6 +26,7 @@ def table_rows(stdout: str, first_header: str) -> list[list[str]]:
     return rows
 
 
+@pytest.mark.slow  # starts four server processes: ~15 s, more on a busy machine
 def test_serve_tiny_prints_ceiling_and_lease_answer_tables_with_answers_served():
     # Two server processes: the path that splits clients over two ports is the one that can break.
     out = run_tiny("bench/serve.py", "--processes", "2")
@@ -36,6 +39,7 @@ def test_serve_tiny_prints_ceiling_and_lease_answer_tables_with_answers_served()
     assert pairs[0][11] == "0", f"requests failed: {out}"
 
 
+@pytest.mark.slow  # ten subprocesses: ~15 s
 def test_export_tiny_prints_every_step_at_both_sizes_with_files_written():
     out = run_tiny("bench/export.py")
     rows = table_rows(out, "step")

@@ -1,0 +1,106 @@
+"""`crowdset build` and `crowdset export`: the dataset builder from the command line (no server needed)."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def add_commands(subparsers) -> None:
+    from app.services.builds import RECIPES
+
+    p = subparsers.add_parser("build", help="start a dataset build from a source dataset")
+    p.add_argument("recipe", choices=sorted(RECIPES))
+    p.add_argument("--source", required=True, help="COCO JSON, pose JSON/CSV/joints.mat, or a CMDP folder")
+    p.add_argument("--images", help="image folder (default: next to the source)")
+    p.add_argument("--params", default="{}", help='JSON object, e.g. \'{"votes": 5, "k": 3}\'')
+    p.add_argument("--database-url")
+    p.add_argument("--media-root")
+    p.set_defaults(func=cmd_build)
+
+    p = subparsers.add_parser("export", help="write an export of a project (or the last stage of a build)")
+    target = p.add_mutually_exclusive_group(required=True)
+    target.add_argument("--project", type=int)
+    target.add_argument("--build", type=int)
+    p.add_argument("--format", help="default: the kind's release format (cocoa, lsp_relative, co_lsp, cmdp, votes)")
+    p.add_argument("--database-url")
+    p.add_argument("--exports-root")
+    p.set_defaults(func=cmd_export)
+
+
+def _settings(args):
+    from app.settings import Settings
+
+    overrides = {k: v for k, v in (("database_url", args.database_url),
+                                   ("media_root", getattr(args, "media_root", None)),
+                                   ("exports_root", getattr(args, "exports_root", None))) if v}
+    return Settings(**overrides)
+
+
+def _session(settings):
+    from app.db import make_engine, make_sessionmaker
+    from app.migrate import check_schema_at_head
+
+    engine = make_engine(settings.database_url)
+    check_schema_at_head(engine)
+    return make_sessionmaker(engine)
+
+
+def _fail(message: str) -> int:
+    print(f"crowdset: {message}", file=sys.stderr)
+    return 2
+
+
+def cmd_build(args) -> int:
+    from app.clock import utcnow
+    from app.services import builds
+    from app.services.errors import ServiceError
+
+    try:
+        params = json.loads(args.params)
+    except json.JSONDecodeError as exc:
+        return _fail(f"--params is not JSON: {exc}")
+    if not isinstance(params, dict):
+        return _fail("--params must be a JSON object")
+    settings = _settings(args)
+    make_session = _session(settings)
+    with make_session() as session:
+        try:
+            build = builds.create_build(session, recipe_name=args.recipe, source=Path(args.source).resolve(),
+                                        images=Path(args.images).resolve() if args.images else None, params=params,
+                                        media_root=Path(settings.media_root), now=utcnow())
+        except ServiceError as exc:
+            return _fail(json.dumps(exc.detail) if not isinstance(exc.detail, str) else exc.detail)
+        described = builds.describe(session, build, utcnow())
+    print(json.dumps(described, indent=2, default=str))
+    return 0
+
+
+def cmd_export(args) -> int:
+    from app.clock import utcnow
+    from app.models import Export
+    from app.services import builds, exporting
+    from app.services import projects as project_svc
+    from app.services.errors import ServiceError
+
+    settings = _settings(args)
+    make_session = _session(settings)
+    with make_session() as session:
+        try:
+            if args.build is not None:
+                build = builds.get_build(session, args.build)
+                project_id = build.state["stages"][-1]["project_id"]
+            else:
+                project_id = args.project
+            project = project_svc.get_project(session, project_id)
+            export = exporting.start(session, project, args.format, None, utcnow())
+        except ServiceError as exc:
+            return _fail(json.dumps(exc.detail) if not isinstance(exc.detail, str) else exc.detail)
+        export_id = export.id
+    exporting.execute(make_session, export_id, Path(settings.exports_root))
+    with make_session() as session:
+        export = session.get(Export, export_id)
+        if export.status != "done":
+            return _fail(f"export {export_id} failed: {export.error}")
+        print(json.dumps({"id": export.id, "path": export.path, "manifest": export.manifest}, indent=2, default=str))
+    return 0
