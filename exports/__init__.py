@@ -21,6 +21,7 @@ from exports.sources import (
 from exports.votes import load_votes, write_votes
 
 __all__ = [
+    "write_coco_keypoints",
     "CMDP_DISTANCES_CM", "FORMAT_VERSIONS", "LSP_JOINT_NAMES", "SourceError", "co_lsp_annotation",
     "load_cmdp", "load_cmdp_series", "load_co_lsp", "load_coco", "load_cocoa", "load_cocoa_interactions",
     "load_keypoints", "load_lsp_joints_mat", "load_lsp_relative", "load_votes", "original_id",

@@ -16,7 +16,7 @@ from exports._io import sha256_file, write_json
 
 MANIFEST = "manifest.json"
 FORMAT_VERSIONS: dict[str, str] = {
-    "cocoa": "1.0", "lsp_relative": "1.0", "co_lsp": "1.0", "cmdp": "1.0", "votes": "1.0",
+    "cocoa": "1.0", "lsp_relative": "1.0", "co_lsp": "1.0", "cmdp": "1.0", "votes": "1.0", "coco_keypoints": "1.0",
 }
 
 

@@ -158,3 +158,14 @@ def get_answers(project_id: int, request: Request, session: ReadSessionDep, _: A
 @router.get("/projects/{project_id}/workers")
 def project_workers(project_id: int, session: ReadSessionDep, _: AdminDep) -> list[dict]:
     return svc.worker_stats(session, svc.get_project(session, project_id))
+
+
+@router.get("/projects/{project_id}/quality/kofn")
+def kofn_quality(project_id: int, session: ReadSessionDep, _: AdminDep) -> list[dict]:
+    """Precision and recall of each k-of-n rule against the gold tasks (NaN precision: nothing kept)."""
+    import math
+
+    from app.services.gold import kofn_against_gold
+
+    rows = kofn_against_gold(session, svc.get_project(session, project_id))
+    return [{k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in row.items()} for row in rows]

@@ -167,6 +167,13 @@ def _ranking(factory):
     return run
 
 
+def _part_clicks(kind: str, votes: Votes, params: dict) -> tuple[dict, dict]:
+    from consolidation.part_clicks import part_clicks_results
+
+    results, model = part_clicks_results(votes.task_ids, votes.workers, votes.answers, **params)
+    return {int(t): r for t, r in results.items()}, _skills(model)
+
+
 METHODS: dict[str, dict[str, Callable[[str, Votes, dict], tuple[dict, dict]]]] = {
     "binary": {"online": _binary_online, "mv": _label_model(cons.MajorityVote), "ds": _label_model(cons.DawidSkene),
                "ds1": _label_model(cons.OneCoinDawidSkene)},
@@ -174,6 +181,7 @@ METHODS: dict[str, dict[str, Callable[[str, Votes, dict], tuple[dict, dict]]]] =
     "multilabel": {"agreement_levels": _actions_agreement},
     "angle": {"circular": _circular},
     "ranking": {"kemeny": _ranking(cons.KemenyRanking), "borda": _ranking(cons.BordaRanking)},
+    "keypoints": {"part_clicks": _part_clicks},
 }
 
 

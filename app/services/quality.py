@@ -369,23 +369,28 @@ def action_frequencies(votes: Votes) -> list[tuple[int, int]]:
 
 
 def _plot_actions(session, project, votes) -> Figure:
+    from matplotlib.ticker import ScalarFormatter
+
     from annotation_tasks import vvn
 
-    fig = _figure(6.4, 3.6)
-    ax = _axes(fig, "Visual actions, most frequent first", "rank", "times chosen")
+    fig = _figure(6.4, 3.8)
+    ax = _axes(fig, "Visual actions, most frequent first", "", "times chosen (log scale)")
     freq = action_frequencies(votes)
     if not freq:
         _empty(ax, "no answers yet")
         return fig
     names = vvn.actions_by_id()
-    ranks = range(1, len(freq) + 1)
-    ax.bar(ranks, [c for _, c in freq], color=ACCENT, width=0.85)
+    ranks = list(range(1, len(freq) + 1))
+    ax.bar(ranks, [c for _, c in freq], color=ACCENT, width=0.8)
     ax.set_yscale("log")
-    for rank, (action, count) in list(zip(ranks, freq))[:6]:
-        entry = names.get(action)
-        ax.text(rank, count * 1.08, entry.name if entry else str(action), rotation=60, fontsize=7,
-                ha="left", va="bottom")
-    ax.set_ylim(top=max(c for _, c in freq) * 4)
+    ax.set_ylim(bottom=0.8, top=max(c for _, c in freq) * 1.5)
+    ax.yaxis.set_major_formatter(ScalarFormatter())
+    ax.grid(False, axis="x")
+    if len(freq) <= 40:
+        ax.set_xticks(ranks, [names[a].name if a in names else str(a) for a, _ in freq], rotation=60,
+                      ha="right", fontsize=8)
+    else:
+        ax.set_xlabel(f"rank of the {len(freq)} actions chosen")
     return fig
 
 

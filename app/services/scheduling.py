@@ -247,9 +247,12 @@ def submit_answer(session: Session, assignment_id: str, submit_token: str, answe
     if flagged_fast and not worker.flagged:
         worker.flagged = True
         worker.flag_reason = f"answered in {active_ms} ms (minimum {min_seconds_on_task:g} s)"
-    from app.services import redundancy  # late import: redundancy depends on consolidation
+    from app.services import gold, redundancy  # late import: both depend on consolidation
 
     redundancy.update_task_requirement(session, project, task)
+    if task.is_gold:
+        session.flush()
+        gold.enforce_gold_threshold(session, project, worker)
     session.commit()
     return SubmitResult("submitted", receipt, task.status == "complete", project_id=assignment.project_id)
 

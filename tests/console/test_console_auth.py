@@ -94,9 +94,11 @@ def test_each_login_gets_its_own_csrf_token(sqlite_service, helpers):
     assert res.status_code == 403
 
 
-def _console_routes(app, method: str) -> list[str]:
-    return [r.path for r in app.routes if isinstance(r, APIRoute) and r.path.startswith("/admin")
-            and method in r.methods and r.path != "/admin/login"]
+def _console_routes(method: str) -> list[str]:
+    from app.routers.console import router
+
+    return [r.path for r in router.routes if isinstance(r, APIRoute) and method in r.methods
+            and r.path != "/admin/login"]
 
 
 def _fill(path: str, ids: dict[str, int]) -> str:
@@ -109,7 +111,7 @@ def test_every_console_page_redirects_to_login_without_a_session(sqlite_service,
     helpers.consolidate_now(svc, pid)
     tasks = svc.admin.get(f"/api/v1/projects/{pid}/tasks").json()["tasks"]
     ids = {"project_id": pid, "task_id": tasks[0]["id"], "worker_id": 1, "export_id": 1, "name": 0}
-    pages = _console_routes(svc.app, "GET")
+    pages = _console_routes("GET")
     assert len(pages) >= 10
     for path in pages:
         url = _fill(path, ids)
@@ -118,7 +120,7 @@ def test_every_console_page_redirects_to_login_without_a_session(sqlite_service,
         assert res.headers["location"].startswith("/admin/login?next=")
     # A bearer token is not a console session either: pages need the cookie the login form sets.
     assert svc.admin.get("/admin/", follow_redirects=False).status_code == 303
-    for path in _console_routes(svc.app, "POST"):
+    for path in _console_routes("POST"):
         res = svc.anon.post(_fill(path, ids), data={"action": "retire"}, follow_redirects=False)
         assert res.status_code == 303, path
     assert svc.admin.get(f"/api/v1/projects/{pid}").json()["status"] == "active"
@@ -190,3 +192,27 @@ def test_plots_are_svg_and_unknown_plots_are_404(console, helpers):
     assert res.status_code == 200 and res.headers["content-type"].startswith("image/svg+xml")
     assert res.text.lstrip().startswith("<?xml") and "<svg" in res.text
     assert client.get(f"/admin/projects/{pid}/plots/spread.svg").status_code == 404  # not an angle project
+
+
+def test_overview_shows_each_build_with_its_stages_and_their_progress(console, helpers):
+    svc, client = console
+    from app.models import Build
+    from app.services.projects import create_project
+
+    with svc.app.state.sessionmaker() as session:
+        build = Build(recipe="lsp-relative", source="lsp_sample", params={}, status="running",
+                      state={"stage_index": 0}, created_at=svc.clock())
+        session.add(build)
+        session.flush()
+        create_project(session, name="LSP depth pairs", kind="pairwise_depth", redundancy=3, lease_seconds=900,
+                       adaptive={"min_risk": 0.02, "min_votes": 2, "max_votes": 5}, instructions=None, config={},
+                       now=svc.clock(), build_id=build.id, stage="depth")
+        build_id = build.id
+    pid = helpers.seed_depth_project(svc, n_tasks=3)
+    html = client.get("/admin/").text
+    section = html[html.index(f'id="build-{build_id}"'):html.index("Projects outside builds")]
+    assert "lsp-relative" in section and "LSP depth pairs" in section and "1. depth" in section
+    assert "adaptive: stop at risk ≤ 0.02, 2 to 5 votes" in section
+    progress = svc.admin.get(f"/api/v1/projects/{pid}/progress").json()
+    block = html[html.index(f'id="project-{pid}-progress"'):]
+    assert f'data-figure="answers_submitted">{progress["answers_submitted"]}<' in block

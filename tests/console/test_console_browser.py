@@ -202,9 +202,12 @@ def test_coco_a_interactions_quality_shows_the_kofn_curve_against_gold(page, liv
         [a["task_id"] for a in answers if a["task_id"] in gold_tasks],
         [a["answer"]["interactions"] for a in answers if a["task_id"] in gold_tasks],
         {t: [2] for t in gold_tasks})
+    def shown(value: float) -> str:
+        return "–" if value != value else f"{value:.3f}"  # NaN: nothing kept at that k
+
     for row in expected:
         cells = page.locator(f"#kofn tr[data-k='{row['k']}'] td").all_inner_texts()
-        assert cells[1] == f"{row['precision']:.3f}" and cells[2] == f"{row['recall']:.3f}"
+        assert cells[1] == shown(row["precision"]) and cells[2] == shown(row["recall"])
     wait_images(page)
     helpers.screenshot(page, "quality-interactions")
 

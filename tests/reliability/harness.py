@@ -28,7 +28,8 @@ def cli(*args: str, env: dict | None = None, timeout: float = 120) -> subprocess
 
 
 def migrate_and_token(database_url: str) -> str:
-    cli("migrate", "--database-url", database_url)
+    """`crowdset token create` on a database the fixtures migrated already (`crowdset migrate` is covered by
+    tests/service; one CLI start less per test keeps this folder fast)."""
     out = cli("token", "create", "--database-url", database_url).stdout
     return out.strip().splitlines()[-1]
 

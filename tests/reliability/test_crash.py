@@ -10,7 +10,7 @@ import sqlalchemy as sa
 
 from reliability.harness import CrowdLog, check_store, create_depth_project, join_all, migrate_and_token, run_crowd
 
-LEASE_SECONDS = 15
+LEASE_SECONDS = 10
 N_TASKS = 60
 REDUNDANCY = 3
 N_WALKERS = 8  # lease once and walk away: their leases belong to the process that dies
@@ -42,18 +42,18 @@ def test_kill_9_mid_load_then_restart(database_url, servers):
     assert log.transport_errors > 0, "no request was cut off by the kill"
     assert not log.server_errors
 
-    restarted = servers(database_url)
     check_store(database_url, pid, acked_before_kill)
-    if database_url.startswith("sqlite"):
-        engine = sa.create_engine(database_url, poolclass=sa.pool.NullPool)
-        with engine.connect() as conn:
+    engine = sa.create_engine(database_url, poolclass=sa.pool.NullPool)
+    with engine.connect() as conn:
+        if database_url.startswith("sqlite"):
             assert conn.exec_driver_sql("PRAGMA integrity_check").scalar() == "ok"
-        engine.dispose()
+        # The walkers' leases outlive their server (until they expire).
+        still_leased = {row[0] for row in conn.execute(sa.text("SELECT id FROM assignments WHERE status = 'leased'"))}
+    engine.dispose()
+    assert set(held) <= still_leased
 
+    restarted = servers(database_url)
     with httpx.Client(base_url=restarted.url, headers=auth, timeout=30) as admin:
-        # The walkers' leases outlive their server until they expire.
-        assert admin.get(f"/api/v1/projects/{pid}/progress").json()["leases_active"] >= N_WALKERS
-
         time.sleep(max(0.0, killed_at + LEASE_SECONDS + 1 - time.monotonic()))
         assert admin.get(f"/api/v1/projects/{pid}/progress").json()["leases_active"] == 0
 

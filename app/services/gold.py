@@ -1,0 +1,67 @@
+"""Gold answers as quality control: per-worker accuracy, automatic blocking, k-of-n rules against gold."""
+from __future__ import annotations
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.models import Answer, Assignment, GoldAnswer, Project, Worker
+from app.services.projects import answers_agree
+
+DEFAULT_MIN_GOLD_ANSWERS = 3
+
+
+def worker_gold_record(session: Session, project: Project, worker_id: int) -> tuple[int, int]:
+    """(gold answers, correct ones) of a worker in a project."""
+    rows = session.execute(
+        select(Answer.answer, GoldAnswer.answer).join(GoldAnswer, GoldAnswer.task_id == Answer.task_id)
+        .where(Answer.project_id == project.id, Answer.worker_id == worker_id)
+    ).all()
+    return len(rows), sum(answers_agree(project.kind, given, gold) for given, gold in rows)
+
+
+def enforce_gold_threshold(session: Session, project: Project, worker: Worker) -> bool:
+    """Block a worker whose gold accuracy fell below the project's `gold_min_accuracy`; True if blocked now.
+
+    The worker's answers stay stored (and in votes.jsonl) but stop counting in consolidation."""
+    threshold = (project.config or {}).get("gold_min_accuracy")
+    if threshold is None or worker.blocked:
+        return False
+    minimum = int((project.config or {}).get("gold_min_answers", DEFAULT_MIN_GOLD_ANSWERS))
+    total, correct = worker_gold_record(session, project, worker.id)
+    if total < minimum or correct / total >= float(threshold):
+        return False
+    worker.blocked = True
+    worker.blocked_reason = (f"gold accuracy {correct}/{total} = {correct / total:.0%} in project {project.id} "
+                             f"is below {float(threshold):.0%}")
+    return True
+
+
+def kofn_against_gold(session: Session, project: Project) -> list[dict]:
+    """Precision/recall of every k-of-n rule against the gold subset (how COCO-a chose 3 of 5)."""
+    import consolidation as cons
+
+    gold = {task_id: answer for task_id, answer in session.execute(
+        select(GoldAnswer.task_id, GoldAnswer.answer).join(Answer, Answer.task_id == GoldAnswer.task_id)
+        .where(Answer.project_id == project.id).distinct())}
+    rows = session.execute(
+        select(Answer.task_id, Answer.answer).join(Assignment, Assignment.id == Answer.assignment_id)
+        .join(Worker, Worker.id == Answer.worker_id)
+        .where(Answer.project_id == project.id, Answer.task_id.in_(list(gold)),
+               Assignment.status.in_(("submitted", "approved")), Worker.blocked.is_(False))
+    ).all()
+    if not rows:
+        return []
+    tasks = [t for t, _ in rows]
+    if project.kind == "coco_a_interactions":
+        return cons.set_kofn_precision_recall(tasks, [a.get("interactions", []) for _, a in rows],
+                                              {t: g.get("interactions", []) for t, g in gold.items()})
+    if project.kind == "coco_a_actions":
+        return cons.set_kofn_precision_recall(tasks, [a.get("visual_actions", []) for _, a in rows],
+                                              {t: g.get("visual_actions", []) for t, g in gold.items()})
+    from app.services.consolidate import LABEL_OF
+
+    if project.kind in LABEL_OF:
+        label = LABEL_OF[project.kind]
+        return cons.kofn_precision_recall(tasks, [label(a) for _, a in rows],
+                                          {t: bool(label(g)) for t, g in gold.items()})
+    return []
