@@ -9,6 +9,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy import Engine
+from sqlalchemy.exc import DataError
 
 from app.clock import Clock
 from app.db import make_engine, make_sessionmaker
@@ -48,6 +49,14 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
     @app.exception_handler(ServiceError)
     async def service_error(_: Request, exc: ServiceError) -> JSONResponse:
         return JSONResponse({"detail": exc.detail}, status_code=exc.status_code)
+
+    @app.exception_handler(OverflowError)
+    @app.exception_handler(DataError)
+    async def out_of_range(_: Request, exc: Exception) -> JSONResponse:
+        # A number (an id in the path, a cursor) beyond what the column stores: 64 bits on SQLite,
+        # 32 on PostgreSQL. Nothing can match it, and it is the client's value, not our bug.
+        return JSONResponse({"detail": "a value in the request is out of the range the database stores"},
+                            status_code=422)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:

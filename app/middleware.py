@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -30,6 +31,45 @@ def json_depth_exceeds(body: bytes, limit: int) -> bool:
         elif byte in (0x5D, 0x7D):
             depth -= 1
     return False
+
+
+def json_value_problem(body: bytes) -> str | None:
+    """Why a JSON body cannot be stored as-is, or None: NaN/Infinity, NUL characters, lone surrogates.
+
+    Python's parser accepts all three, but they are not JSON text PostgreSQL can store (jsonb and text
+    refuse NUL and NaN, UTF-8 has no surrogates), and SQLite stores NaN that no response can encode.
+    Invalid JSON passes through: the app reports its own parse error.
+    """
+    problems: list[str] = []
+
+    def constant(name: str) -> None:
+        problems.append(f"{name} is not a JSON number")
+        return None
+
+    try:
+        value = json.loads(body, parse_constant=constant)
+    except (ValueError, RecursionError):
+        return None
+    if problems:
+        return problems[0]
+    stack = [value]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, dict):
+            stack.extend(item.keys())
+            stack.extend(item.values())
+        elif isinstance(item, list):
+            stack.extend(item)
+        elif isinstance(item, float) and not math.isfinite(item):
+            return f"{item} is not a finite JSON number"
+        elif isinstance(item, str):
+            if "\x00" in item:
+                return "JSON strings must not contain NUL (\\u0000) characters"
+            try:
+                item.encode("utf-8")
+            except UnicodeEncodeError:
+                return "JSON strings must not contain unpaired surrogates (\\ud800-\\udfff)"
+    return None
 
 
 async def _send_json(send: Send, status: int, detail: str) -> None:
@@ -85,6 +125,10 @@ class BodyLimitMiddleware:
                 return
             if json_depth_exceeds(body, self.max_depth):
                 await _send_json(send, 422, f"JSON nested deeper than {self.max_depth} levels")
+                return
+            problem = json_value_problem(body)
+            if problem:
+                await _send_json(send, 422, problem)
                 return
         sent = False
 

@@ -23,9 +23,13 @@ def encode_ids(values: Sequence[Any] | np.ndarray, name: str = "ids") -> tuple[n
         low, high = int(arr.min()), int(arr.max())
         if high - low <= 4 * len(arr) + 1024:
             # Dense integer ids: a counting pass instead of np.unique's sort (10x faster at 10^7).
-            present = np.bincount(arr - low, minlength=high - low + 1) > 0
+            shifted = np.subtract(arr, low, dtype=np.intp)
+            present = np.bincount(shifted, minlength=high - low + 1) > 0
+            uniques = np.flatnonzero(present).astype(arr.dtype) + low
+            if len(uniques) == len(present):
+                return uniques, shifted  # ids already 0..n-1 (after the shift): codes are the ids
             rank = np.cumsum(present) - 1
-            return np.flatnonzero(present).astype(arr.dtype) + low, rank[arr - low].astype(np.intp)
+            return uniques, rank[shifted]
     if arr.dtype.kind in "biufUSM":
         uniques, codes = np.unique(arr, return_inverse=True)
         return uniques, codes.astype(np.intp, copy=False).reshape(-1)

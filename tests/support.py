@@ -1,6 +1,11 @@
 """Helpers shared by test modules (importable because tests/ is on the pytest pythonpath)."""
 from __future__ import annotations
 
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO.parent / "shared" / "data"
+
 
 # A valid pairwise_depth payload for service tests.
 def depth_payload(i: int = 0) -> dict:

@@ -16,13 +16,13 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, BackgroundTasks, Depends, Form, HTTPException, Query, Request
 from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse, Response
-from sqlalchemy import func, select
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from annotation_tasks import get_kind, vvn
 from app import console_auth as auth
 from app.deps import ClockDep, SessionDep
-from app.models import Answer, Assignment, Build, Consolidation, Export, Project, Task, Worker
+from app.models import Answer, Assignment, Build, Consolidation, Export, GoldAnswer, Project, Task, Worker
 from app.services import consolidate, exporting, quality
 from app.services import projects as project_svc
 from app.services.consolidate import counted_votes
@@ -381,8 +381,6 @@ def task_page(project_id: int, task_id: int, request: Request, console: ConsoleD
     for a in answers:
         a["summary"] = summarize_answer(project.kind, a["answer"].answer, task.payload)
         a["seconds"] = _seconds(a["answer"])
-    from app.models import GoldAnswer
-
     gold = session.get(GoldAnswer, task_id)
     scene = build_scene(project.kind, task.payload, [a["answer"].answer for a in answers if a["counted"]], result)
     base = {k: v for k, v in (result or {}).items() if k not in ("override", "override_note", "override_by")}
@@ -509,12 +507,10 @@ def build_scene(kind: str, payload: dict, answers: list[dict], result: dict | No
             for pts in _polygon_points({"bbox": box}):
                 scene["polygons"].append({"points": pts, "stroke": BLUE, "fill": "none", "opacity": 0,
                                           "width": 2 * scale})
-        import math as _m
-
         def ray(angle: float, length: float) -> tuple[float, float]:
             # 0 = facing the camera (down on the dial, towards the viewer), 90 = facing the image's right.
-            rad = _m.radians(angle)
-            return 100 + length * _m.sin(rad), 100 + length * _m.cos(rad)
+            rad = math.radians(angle)
+            return 100 + length * math.sin(rad), 100 + length * math.cos(rad)
 
         dial = {"rays": [], "mean": None}
         for a in answers:

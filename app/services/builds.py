@@ -59,7 +59,7 @@ RECIPES: dict[str, Recipe] = {
 }
 
 PARAMS = {"min_area", "votes", "k", "pairs_per_pose", "seed", "min_risk", "min_votes", "max_votes", "gold_rate",
-          "lease_seconds", "name"}
+          "gold_min_accuracy", "gold_min_answers", "lease_seconds", "name", "gold"}
 
 
 def _invalid(field_name: str, message: str) -> Invalid:
@@ -89,13 +89,30 @@ def _load_poses(source: Path, images: Path | None) -> tuple[list[dict], list[str
 
 
 def _copy_media(files: list[str], src_root: Path, media_root: Path, prefix: str) -> None:
+    """Copy the images a build shows into the media root (tasks must not depend on the source staying put).
+
+    An image is looked up at its path under the source folder, else by file name anywhere below it
+    (datasets such as Human3.6M keep frames in per-sequence folders but name them by file only)."""
+    src_root = src_root.resolve()
     dest_root = (media_root / prefix).resolve()
+    by_name: dict[str, list[Path]] | None = None
     for rel in sorted(set(files)):
         src = (src_root / rel).resolve()
-        if not src.is_relative_to(src_root.resolve()):
+        if not src.is_relative_to(src_root):
             raise _invalid("source", f"image path {rel!r} escapes the source folder")
         if not src.is_file():
-            raise _invalid("source", f"image {rel!r} not found in {src_root}")
+            if by_name is None:
+                by_name = {}
+                for path in src_root.rglob("*"):
+                    if path.is_file():
+                        by_name.setdefault(path.name, []).append(path)
+            found = by_name.get(Path(rel).name, [])
+            if len(found) != 1:
+                raise _invalid("source", f"image {rel!r} not found in {src_root}" if not found else
+                               f"image {rel!r} is ambiguous: {len(found)} files of that name under {src_root}")
+            src = found[0].resolve()
+            if not src.is_relative_to(src_root):
+                raise _invalid("source", f"image {rel!r} links out of the source folder")
         dest = (dest_root / rel).resolve()
         if not dest.is_relative_to(dest_root):
             raise _invalid("source", f"image path {rel!r} escapes the media root")
@@ -152,23 +169,28 @@ def _external_id(kind_name: str, payload: dict, index: int) -> str:
 
 
 def _create_stage(session: Session, build: Build, stage: StageSpec, payloads: list[dict], params: dict,
-                  now: datetime) -> Project:
+                  now: datetime, gold: dict[str, Any] | None = None) -> Project:
     votes = int(params.get("votes", stage.redundancy))
     adaptive = None
     if stage.adaptive is not None:
         adaptive = {**stage.adaptive, **{k: params[k] for k in ("min_risk", "min_votes", "max_votes") if k in params}}
-    config = {"gold_rate": float(params["gold_rate"])} if params.get("gold_rate") else {}
+    config = {key: float(params[key]) for key in ("gold_rate", "gold_min_accuracy", "gold_min_answers")
+              if params.get(key) is not None}
     project = projects.create_project(
         session, name=f"{params.get('name') or build.recipe} #{build.id}: {stage.name}", kind=stage.kind,
         redundancy=votes, lease_seconds=int(params.get("lease_seconds", 900)), adaptive=adaptive,
         instructions=None, config=config, now=now, build_id=build.id, stage=stage.name, commit=False)
+    gold = gold or {}
     items, seen = [], set()
     for i, payload in enumerate(payloads):
         ext = _external_id(stage.kind, payload, i)
         if ext in seen:
             ext = f"{ext}#{i}"
         seen.add(ext)
-        items.append({"external_id": ext, "payload": payload})
+        item = {"external_id": ext, "payload": payload}
+        if ext in gold:
+            item["gold"] = gold[ext]
+        items.append(item)
     if items:
         projects.add_tasks(session, project, items, now, commit=False)
     return project
@@ -195,11 +217,38 @@ def create_build(session: Session, *, recipe_name: str, source: Path, images: Pa
     if not payloads:
         session.rollback()
         raise _invalid("source", f"{source}: the source gives no tasks for recipe {recipe.name}")
-    project = _create_stage(session, build, recipe.stages[0], payloads, params, now)
+    gold = _load_gold(source, params.get("gold"))
+    project = _create_stage(session, build, recipe.stages[0], payloads, params, now, gold)
+    unknown_gold = sorted(set(gold) - {t.external_id for t in session.scalars(
+        select(Task).where(Task.project_id == project.id))})
+    if unknown_gold:
+        session.rollback()
+        raise _invalid("params", f"gold answers name tasks that the build did not create: {unknown_gold[:5]}")
     build.state = {"stage_index": 0, "stages": [{"name": recipe.stages[0].name, "project_id": project.id}],
                    "meta": meta, "exports": []}
     session.commit()
     return build
+
+
+def _load_gold(source: Path, name: Any) -> dict[str, Any]:
+    """Gold answers of the first stage: a JSON object {task external id: answer} beside the source."""
+    if name is None:
+        return {}
+    if not isinstance(name, str):
+        raise _invalid("params", "gold must be the name of a JSON file beside the source")
+    from app.paths import resolve_under
+
+    folder = source if source.is_dir() else source.parent
+    path = resolve_under(folder, name)
+    if path is None:
+        raise _invalid("params", f"gold file {name!r} not found beside the source")
+    try:
+        data = read_json(path)
+    except exports.SourceError as exc:
+        raise _invalid("params", str(exc)) from None
+    if not isinstance(data, dict):
+        raise _invalid("params", f"{path.name}: gold answers must be a JSON object of external id → answer")
+    return {str(k): v for k, v in data.items()}
 
 
 def get_build(session: Session, build_id: int) -> Build:
