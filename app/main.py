@@ -45,6 +45,10 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
     app.state.sessionmaker = make_sessionmaker(engine)
     app.state.clock = clock or Clock()
     app.state.rate_limiter = RateLimiter(settings.rate_limit_per_minute)
+    from app.console_auth import read_console_token
+
+    # The console's session cookie also authorises the JSON API (writes need its CSRF header).
+    app.state.console_token_reader = read_console_token
 
     @app.exception_handler(ServiceError)
     async def service_error(_: Request, exc: ServiceError) -> JSONResponse:

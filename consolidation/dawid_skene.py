@@ -10,37 +10,129 @@ from consolidation._encoding import Votes, encode_ids, encode_votes
 from consolidation.majority_vote import vote_counts
 
 
-def vote_matrix(votes: Votes) -> sparse.csr_matrix:
+# Rows per E-step block: a block's (rows, K) scores and its slice of the matrix stay in L2 cache,
+# so the softmax costs no memory traffic; only the (n_tasks, K) posteriors are written out.
+_BLOCK_TASKS = 16_384
+
+# EM arithmetic precision. float32 halves the memory traffic of every pass over the votes (the
+# fit is memory-bound) and its rounding (1e-7 relative) is far below the sampling noise of any
+# crowd; sums run in a fixed order (votes sorted by task, then by worker), so fits stay
+# deterministic and independent of the order of the rows. Fitted attributes are float64.
+_EM_DTYPE = np.float32
+
+
+def vote_matrix(votes: Votes, dtype=np.float64) -> sparse.csr_matrix:
     """Sparse `(n_tasks, n_workers * n_classes)` count of votes: column `w * K + y`.
 
     One product with it sums anything over a task's votes (E step); one product with its
-    transpose sums anything over a worker's votes per given label (M step).
+    transpose sums anything over a worker's votes per given label (M step). Canonical (indices
+    sorted within each row, duplicates summed), with int32 indices whenever they fit.
     """
     k = votes.n_classes
-    data = np.ones(len(votes.t), dtype=float)
-    cols = votes.w * k + votes.y
-    matrix = sparse.csr_matrix((data, (votes.t, cols)), shape=(votes.n_tasks, votes.n_workers * k))
+    n_tasks, n_cols, n_votes = votes.n_tasks, votes.n_workers * k, len(votes.t)
+    index = np.int32 if max(n_votes, n_cols, n_tasks) < np.iinfo(np.int32).max else np.int64
+    cols = np.multiply(votes.w, k, dtype=index)
+    cols += votes.y.astype(index, copy=False)
+    t = votes.t
+    if n_votes and not (t[1:] >= t[:-1]).all():
+        # scipy's COO -> CSR conversion is a counting sort by row (no comparison sort).
+        matrix = sparse.csr_matrix(
+            (np.ones(n_votes, dtype), (t.astype(index, copy=False), cols)), shape=(n_tasks, n_cols)
+        )
+    else:
+        indptr = np.zeros(n_tasks + 1, dtype=index)
+        np.cumsum(np.bincount(t, minlength=n_tasks), out=indptr[1:])
+        matrix = sparse.csr_matrix((np.ones(n_votes, dtype), cols, indptr), shape=(n_tasks, n_cols))
     matrix.sum_duplicates()
     return matrix
 
 
-def normalise_log(log_scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Row-wise softmax in log space; returns `(posteriors, log normalisers)`.
+class TaskVoteMatrix:
+    """The vote matrix with what both EM steps need, built once per fit.
 
-    Works on the transposed `(K, n_tasks)` copy, row by row: with few classes and many tasks,
-    numpy's per-row reductions (and `scipy.special.logsumexp`) cost several times more.
+    M step: ``matrix.T @ proba`` (the transpose of a CSR matrix is a CSC view, which walks the
+    tasks in order: posteriors are read sequentially and the small per-worker table takes the
+    scattered writes). E step: ``matrix @ log_obs`` block by block, each block normalised while
+    it is in cache. Both are fixed-order loops in scipy's C code, one pass over the votes each.
     """
-    scores = np.array(np.atleast_2d(log_scores).T, dtype=float, order="C")
-    peak = scores[0].copy()
+
+    def __init__(self, votes: Votes, dtype=_EM_DTYPE, block_tasks: int = _BLOCK_TASKS):
+        self.dtype = np.dtype(dtype)
+        self.n_classes = votes.n_classes
+        self.n_tasks = votes.n_tasks
+        self.matrix = vote_matrix(votes, self.dtype)
+        self.matrix_t = self.matrix.T
+        self.block_tasks = block_tasks
+        m, indptr = self.matrix, self.matrix.indptr
+        self.blocks = []
+        for start in range(0, self.n_tasks, block_tasks):
+            stop = min(start + block_tasks, self.n_tasks)
+            lo, hi = indptr[start], indptr[stop]
+            block = sparse.csr_matrix(
+                (m.data[lo:hi], m.indices[lo:hi], indptr[start : stop + 1] - lo), shape=(stop - start, m.shape[1])
+            )
+            self.blocks.append((start, stop, block))
+
+    def label_counts(self) -> np.ndarray:
+        """`(n_tasks, K)` number of votes for each label (the majority-vote table)."""
+        k = self.n_classes
+        by_column = np.tile(np.eye(k, dtype=self.dtype), (self.matrix.shape[1] // max(k, 1), 1))
+        return self.matrix @ by_column
+
+    def soft_counts(self, proba: np.ndarray) -> np.ndarray:
+        """`(n_workers * K observed, K true)` expected vote counts, float64."""
+        proba = np.ascontiguousarray(proba, dtype=self.dtype)
+        return np.asarray(self.matrix_t @ proba, dtype=np.float64)
+
+    def posterior(self, log_obs: np.ndarray, log_prior: np.ndarray, out: np.ndarray) -> tuple[float, np.ndarray]:
+        """Write `P(z_j = k | votes)` into `out` `(n_tasks, K)`; return `(log-likelihood, class totals)`.
+
+        The class totals (posteriors summed over tasks, float64) come from the blocks in cache,
+        which saves the M step a pass over `out`.
+        `log_obs[w * K + l, k] = log P(vote l | true k)` for worker `w`.
+        """
+        k = self.n_classes
+        log_obs = np.ascontiguousarray(log_obs, dtype=self.dtype)
+        prior = np.asarray(log_prior, dtype=self.dtype).reshape(k, 1)
+        size = min(self.block_tasks, max(self.n_tasks, 1))
+        buffer, peak, total = np.empty((k, size), self.dtype), np.empty(size, self.dtype), np.empty(size, self.dtype)
+        loglik, class_totals = 0.0, np.zeros(k)
+        for start, stop, block in self.blocks:
+            n = stop - start
+            scores = buffer[:, :n]
+            np.add((block @ log_obs).T, prior, out=scores)
+            _softmax_rows(scores, peak[:n], total[:n])
+            out[start:stop] = scores.T
+            loglik += float(total[:n].sum(dtype=np.float64))
+            class_totals += scores.sum(axis=1, dtype=np.float64)
+        return loglik, class_totals
+
+
+def _softmax_rows(scores: np.ndarray, peak: np.ndarray, total: np.ndarray) -> None:
+    """Normalise `(K, n)` log scores in place over axis 0; `total` gets the log normalisers.
+
+    Row by row (K passes over n contiguous values): with few classes and many tasks, numpy's
+    reductions over a short axis (and `scipy.special.logsumexp`) cost several times more.
+    """
+    np.copyto(peak, scores[0])
     for row in scores[1:]:
         np.maximum(peak, row, out=peak)
     scores -= peak
     np.exp(scores, out=scores)
-    total = scores[0].copy()
+    np.copyto(total, scores[0])
     for row in scores[1:]:
         total += row
     scores /= total
-    return scores.T, peak + np.log(total)
+    np.log(total, out=total)
+    total += peak
+
+
+def normalise_log(log_scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row-wise softmax in log space; returns `(posteriors, log normalisers)`."""
+    scores = np.array(np.atleast_2d(log_scores).T, dtype=float, order="C")
+    peak, total = np.empty(scores.shape[1]), np.empty(scores.shape[1])
+    _softmax_rows(scores, peak, total)
+    return scores.T, total
 
 
 def _gold_codes(gold, task_ids: np.ndarray, classes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -52,8 +144,11 @@ def _gold_codes(gold, task_ids: np.ndarray, classes: np.ndarray) -> tuple[np.nda
     pairs = [(task_index[t], class_index[c]) for t, c in items if t in task_index]
     if not pairs:
         return np.empty(0, np.intp), np.empty(0, np.intp)
-    rows, labels = zip(*pairs)
-    return np.asarray(rows, np.intp), np.asarray(labels, np.intp)
+    rows, labels = (np.asarray(column, np.intp) for column in zip(*pairs))
+    # A task given twice keeps its last label, as a dict would.
+    _, last_from_end = np.unique(rows[::-1], return_index=True)
+    keep = np.sort(len(rows) - 1 - last_from_end)
+    return rows[keep], labels[keep]
 
 
 class _ConfusionEM:
@@ -73,22 +168,24 @@ class _ConfusionEM:
             classes = label_values
         votes = encode_votes(tasks, workers, labels, classes=classes)
         gold_rows, gold_labels_idx = _gold_codes(gold, votes.tasks, votes.classes)
-        n_tasks, k = votes.n_tasks, votes.n_classes
-        matrix = vote_matrix(votes)
-        matrix_t = matrix.T.tocsr()
+        k = votes.n_classes
+        matrix = TaskVoteMatrix(votes)
+        pinned = np.eye(k, dtype=matrix.dtype)[gold_labels_idx]
 
-        counts = vote_counts(votes.t, votes.y, n_tasks, k)
-        proba = counts / counts.sum(axis=1, keepdims=True)
-        proba[gold_rows] = np.eye(k)[gold_labels_idx]
+        proba = matrix.label_counts()
+        proba /= proba.sum(axis=1, keepdims=True)
+        proba[gold_rows] = pinned
+        class_totals = proba.sum(axis=0, dtype=np.float64)
         history: list[float] = []
         for _ in range(max(self.n_iter, 1)):
-            log_prior, log_obs = self._m_step(matrix_t, proba, votes)
-            log_post = np.asarray(matrix @ log_obs) + log_prior
-            proba, norm = normalise_log(log_post)
-            proba[gold_rows] = np.eye(k)[gold_labels_idx]
-            history.append(float(norm.sum() / len(votes.t)))
+            log_prior, log_obs = self._m_step(matrix, proba, class_totals, votes)
+            loglik, class_totals = matrix.posterior(log_obs, log_prior, out=proba)
+            class_totals += pinned.sum(axis=0) - proba[gold_rows].sum(axis=0)
+            proba[gold_rows] = pinned
+            history.append(loglik / len(votes.t))
             if len(history) > 1 and abs(history[-1] - history[-2]) < self.tol:
                 break
+        proba = proba.astype(np.float64)
         self.tasks_ = votes.tasks
         self.workers_ = votes.workers
         self.classes_ = votes.classes
@@ -104,13 +201,14 @@ class _ConfusionEM:
     def fit_predict(self, tasks, workers, labels, gold=None) -> np.ndarray:
         return self.fit(tasks, workers, labels, gold).labels_
 
-    def _soft_counts(self, matrix_t, proba, votes: Votes) -> np.ndarray:
+    def _soft_counts(self, matrix: TaskVoteMatrix, proba, votes: Votes) -> np.ndarray:
         """`(n_workers, K observed, K true)` expected counts of each worker's votes."""
         k = votes.n_classes
-        return np.asarray(matrix_t @ proba).reshape(votes.n_workers, k, k)
+        return matrix.soft_counts(proba).reshape(votes.n_workers, k, k)
 
-    def _log_prior(self, proba: np.ndarray) -> np.ndarray:
-        totals = proba.sum(axis=0) + self.smoothing
+    def _log_prior(self, class_totals: np.ndarray) -> np.ndarray:
+        """`class_totals` = the posteriors summed over tasks."""
+        totals = class_totals + self.smoothing
         return np.log(totals / totals.sum())
 
     def _set_skills(self, log_obs: np.ndarray, priors: np.ndarray) -> None:
@@ -143,11 +241,11 @@ class DawidSkene(_ConfusionEM):
     def __init__(self, n_iter: int = 100, tol: float = 1e-6, smoothing: float = 0.01):
         super().__init__(n_iter=n_iter, tol=tol, smoothing=smoothing)
 
-    def _m_step(self, matrix_t, proba, votes):
+    def _m_step(self, matrix, proba, class_totals, votes):
         k = votes.n_classes
-        soft = self._soft_counts(matrix_t, proba, votes) + self.smoothing  # (W, obs, true)
+        soft = self._soft_counts(matrix, proba, votes) + self.smoothing  # (W, obs, true)
         log_obs = np.log(soft) - np.log(soft.sum(axis=1, keepdims=True))
-        return self._log_prior(proba), log_obs.reshape(votes.n_workers * k, k)
+        return self._log_prior(class_totals), log_obs.reshape(votes.n_workers * k, k)
 
     def _set_skills(self, log_obs, priors):
         super()._set_skills(log_obs, priors)
@@ -169,9 +267,9 @@ class OneCoinDawidSkene(_ConfusionEM):
     def __init__(self, n_iter: int = 100, tol: float = 1e-6, smoothing: float = 0.01):
         super().__init__(n_iter=n_iter, tol=tol, smoothing=smoothing)
 
-    def _m_step(self, matrix_t, proba, votes):
+    def _m_step(self, matrix, proba, class_totals, votes):
         k = votes.n_classes
-        soft = self._soft_counts(matrix_t, proba, votes)
+        soft = self._soft_counts(matrix, proba, votes)
         correct = np.trace(soft, axis1=1, axis2=2)
         total = soft.sum(axis=(1, 2))
         skill = (correct + self.smoothing) / (total + 2 * self.smoothing)
@@ -180,7 +278,7 @@ class OneCoinDawidSkene(_ConfusionEM):
         log_obs = np.repeat(wrong[:, None, None], k, axis=1).repeat(k, axis=2)
         idx = np.arange(k)
         log_obs[:, idx, idx] = np.log(skill)[:, None]
-        return self._log_prior(proba), log_obs.reshape(votes.n_workers * k, k)
+        return self._log_prior(class_totals), log_obs.reshape(votes.n_workers * k, k)
 
     def _set_skills(self, log_obs, priors):
         self.skills_ = np.exp(log_obs[:, 0, 0]) if log_obs.shape[1] else np.empty(0)

@@ -195,3 +195,20 @@ def test_exports_are_versioned_and_byte_identical(builder):
     assert first["manifest"]["files"] == second["manifest"]["files"]
     download = builder.admin.get(f"/api/v1/exports/{first['id']}/file")
     assert download.status_code == 200 and download.content[:2] == b"PK"
+
+
+def test_standalone_depth_project_exports_lsp_relative(builder):
+    """A project made over the API, not by a build, still exports in the release format."""
+    from support import depth_payload
+
+    pid = builder.admin.post("/api/v1/projects", json={"name": "d", "kind": "pairwise_depth",
+                                                       "redundancy": 3}).json()["id"]
+    builder.admin.post(f"/api/v1/projects/{pid}/tasks", json={"tasks": [{"payload": depth_payload(i)}
+                                                                        for i in range(2)]})
+    answer_all(builder, pid, lambda w, task: {"closer": 0}, workers=3)
+    export = export_and_wait(builder, pid)
+    data = exports.load_lsp_relative(Path(builder.settings.exports_root) / f"project-{pid}" / "lsp_relative-v1"
+                                     / "lsp_relative.json")
+    assert [len(img["anns"]) for img in data["images"]] == [1, 1]
+    assert all(a["label"] == 0 for img in data["images"] for a in img["anns"])
+    assert export["manifest"]["counts"]["votes"] == 6

@@ -26,3 +26,46 @@ def servers(tmp_path):
     yield start
     for server in started:
         server.stop()
+
+
+@pytest.fixture
+def make_service(tmp_path):
+    """An in-process app on a fresh SQLite database with settings overrides, and its admin/anon clients."""
+    from types import SimpleNamespace
+
+    from fastapi.testclient import TestClient
+
+    from app.clock import Clock
+    from app.main import create_app
+    from app.migrate import upgrade_to_head
+    from app.settings import Settings
+    from app.tokens import create_token
+
+    made = []
+
+    def make(database_url: str | None = None, **overrides):
+        root = tmp_path / f"svc{len(made)}"
+        (root / "media").mkdir(parents=True)
+        url = database_url or f"sqlite:///{root / 'crowdset.db'}"
+        if database_url is None:
+            upgrade_to_head(url)
+        clock = Clock()
+        settings = Settings(database_url=url, media_root=root / "media", exports_root=root / "exports",
+                            secure_cookies=False, **overrides)
+        app = create_app(settings, clock=clock)
+        with app.state.sessionmaker() as session:
+            token = create_token(session, "reliability", clock())
+        anon = TestClient(app, raise_server_exceptions=False)
+        admin = TestClient(app, headers={"Authorization": f"Bearer {token}"}, raise_server_exceptions=False)
+        anon.__enter__()
+        admin.__enter__()
+        svc = SimpleNamespace(app=app, admin=admin, anon=anon, clock=clock, token=token, settings=settings,
+                              url=url, media_root=root / "media")
+        made.append(svc)
+        return svc
+
+    yield make
+    for svc in made:
+        svc.admin.__exit__(None, None, None)
+        svc.anon.__exit__(None, None, None)
+        svc.app.state.engine.dispose()
