@@ -108,6 +108,9 @@ class TaskKind:
     #: `generate_tasks(records, **params) -> list[payload dict]`, the kind's builder from a source
     #: dataset (plain records in, plain payload dicts out); None when a kind has none.
     generate_tasks: Callable[..., list[dict]] | None = None
+    #: `answers_agree(answer, gold) -> bool` for gold checks where exact equality is too strict
+    #: (angles, clicks); None compares the answers as sets/values.
+    answers_agree: Callable[[dict, dict], bool] | None = None
 
     def parse_payload(self, data: Any) -> BaseModel:
         return self.payload_model.model_validate(data)

@@ -191,4 +191,37 @@ def external_id(payload: dict) -> str:
     return f"{image}_{subject}"
 
 
-KIND = dataclasses.replace(KIND, generate_tasks=generate_tasks)
+#: Gold keypoints are matched when the answer's mean part agreement (OKS-style, COCO sigmas on the
+#: box's scale, visibility required to agree) reaches this value.
+GOLD_MIN_AGREEMENT = 0.5
+
+
+def answers_agree(answer: dict, gold: dict, scale: float | None = None) -> bool:
+    """Part-by-part agreement of a worker's clicks with gold: a part counts when both mark it absent, or
+    both place it and the click is close on the scale of the person (COCO's per-part sigmas)."""
+    import math
+
+    given, truth = answer["keypoints"], gold["keypoints"]
+    if len(given) != len(truth):
+        return False
+    placed = [(x, y) for x, y, v in truth if v > 0]
+    if scale is None:
+        if len(placed) >= 2:
+            xs, ys = [p[0] for p in placed], [p[1] for p in placed]
+            scale = max(math.hypot(max(xs) - min(xs), max(ys) - min(ys)), 1.0)
+        else:
+            scale = 100.0
+    sigmas = COCO_SIGMAS if len(truth) == len(COCO_SIGMAS) else [0.07] * len(truth)
+    scores = []
+    for (x, y, v), (gx, gy, gv), sigma in zip(given, truth, sigmas):
+        if (v > 0) != (gv > 0):
+            scores.append(0.0)
+        elif gv == 0:
+            scores.append(1.0)
+        else:
+            d2 = (x - gx) ** 2 + (y - gy) ** 2
+            scores.append(math.exp(-d2 / (2 * scale ** 2 * (2 * sigma) ** 2)))
+    return sum(scores) / len(scores) >= GOLD_MIN_AGREEMENT
+
+
+KIND = dataclasses.replace(KIND, generate_tasks=generate_tasks, answers_agree=answers_agree)

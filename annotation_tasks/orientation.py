@@ -84,6 +84,15 @@ def generate_tasks(
     return payloads
 
 
+#: A gold angle is matched when the answer is within this many degrees (circularly).
+GOLD_TOLERANCE_DEG = 22.5
+
+
+def answers_agree(answer: dict, gold: dict) -> bool:
+    diff = abs(float(answer["angle_deg"]) - float(gold["angle_deg"])) % 360.0
+    return min(diff, 360.0 - diff) <= GOLD_TOLERANCE_DEG
+
+
 KIND = TaskKind(
     name="orientation",
     title="Which way is this person facing?",
@@ -95,4 +104,5 @@ KIND = TaskKind(
     answer_type="angle",
     instructions=INSTRUCTIONS,
     generate_tasks=generate_tasks,
+    answers_agree=answers_agree,
 )

@@ -42,7 +42,9 @@ def libpq_url(url: URL) -> tuple[str, dict[str, str]]:
     env: dict[str, str] = {}
     if url.password:
         env["PGPASSWORD"] = str(url.password)
-    plain = url.set(drivername="postgresql", password=None)
+    # URL.set(password=None) means "leave it": build the URL afresh without one.
+    plain = URL.create("postgresql", username=url.username, host=url.host, port=url.port, database=url.database,
+                       query=url.query)
     return plain.render_as_string(hide_password=False), env
 
 

@@ -23,11 +23,14 @@ def encode_ids(values: Sequence[Any] | np.ndarray, name: str = "ids") -> tuple[n
         low, high = int(arr.min()), int(arr.max())
         if high - low <= 4 * len(arr) + 1024:
             # Dense integer ids: a counting pass instead of np.unique's sort (10x faster at 10^7).
-            shifted = np.subtract(arr, low, dtype=np.intp)
+            # Ids that are already codes (0..n-1, all present) are returned as a read-only view:
+            # no copy of what can be the largest array of the fit.
+            shifted = arr.view() if low == 0 and arr.dtype == np.intp else np.subtract(arr, low, dtype=np.intp)
             present = np.bincount(shifted, minlength=high - low + 1) > 0
             uniques = np.flatnonzero(present).astype(arr.dtype) + low
             if len(uniques) == len(present):
-                return uniques, shifted  # ids already 0..n-1 (after the shift): codes are the ids
+                shifted.flags.writeable = False
+                return uniques, shifted
             rank = np.cumsum(present) - 1
             return uniques, rank[shifted]
     if arr.dtype.kind in "biufUSM":

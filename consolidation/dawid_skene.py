@@ -10,9 +10,9 @@ from consolidation._encoding import Votes, encode_ids, encode_votes
 from consolidation.majority_vote import vote_counts
 
 
-# Rows per E-step block: a block's (rows, K) scores and its slice of the matrix stay in L2 cache,
+# Rows per E-step block: a block's (K, rows) scores stay in L2 cache (1.3 MB at K = 5, float32),
 # so the softmax costs no memory traffic; only the (n_tasks, K) posteriors are written out.
-_BLOCK_TASKS = 16_384
+_BLOCK_TASKS = 65_536
 
 # EM arithmetic precision. float32 halves the memory traffic of every pass over the votes (the
 # fit is memory-bound) and its rounding (1e-7 relative) is far below the sampling noise of any
@@ -32,9 +32,9 @@ def vote_matrix(votes: Votes, dtype=np.float64) -> sparse.csr_matrix:
     n_tasks, n_cols, n_votes = votes.n_tasks, votes.n_workers * k, len(votes.t)
     index = np.int32 if max(n_votes, n_cols, n_tasks) < np.iinfo(np.int32).max else np.int64
     cols = np.multiply(votes.w, k, dtype=index)
-    cols += votes.y.astype(index, copy=False)
+    np.add(cols, votes.y, out=cols, casting="same_kind")
     t = votes.t
-    if n_votes and not (t[1:] >= t[:-1]).all():
+    if n_votes and not _is_sorted(t):
         # scipy's COO -> CSR conversion is a counting sort by row (no comparison sort).
         matrix = sparse.csr_matrix(
             (np.ones(n_votes, dtype), (t.astype(index, copy=False), cols)), shape=(n_tasks, n_cols)
@@ -47,36 +47,78 @@ def vote_matrix(votes: Votes, dtype=np.float64) -> sparse.csr_matrix:
     return matrix
 
 
-class TaskVoteMatrix:
-    """The vote matrix with what both EM steps need, built once per fit.
+def _is_sorted(values: np.ndarray, chunk: int = 1 << 20) -> bool:
+    """Non-decreasing? In chunks, so that no temporary grows with the number of votes."""
+    for start in range(0, len(values) - 1, chunk):
+        part = values[start : start + chunk + 1]
+        if not (part[1:] >= part[:-1]).all():
+            return False
+    return True
 
-    M step: ``matrix.T @ proba`` (the transpose of a CSR matrix is a CSC view, which walks the
-    tasks in order: posteriors are read sequentially and the small per-worker table takes the
-    scattered writes). E step: ``matrix @ log_obs`` block by block, each block normalised while
-    it is in cache. Both are fixed-order loops in scipy's C code, one pass over the votes each.
+
+def _load_kernels():
+    """scipy's C loops behind ``sparse @ dense``, called with outputs we own, or None.
+
+    Through ``@`` every product allocates and zeroes a fresh result, which at 10^5 votes costs
+    more than the product itself and at 10^7 faults in megabytes per iteration. The kernels
+    accumulate into a given array (``y += A @ x``). They are scipy internals, so they are
+    checked on a small product once and every fit falls back to ``@`` without them.
+    """
+    try:
+        from scipy.sparse import _sparsetools
+
+        csr_matvec, csc_matvecs = _sparsetools.csr_matvec, _sparsetools.csc_matvecs
+        indptr, indices = np.array([0, 2, 3], np.int32), np.array([0, 1, 1], np.int32)
+        data, x = np.ones(3, np.float32), np.array([1.0, 2.0], np.float32)
+        y = np.full(2, 0.5, np.float32)
+        csr_matvec(2, 2, indptr, indices, data, x, y)
+        y2 = np.zeros(4, np.float32)
+        csc_matvecs(2, 2, 2, indptr, indices, data, np.arange(4, dtype=np.float32), y2)
+        if y.tolist() == [3.5, 2.5] and y2.tolist() == [0.0, 1.0, 6.0, 8.0]:
+            return csr_matvec, csc_matvecs
+    except Exception:  # pragma: no cover - depends on the installed scipy
+        pass
+    return None  # pragma: no cover
+
+
+_KERNELS = _load_kernels()
+
+
+class TaskVoteMatrix:
+    """The vote matrix, cut into blocks of tasks, with what both EM steps need; built once per fit.
+
+    Per block of tasks and EM iteration: the E step sums each task's log-likelihoods
+    (``block @ log_obs``, one class at a time into rows of a `(K, tasks)` buffer that stays in
+    cache), normalises them there, and, while the block is still in cache, adds its posteriors
+    into the next M step's per-worker soft counts (``block.T @ proba``). Each is a fixed-order
+    loop in scipy's C code, one pass over the block's votes; nothing is allocated per iteration.
     """
 
-    def __init__(self, votes: Votes, dtype=_EM_DTYPE, block_tasks: int = _BLOCK_TASKS):
+    def __init__(self, votes: Votes, dtype=_EM_DTYPE, block_tasks: int | None = None, kernels=_KERNELS):
         self.dtype = np.dtype(dtype)
-        self.n_classes = votes.n_classes
+        self.n_classes = k = votes.n_classes
         self.n_tasks = votes.n_tasks
         self.matrix = vote_matrix(votes, self.dtype)
         self.matrix_t = self.matrix.T
-        self.block_tasks = block_tasks
+        self.n_groups = self.matrix.shape[1]
+        self.block_tasks = block_tasks = block_tasks or _BLOCK_TASKS
+        self.kernels = kernels
         m, indptr = self.matrix, self.matrix.indptr
+        # (start, stop, indptr, indices, data) of each block of tasks; indices and data are views.
         self.blocks = []
         for start in range(0, self.n_tasks, block_tasks):
             stop = min(start + block_tasks, self.n_tasks)
             lo, hi = indptr[start], indptr[stop]
-            block = sparse.csr_matrix(
-                (m.data[lo:hi], m.indices[lo:hi], indptr[start : stop + 1] - lo), shape=(stop - start, m.shape[1])
-            )
-            self.blocks.append((start, stop, block))
+            self.blocks.append((start, stop, indptr[start : stop + 1] - lo, m.indices[lo:hi], m.data[lo:hi]))
+        size = min(block_tasks, max(self.n_tasks, 1))
+        self._scores = np.empty((k, size), self.dtype)
+        self._peak, self._total = np.empty(size, self.dtype), np.empty(size, self.dtype)
+        self._soft = np.zeros((self.n_groups, k), self.dtype)
 
     def label_counts(self) -> np.ndarray:
         """`(n_tasks, K)` number of votes for each label (the majority-vote table)."""
         k = self.n_classes
-        by_column = np.tile(np.eye(k, dtype=self.dtype), (self.matrix.shape[1] // max(k, 1), 1))
+        by_column = np.tile(np.eye(k, dtype=self.dtype), (self.n_groups // max(k, 1), 1))
         return self.matrix @ by_column
 
     def soft_counts(self, proba: np.ndarray) -> np.ndarray:
@@ -84,28 +126,50 @@ class TaskVoteMatrix:
         proba = np.ascontiguousarray(proba, dtype=self.dtype)
         return np.asarray(self.matrix_t @ proba, dtype=np.float64)
 
-    def posterior(self, log_obs: np.ndarray, log_prior: np.ndarray, out: np.ndarray) -> tuple[float, np.ndarray]:
-        """Write `P(z_j = k | votes)` into `out` `(n_tasks, K)`; return `(log-likelihood, class totals)`.
+    def posterior(self, log_obs, log_prior, out: np.ndarray, gold=None, next_soft: bool = False):
+        """E step: write `P(z_j = k | votes)` into `out` `(n_tasks, K)`, `self.dtype`.
 
-        The class totals (posteriors summed over tasks, float64) come from the blocks in cache,
-        which saves the M step a pass over `out`.
-        `log_obs[w * K + l, k] = log P(vote l | true k)` for worker `w`.
+        `log_obs[w * K + l, k] = log P(vote l | true k)` for worker `w`; `gold = (rows, labels)`
+        pins those tasks' posteriors. Returns `(log-likelihood, class totals, soft)`: the sum of
+        the log normalisers (before pinning), the posteriors summed over tasks (after pinning)
+        and, with `next_soft`, the soft counts of `out` for the next M step (else None).
         """
         k = self.n_classes
-        log_obs = np.ascontiguousarray(log_obs, dtype=self.dtype)
-        prior = np.asarray(log_prior, dtype=self.dtype).reshape(k, 1)
-        size = min(self.block_tasks, max(self.n_tasks, 1))
-        buffer, peak, total = np.empty((k, size), self.dtype), np.empty(size, self.dtype), np.empty(size, self.dtype)
+        table = np.ascontiguousarray(np.asarray(log_obs).T, dtype=self.dtype)  # (K, n_groups)
+        prior = np.asarray(log_prior, dtype=np.float64)
+        gold_rows, gold_labels = gold if gold is not None else (np.empty(0, np.intp), np.empty(0, np.intp))
+        order = np.argsort(gold_rows, kind="stable")
+        gold_rows, gold_labels = gold_rows[order], gold_labels[order]
+        fused = self.kernels is not None and next_soft
+        if fused:
+            soft = self._soft
+            soft.fill(0)
         loglik, class_totals = 0.0, np.zeros(k)
-        for start, stop, block in self.blocks:
+        for start, stop, indptr, indices, data in self.blocks:
             n = stop - start
-            scores = buffer[:, :n]
-            np.add((block @ log_obs).T, prior, out=scores)
-            _softmax_rows(scores, peak[:n], total[:n])
-            out[start:stop] = scores.T
-            loglik += float(total[:n].sum(dtype=np.float64))
+            scores, peak, total = self._scores[:, :n], self._peak[:n], self._total[:n]
+            if self.kernels is not None:
+                csr_matvec = self.kernels[0]
+                for c in range(k):
+                    scores[c].fill(prior[c])
+                    csr_matvec(n, self.n_groups, indptr, indices, data, table[c], scores[c])
+            else:
+                block = sparse.csr_matrix((data, indices, indptr), shape=(n, self.n_groups))
+                np.add(block @ table.T, prior.astype(self.dtype), out=scores.T)
+            _softmax_rows(scores, peak, total)
+            loglik += float(total.sum(dtype=np.float64))
+            lo, hi = np.searchsorted(gold_rows, (start, stop))
+            if hi > lo:
+                scores[:, gold_rows[lo:hi] - start] = 0
+                scores[gold_labels[lo:hi], gold_rows[lo:hi] - start] = 1
             class_totals += scores.sum(axis=1, dtype=np.float64)
-        return loglik, class_totals
+            block_out = out[start:stop]
+            block_out[...] = scores.T
+            if fused:
+                self.kernels[1](self.n_groups, n, k, indptr, indices, data, block_out.reshape(-1), soft.reshape(-1))
+        if not next_soft:
+            return loglik, class_totals, None
+        return loglik, class_totals, soft.astype(np.float64) if fused else self.soft_counts(out)
 
 
 def _softmax_rows(scores: np.ndarray, peak: np.ndarray, total: np.ndarray) -> None:
@@ -170,18 +234,19 @@ class _ConfusionEM:
         gold_rows, gold_labels_idx = _gold_codes(gold, votes.tasks, votes.classes)
         k = votes.n_classes
         matrix = TaskVoteMatrix(votes)
-        pinned = np.eye(k, dtype=matrix.dtype)[gold_labels_idx]
 
         proba = matrix.label_counts()
         proba /= proba.sum(axis=1, keepdims=True)
-        proba[gold_rows] = pinned
+        proba[gold_rows] = np.eye(k, dtype=proba.dtype)[gold_labels_idx]
         class_totals = proba.sum(axis=0, dtype=np.float64)
+        soft = matrix.soft_counts(proba)
         history: list[float] = []
-        for _ in range(max(self.n_iter, 1)):
-            log_prior, log_obs = self._m_step(matrix, proba, class_totals, votes)
-            loglik, class_totals = matrix.posterior(log_obs, log_prior, out=proba)
-            class_totals += pinned.sum(axis=0) - proba[gold_rows].sum(axis=0)
-            proba[gold_rows] = pinned
+        n_iter = max(self.n_iter, 1)
+        for i in range(n_iter):
+            log_prior, log_obs = self._m_step(soft.reshape(votes.n_workers, k, k), class_totals)
+            loglik, class_totals, soft = matrix.posterior(
+                log_obs, log_prior, out=proba, gold=(gold_rows, gold_labels_idx), next_soft=i < n_iter - 1
+            )
             history.append(loglik / len(votes.t))
             if len(history) > 1 and abs(history[-1] - history[-2]) < self.tol:
                 break
@@ -200,11 +265,6 @@ class _ConfusionEM:
 
     def fit_predict(self, tasks, workers, labels, gold=None) -> np.ndarray:
         return self.fit(tasks, workers, labels, gold).labels_
-
-    def _soft_counts(self, matrix: TaskVoteMatrix, proba, votes: Votes) -> np.ndarray:
-        """`(n_workers, K observed, K true)` expected counts of each worker's votes."""
-        k = votes.n_classes
-        return matrix.soft_counts(proba).reshape(votes.n_workers, k, k)
 
     def _log_prior(self, class_totals: np.ndarray) -> np.ndarray:
         """`class_totals` = the posteriors summed over tasks."""
@@ -241,11 +301,12 @@ class DawidSkene(_ConfusionEM):
     def __init__(self, n_iter: int = 100, tol: float = 1e-6, smoothing: float = 0.01):
         super().__init__(n_iter=n_iter, tol=tol, smoothing=smoothing)
 
-    def _m_step(self, matrix, proba, class_totals, votes):
-        k = votes.n_classes
-        soft = self._soft_counts(matrix, proba, votes) + self.smoothing  # (W, obs, true)
+    def _m_step(self, soft, class_totals):
+        """`soft[w, observed, true]` expected counts -> log prior, `(W * K, K)` log confusions."""
+        n_workers, k, _ = soft.shape
+        soft = soft + self.smoothing
         log_obs = np.log(soft) - np.log(soft.sum(axis=1, keepdims=True))
-        return self._log_prior(class_totals), log_obs.reshape(votes.n_workers * k, k)
+        return self._log_prior(class_totals), log_obs.reshape(n_workers * k, k)
 
     def _set_skills(self, log_obs, priors):
         super()._set_skills(log_obs, priors)
@@ -267,9 +328,8 @@ class OneCoinDawidSkene(_ConfusionEM):
     def __init__(self, n_iter: int = 100, tol: float = 1e-6, smoothing: float = 0.01):
         super().__init__(n_iter=n_iter, tol=tol, smoothing=smoothing)
 
-    def _m_step(self, matrix, proba, class_totals, votes):
-        k = votes.n_classes
-        soft = self._soft_counts(matrix, proba, votes)
+    def _m_step(self, soft, class_totals):
+        n_workers, k, _ = soft.shape
         correct = np.trace(soft, axis1=1, axis2=2)
         total = soft.sum(axis=(1, 2))
         skill = (correct + self.smoothing) / (total + 2 * self.smoothing)
@@ -278,7 +338,7 @@ class OneCoinDawidSkene(_ConfusionEM):
         log_obs = np.repeat(wrong[:, None, None], k, axis=1).repeat(k, axis=2)
         idx = np.arange(k)
         log_obs[:, idx, idx] = np.log(skill)[:, None]
-        return self._log_prior(class_totals), log_obs.reshape(votes.n_workers * k, k)
+        return self._log_prior(class_totals), log_obs.reshape(n_workers * k, k)
 
     def _set_skills(self, log_obs, priors):
         self.skills_ = np.exp(log_obs[:, 0, 0]) if log_obs.shape[1] else np.empty(0)

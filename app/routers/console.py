@@ -227,7 +227,47 @@ def worker_page(worker_id: int, request: Request, console: ConsoleDep, session: 
                         "seconds": _seconds(answer), "summary": summarize_answer(kind, answer.answer)})
     skills = {pid: _skill_text(s) for pid, s in sorted((worker.skill or {}).items())}
     return _page(request, console, "worker.html", worker=worker, answers=answers, skills=skills,
-                 project_filter=project)
+                 project_filter=project, keypoint_errors=_keypoint_errors(session, worker_id, project))
+
+
+def _keypoint_errors(session: Session, worker_id: int, project_id: int | None) -> list[dict]:
+    """Per keypoints project, the worker's gold answers diagnosed as pose-estimation errors (what kind
+    of mistake a worker makes says more than one accuracy figure: swapped sides can be taught)."""
+    from annotation_tasks.keypoints import COCO_KEYPOINT_NAMES
+    from evaluation.diagnosis import LABELS, worker_error_counts
+    from exports.coco_keypoints import polygon_area
+
+    stmt = (select(Answer.project_id, Answer.task_id, Answer.answer)
+            .join(Project, Project.id == Answer.project_id)
+            .join(GoldAnswer, GoldAnswer.task_id == Answer.task_id)
+            .where(Answer.worker_id == worker_id, Project.kind == "keypoints").order_by(Answer.id))
+    if project_id is not None:
+        stmt = stmt.where(Answer.project_id == project_id)
+    answers_by_project: dict[int, list[dict]] = defaultdict(list)
+    for pid, task_id, answer in session.execute(stmt):
+        answers_by_project[pid].append({"person_id": task_id, "keypoints": answer["keypoints"]})
+    out = []
+    for pid, answers in sorted(answers_by_project.items()):
+        gold = {}
+        for task, gold_answer in session.execute(select(Task, GoldAnswer.answer)
+                                                 .join(GoldAnswer, GoldAnswer.task_id == Task.id)
+                                                 .where(Task.project_id == pid)):
+            payload = task.payload
+            if list(payload.get("keypoint_names") or COCO_KEYPOINT_NAMES) != list(COCO_KEYPOINT_NAMES):
+                continue  # the OKS constants are COCO's: other skeletons have none
+            bbox = payload["bbox"]
+            image = payload["image"]
+            gold[task.id] = {"image_id": image.get("coco_image_id", image["url"]),
+                             "keypoints": gold_answer["keypoints"],
+                             "area": polygon_area(payload["segmentation"]) if payload.get("segmentation")
+                             else bbox[2] * bbox[3]}
+        counts = worker_error_counts([a for a in answers if a["person_id"] in gold], gold)
+        if not counts["n_answers"]:
+            continue
+        placed = sum(counts[label] for label in LABELS)
+        out.append({"project": session.get(Project, pid), "counts": counts, "placed": placed,
+                    "share": {label: counts[label] / placed for label in LABELS} if placed else {}})
+    return out
 
 
 # ---------------------------------------------------------------- quality

@@ -1,12 +1,19 @@
 """Adaptive redundancy: ask the online crowd model whether a task still needs votes.
 
-Worker records come from an OnlineBinary fitted on the project's counted votes. The fit is cached per
-process and refreshed as the project grows (every 10 % more votes): a stale cache only makes a task ask
-for a vote more or less, it can never break the leasing invariant.
+Binary kinds: worker records come from an OnlineBinary fitted on the project's counted votes. The fit
+is cached per process and refreshed as the project grows (every 10 % more votes): a stale cache only
+makes a task ask for a vote more or less, it can never break the leasing invariant.
+
+Keypoints: a person is finished when every part's risk under a PartClicks fit is at most `min_risk`.
+The fit uses that person's answers only (a few rows, milliseconds), so workers' records come from
+the model's priors; the project-wide consolidation still learns them.
 """
 from __future__ import annotations
 
+import math
 import threading
+
+import numpy as np
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
@@ -53,10 +60,43 @@ def task_risk(session: Session, project: Project, task: Task) -> tuple[float, fl
     return prob, risk, len(rows)
 
 
+def _counted_task_answers(session: Session, task: Task) -> list[tuple[str, dict]]:
+    rows = session.execute(
+        select(Worker.source, Worker.external_id, Answer.answer)
+        .join(Worker, Worker.id == Answer.worker_id)
+        .join(Assignment, Assignment.id == Answer.assignment_id)
+        .where(Answer.task_id == task.id, Assignment.status.in_(("submitted", "approved")),
+               Worker.blocked.is_(False))
+        .order_by(Answer.id)
+    ).all()
+    return [(f"{s}:{e}", a) for s, e, a in rows]
+
+
+def keypoints_risk(session: Session, project: Project, task: Task) -> tuple[list[float], int]:
+    """(risk per part, votes) of one keypoints task, from a PartClicks fit on its own answers."""
+    rows = _counted_task_answers(session, task)
+    if not rows:
+        return [], 0
+    policy = project.adaptive or {}
+    payload = task.payload
+    image = payload["image"]
+    bbox = payload["bbox"]
+    n = len(rows)
+    model = cons.PartClicks(min_risk=float(policy.get("min_risk", 0.02))).fit(
+        [task.id] * n, [w for w, _ in rows], np.array([np.asarray(a["keypoints"], dtype=float) for _, a in rows]),
+        image_sizes=[[image["width"], image["height"]]] * n, scales=[math.sqrt(bbox[2] * bbox[3])] * n)
+    return [float(r) for r in model.risk_[0]], n
+
+
 def needs_more_votes(session: Session, project: Project, task: Task) -> bool:
+    policy = project.adaptive or {}
+    if project.kind == "keypoints":
+        risk, n = keypoints_risk(session, project, task)
+        if n >= int(policy.get("max_votes", 5)):
+            return False
+        return not (n >= int(policy.get("min_votes", 2)) and max(risk) <= float(policy.get("min_risk", 0.02)))
     if project.kind not in LABEL_OF:
         return False
-    policy = project.adaptive or {}
     _, risk, n = task_risk(session, project, task)
     max_votes = int(policy.get("max_votes", 5))
     if n >= max_votes:

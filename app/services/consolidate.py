@@ -199,8 +199,14 @@ def compute(session: Session, project: Project, method: str | None, params: dict
     votes = counted_votes(session, project.id)
     if not votes.task_ids:
         return method, {}, {}
+    params = dict(params or {})
+    if method == "part_clicks" and project.adaptive:
+        # "finished" in the results must mean what stopped the leasing: the project's own policy.
+        for key in ("min_risk", "min_votes", "max_votes"):
+            if key in project.adaptive:
+                params.setdefault(key, project.adaptive[key])
     try:
-        results, skills = available[method](project.kind, votes, dict(params or {}))
+        results, skills = available[method](project.kind, votes, params)
     except TypeError as exc:
         raise Invalid([{"loc": ["body", "params"], "msg": f"bad parameters for {method}: {exc}",
                         "type": "value_error"}]) from None

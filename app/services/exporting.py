@@ -21,7 +21,7 @@ from app.services import consolidate, projects
 from app.services.errors import Conflict, Invalid, NotFound
 
 FORMAT_OF_KIND = {"coco_a_actions": "cocoa", "coco_a_interactions": "cocoa", "pairwise_depth": "lsp_relative",
-                  "orientation": "co_lsp", "portrait_reorder": "cmdp"}
+                  "orientation": "co_lsp", "portrait_reorder": "cmdp", "keypoints": "coco_keypoints"}
 FORMATS = set(FORMAT_OF_KIND.values()) | {"votes"}
 
 
@@ -193,8 +193,70 @@ def _write_cmdp(session: Session, project: Project, run: Consolidation, out: Pat
     return counts, [project.id]
 
 
+def _write_coco_keypoints(session: Session, project: Project, run: Consolidation, out: Path):
+    """Persons with their merged parts; the file's `info.stopping` says how sure each one is, as
+    COCO's annotation records have no room for it (each keeps only its `keypoint_risk`)."""
+    from consolidation.part_clicks import PartClicks
+    from annotation_tasks.keypoints import KeypointsPayload
+
+    tasks = consolidate.task_payloads(session, project.id)
+    parsed = {task_id: KeypointsPayload.model_validate(tasks[task_id].payload) for task_id in tasks}
+    layouts = {(tuple(p.names()), tuple(p.limbs())) for p in parsed.values()}
+    if len(layouts) > 1:
+        raise Invalid("a coco_keypoints export needs one list of parts for the whole project; its tasks name "
+                      f"{len(layouts)} different ones")
+    names, skeleton = next(iter(layouts)) if layouts else ((), ())
+    # COCO ids are numbers: images without a COCO id are numbered after the largest one, by url.
+    image_of_url: dict[str, dict] = {}
+    for task_id in sorted(tasks):
+        image = tasks[task_id].payload["image"]
+        image_of_url.setdefault(image["url"], image)
+    numbered = [img["coco_image_id"] for img in image_of_url.values() if img.get("coco_image_id") is not None]
+    next_id = max(numbered, default=0) + 1
+    image_id_of: dict[str, int] = {}
+    for url in sorted(image_of_url):
+        image = image_of_url[url]
+        if image.get("coco_image_id") is not None:
+            image_id_of[url] = int(image["coco_image_id"])
+        else:
+            image_id_of[url], next_id = next_id, next_id + 1
+    images = {}
+    for url, image in image_of_url.items():
+        images.setdefault(image_id_of[url], {"id": image_id_of[url], "file_name": url, "width": image["width"],
+                                             "height": image["height"]})
+    persons, stopping = [], []
+    for task_id in sorted(tasks):
+        result = _result(run, task_id)
+        if result is None:
+            continue
+        payload = tasks[task_id].payload
+        override = run.results[str(task_id)].get("override") or {}
+        risk = result.get("risk")
+        if "keypoints" in override and "risk" not in override:
+            risk = None  # the crowd's risk says nothing about the author's points
+        person_id = int(payload.get("ann_id", task_id))
+        persons.append({"id": person_id, "image_id": image_id_of[payload["image"]["url"]],
+                        "keypoints": result["keypoints"], "bbox": list(payload["bbox"]),
+                        "segmentation": payload.get("segmentation") or [], "keypoint_risk": risk})
+        stopping.append({"id": person_id, "task_id": task_id, "n_votes": int(result.get("n_votes", 0)),
+                         "max_risk": result.get("max_risk") if risk is not None else None,
+                         "finished": bool(result.get("finished", False)), "author_corrected": bool(override)})
+    min_risk = float(run.params.get("min_risk", PartClicks().min_risk))
+    finished = sum(s["finished"] for s in stopping)
+    info = {"description": f"crowdset {project.name}", "method": run.method,  # no run id: same votes, same bytes
+            "stopping": {"min_risk": min_risk, "adaptive": project.adaptive, "persons_finished": finished,
+                         "persons_unfinished": len(stopping) - finished,
+                         "persons": sorted(stopping, key=lambda s: s["id"])}}
+    counts = exports.write_coco_keypoints(list(images.values()), persons, out, keypoint_names=names or
+                                          exports.coco_keypoints.COCO_KEYPOINT_NAMES,
+                                          skeleton=skeleton or exports.coco_keypoints.COCO_SKELETON, info=info)
+    counts.update({"persons_finished": finished, "persons_unfinished": len(stopping) - finished,
+                   "tasks_without_votes": len(tasks) - len(stopping)})
+    return counts, [project.id]
+
+
 WRITERS: dict[str, Callable] = {"cocoa": _write_cocoa, "lsp_relative": _write_lsp_relative, "co_lsp": _write_co_lsp,
-                                "cmdp": _write_cmdp}
+                                "cmdp": _write_cmdp, "coco_keypoints": _write_coco_keypoints}
 
 
 # -- the export rows ----------------------------------------------------------------------------------

@@ -4,7 +4,6 @@ from __future__ import annotations
 import pytest
 
 
-
 @pytest.fixture
 def servers(tmp_path):
     """Start `crowdset serve` processes on free ports; all are stopped at the end of the test."""

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from reliability.kinds import VALID
 
-EXAMPLES_PER_OPERATION = 30
+EXAMPLES_PER_OPERATION = 40
 BUDGET_SECONDS = 150
 
 
@@ -54,6 +54,10 @@ def test_no_generated_request_gets_a_5xx(make_service):
                 for name in case.path_parameters:
                     if name in known:
                         case.path_parameters[name] = known[name]
+            if use_known and isinstance(case.body, dict) and "kind" in case.body:
+                case.body["kind"] = "pairwise_depth"  # past the kind check, into the field validators
+            if use_known and isinstance(case.query, dict) and "worker_id" in case.query:
+                case.query["worker_id"] = "fuzz-worker"
             response = case.call(headers=headers)
             calls[label] += 1
             if response.status_code >= 500:
