@@ -89,6 +89,8 @@ def cmd_token_revoke(args) -> int:
     return 0
 
 
+CORE_COMMANDS = ("migrate", "serve", "token")
+
 # Commands contributed by the domain packages: each module exposes add_commands(subparsers). Only the
 # module of the command being run is imported, so that `crowdset serve` never loads torch.
 COMMAND_MODULES = {
@@ -135,8 +137,12 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("name")
     p.set_defaults(func=cmd_token_revoke)
 
-    wanted = COMMAND_MODULES.get(command) if command else None
-    modules = [wanted] if wanted else list(dict.fromkeys(COMMAND_MODULES.values()))
+    if command in CORE_COMMANDS:
+        modules = []
+    elif command in COMMAND_MODULES:
+        modules = [COMMAND_MODULES[command]]
+    else:  # --help or an unknown command: list everything
+        modules = list(dict.fromkeys(COMMAND_MODULES.values()))
     for module_name in modules:
         try:
             module = importlib.import_module(module_name)
@@ -152,10 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     from app.migrate import SchemaNotAtHead
 
     argv = sys.argv[1:] if argv is None else argv
-    parser = build_parser(argv[0] if argv and argv[0] in COMMAND_MODULES else None)
-    if argv and argv[0] not in COMMAND_MODULES and not argv[0].startswith("-") and argv[0] not in (
-            "migrate", "serve", "token"):
-        parser = build_parser()
+    parser = build_parser(argv[0] if argv else None)
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)

@@ -1,6 +1,7 @@
 """Engine and sessions. SQLite gets WAL and BEGIN IMMEDIATE so writers queue instead of failing."""
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 from sqlalchemy import Engine, create_engine, event
@@ -8,6 +9,7 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 SQLITE_BUSY_TIMEOUT_MS = 60_000
+_WRITE_LOCK_KEY = "crowdset_write_lock"
 
 
 def make_engine(database_url: str, **kwargs) -> Engine:
@@ -46,10 +48,41 @@ def _configure_sqlite(engine: Engine) -> None:
         cursor.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
         cursor.close()
 
+    # Within one process, writers queue on a lock instead of in SQLite's busy handler: the handler sleeps
+    # in growing steps and wakes late, which turned a few ms of waiting into seconds of tail latency.
+    # Between processes the busy timeout still arbitrates. The lock is released as COMMIT/ROLLBACK is
+    # issued, so a next writer waits at most one first busy-handler step for it to finish.
+    write_lock = threading.Lock()
+
+    def release(info: dict) -> None:
+        if info.pop(_WRITE_LOCK_KEY, False):
+            write_lock.release()
+
     @event.listens_for(engine, "begin")
     def _on_begin(conn):
         mode = conn.get_execution_options().get("sqlite_begin", "IMMEDIATE")
-        conn.exec_driver_sql(f"BEGIN {mode}")
+        info = conn.connection.info
+        if mode == "IMMEDIATE" and not info.get(_WRITE_LOCK_KEY):
+            if not write_lock.acquire(timeout=SQLITE_BUSY_TIMEOUT_MS / 1000):
+                raise TimeoutError("the database is busy: no write slot within the busy timeout")
+            info[_WRITE_LOCK_KEY] = True
+        try:
+            conn.exec_driver_sql(f"BEGIN {mode}")
+        except BaseException:
+            release(info)
+            raise
+
+    @event.listens_for(engine, "commit")
+    def _on_commit(conn):
+        release(conn.connection.info)
+
+    @event.listens_for(engine, "rollback")
+    def _on_rollback(conn):
+        release(conn.connection.info)
+
+    @event.listens_for(engine.pool, "checkin")
+    def _on_checkin(_dbapi_conn, record):
+        release(record.info)  # a connection given back mid-transaction must not keep the lock
 
 
 def is_sqlite(engine: Engine) -> bool:

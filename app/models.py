@@ -5,6 +5,7 @@ from datetime import datetime
 from typing import Any
 
 from sqlalchemy import (
+    text,
     Boolean,
     ForeignKey,
     Index,
@@ -70,6 +71,9 @@ class Task(Base):
     __table_args__ = (
         UniqueConstraint("project_id", "external_id", name="uq_tasks_project_external"),
         Index("ix_tasks_project_status", "project_id", "status", "id"),
+        # The lease's candidate query walks these in its ORDER BY and stops after a few rows.
+        Index("ix_tasks_lease_order", "project_id", "status", text("answers_count DESC"), "id"),
+        Index("ix_tasks_lease_order_gold", "project_id", "status", "is_gold", text("answers_count DESC"), "id"),
     )
     id: Mapped[int] = mapped_column(primary_key=True)
     project_id: Mapped[int] = mapped_column(ForeignKey("projects.id"))

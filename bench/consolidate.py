@@ -114,7 +114,7 @@ def run_one(python: Path | str, impl: str, method: str, spec: str, timeout: floa
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
     except subprocess.TimeoutExpired:
-        return {"error": f"timed out after {timeout:.0f} s"}
+        return {"error": f"timed out after {timeout:.0f} s", "timeout": timeout}
     if proc.returncode != 0:
         return {"error": (proc.stderr.strip().splitlines() or ["failed"])[-1]}
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -218,7 +218,11 @@ def _cells(res):
 
 
 def _speedup(ours, ck):
-    if not ours or not ck or "error" in ours or "error" in ck:
+    if not ours or not ck or "error" in ours:
+        return "-"
+    if "timeout" in ck:  # crowd-kit ran out of time: its time is at least the limit
+        return f">{ck['timeout'] / max(ours['seconds'], 1e-9):.0f}x"
+    if "error" in ck:
         return "-"
     return f"{ck['seconds'] / max(ours['seconds'], 1e-9):.1f}x"
 

@@ -7,7 +7,6 @@ import numpy as np
 from scipy import sparse
 
 from consolidation._encoding import Votes, encode_ids, encode_votes
-from consolidation.majority_vote import vote_counts
 
 
 # Rows per E-step block: a block's (K, rows) scores stay in L2 cache (1.3 MB at K = 5, float32),
@@ -74,7 +73,7 @@ def _load_kernels():
         csr_matvec(2, 2, indptr, indices, data, x, y)
         y2 = np.zeros(4, np.float32)
         csc_matvecs(2, 2, 2, indptr, indices, data, np.arange(4, dtype=np.float32), y2)
-        if y.tolist() == [3.5, 2.5] and y2.tolist() == [0.0, 1.0, 6.0, 8.0]:
+        if y.tolist() == [3.5, 2.5] and y2.tolist() == [0.0, 1.0, 2.0, 4.0]:
             return csr_matvec, csc_matvecs
     except Exception:  # pragma: no cover - depends on the installed scipy
         pass
@@ -94,15 +93,15 @@ class TaskVoteMatrix:
     loop in scipy's C code, one pass over the block's votes; nothing is allocated per iteration.
     """
 
-    def __init__(self, votes: Votes, dtype=_EM_DTYPE, block_tasks: int | None = None, kernels=_KERNELS):
-        self.dtype = np.dtype(dtype)
+    def __init__(self, votes: Votes, dtype=None, block_tasks: int | None = None, kernels="auto"):
+        self.dtype = np.dtype(dtype or _EM_DTYPE)
         self.n_classes = k = votes.n_classes
         self.n_tasks = votes.n_tasks
         self.matrix = vote_matrix(votes, self.dtype)
         self.matrix_t = self.matrix.T
         self.n_groups = self.matrix.shape[1]
         self.block_tasks = block_tasks = block_tasks or _BLOCK_TASKS
-        self.kernels = kernels
+        self.kernels = _KERNELS if isinstance(kernels, str) and kernels == "auto" else kernels
         m, indptr = self.matrix, self.matrix.indptr
         # (start, stop, indptr, indices, data) of each block of tasks; indices and data are views.
         self.blocks = []
@@ -134,13 +133,18 @@ class TaskVoteMatrix:
         the log normalisers (before pinning), the posteriors summed over tasks (after pinning)
         and, with `next_soft`, the soft counts of `out` for the next M step (else None).
         """
-        k = self.n_classes
-        table = np.ascontiguousarray(np.asarray(log_obs).T, dtype=self.dtype)  # (K, n_groups)
+        k, kernels = self.n_classes, self.kernels
+        if kernels is not None:
+            table = np.ascontiguousarray(np.asarray(log_obs).T, dtype=self.dtype)  # (K, n_groups)
+        else:
+            table = np.ascontiguousarray(log_obs, dtype=self.dtype)
         prior = np.asarray(log_prior, dtype=np.float64)
         gold_rows, gold_labels = gold if gold is not None else (np.empty(0, np.intp), np.empty(0, np.intp))
         order = np.argsort(gold_rows, kind="stable")
         gold_rows, gold_labels = gold_rows[order], gold_labels[order]
-        fused = self.kernels is not None and next_soft
+        fused = kernels is not None and next_soft
+        if fused and (out.dtype != self.dtype or not out.flags.c_contiguous):
+            raise ValueError(f"out must be a C-contiguous {self.dtype} array, got {out.dtype}")
         if fused:
             soft = self._soft
             soft.fill(0)
@@ -148,14 +152,13 @@ class TaskVoteMatrix:
         for start, stop, indptr, indices, data in self.blocks:
             n = stop - start
             scores, peak, total = self._scores[:, :n], self._peak[:n], self._total[:n]
-            if self.kernels is not None:
-                csr_matvec = self.kernels[0]
-                for c in range(k):
+            if kernels is not None:
+                for c in range(k):  # scores[c] = prior[c] + block @ table[c]
                     scores[c].fill(prior[c])
-                    csr_matvec(n, self.n_groups, indptr, indices, data, table[c], scores[c])
+                    kernels[0](n, self.n_groups, indptr, indices, data, table[c], scores[c])
             else:
                 block = sparse.csr_matrix((data, indices, indptr), shape=(n, self.n_groups))
-                np.add(block @ table.T, prior.astype(self.dtype), out=scores.T)
+                np.add(block @ table, prior.astype(self.dtype), out=scores.T)
             _softmax_rows(scores, peak, total)
             loglik += float(total.sum(dtype=np.float64))
             lo, hi = np.searchsorted(gold_rows, (start, stop))
@@ -165,8 +168,8 @@ class TaskVoteMatrix:
             class_totals += scores.sum(axis=1, dtype=np.float64)
             block_out = out[start:stop]
             block_out[...] = scores.T
-            if fused:
-                self.kernels[1](self.n_groups, n, k, indptr, indices, data, block_out.reshape(-1), soft.reshape(-1))
+            if fused:  # soft += block.T @ block_out, while both are in cache
+                kernels[1](self.n_groups, n, k, indptr, indices, data, block_out.reshape(-1), soft.reshape(-1))
         if not next_soft:
             return loglik, class_totals, None
         return loglik, class_totals, soft.astype(np.float64) if fused else self.soft_counts(out)

@@ -5,8 +5,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from consolidation._encoding import Votes, _as_1d
-from consolidation.dawid_skene import normalise_log, vote_matrix
+from consolidation._encoding import Votes, _as_1d, encode_ids
+from consolidation.dawid_skene import TaskVoteMatrix, normalise_log
 
 
 class OnlineMulticlass:
@@ -90,27 +90,32 @@ class OnlineMulticlass:
         self._proba: np.ndarray | None = None
 
     def _codes(self, values, index: dict, name: str, grow: bool = True) -> np.ndarray:
-        arr = _as_1d(values, name).tolist()
-        out = np.empty(len(arr), np.intp)
-        for i, v in enumerate(arr):
+        """Codes of `values` in `index`; unseen ids get new codes in order of first appearance."""
+        uniques, codes = encode_ids(values, name)
+        first = np.full(len(uniques), len(codes))
+        np.minimum.at(first, codes, np.arange(len(codes)))
+        unique_values = uniques.tolist()
+        mapped = np.empty(len(uniques), np.intp)
+        for u in np.argsort(first, kind="stable").tolist():
+            v = unique_values[u]
             code = index.get(v)
             if code is None:
                 if not grow:
                     raise ValueError(f"label {v!r} is not one of classes {list(index)}")
                 code = index[v] = len(index)
-            out[i] = code
-        return out
+            mapped[u] = code
+        return mapped[codes]
 
     def _add_and_refit(self, tasks, workers, labels, n_iter: int) -> "OnlineMulticlass":
-        t_list, w_list, y_list = (list(tasks), list(workers), list(labels))
-        if not (len(t_list) == len(w_list) == len(y_list)):
+        tasks, workers, labels = (_as_1d(v, name) for v, name in ((tasks, "tasks"), (workers, "workers"), (labels, "labels")))
+        if not (len(tasks) == len(workers) == len(labels)):
             raise ValueError(
                 f"tasks, workers and labels must have the same length, got "
-                f"{len(t_list)}, {len(w_list)}, {len(y_list)}"
+                f"{len(tasks)}, {len(workers)}, {len(labels)}"
             )
-        y_new = self._codes(y_list, self._class_index, "labels", grow=self.classes is None)
-        t_new = self._codes(t_list, self._task_index, "tasks")
-        w_new = self._codes(w_list, self._worker_index, "workers")
+        y_new = self._codes(labels, self._class_index, "labels", grow=self.classes is None)
+        t_new = self._codes(tasks, self._task_index, "tasks")
+        w_new = self._codes(workers, self._worker_index, "workers")
         self._t = np.concatenate([self._t, t_new])
         self._w = np.concatenate([self._w, w_new])
         self._y = np.concatenate([self._y, y_new])
@@ -132,22 +137,26 @@ class OnlineMulticlass:
     def _em(self, n_iter: int) -> None:
         votes = self._votes()
         n_tasks, k = votes.n_tasks, votes.n_classes
-        matrix = vote_matrix(votes)
-        matrix_t = matrix.T.tocsr()
-        counts = np.bincount(votes.t * k + votes.y, minlength=n_tasks * k).reshape(n_tasks, k)
+        # float64: `risk_ = 1 - max P` feeds the stopping rule, and float32 would leave it
+        # only ~1e-7 of absolute precision.
+        matrix = TaskVoteMatrix(votes, dtype=np.float64)
+        proba = np.empty((n_tasks, k))
         if self._proba is not None and self._proba.shape[1] == k and hasattr(self, "log_obs_"):
             # Warm start: score every task (old and new) with the current worker records.
             log_obs = self._log_obs_for(votes.n_workers)
-            proba, _ = normalise_log(np.asarray(matrix @ _by_vote(log_obs)) + self.log_prior_)
+            _, class_totals, by_vote = matrix.posterior(_by_vote(log_obs), self.log_prior_, out=proba, next_soft=True)
         else:
-            proba = (counts + 1.0 / k) / (counts.sum(axis=1, keepdims=True) + 1.0)
+            counts = matrix.label_counts()
+            proba[:] = (counts + 1.0 / k) / (counts.sum(axis=1, keepdims=True) + 1.0)
+            class_totals, by_vote = proba.sum(axis=0), matrix.soft_counts(proba)
         previous = None
-        for _ in range(max(n_iter, 1)):
-            soft = np.asarray(matrix_t @ proba).reshape(votes.n_workers, k, k).transpose(0, 2, 1)
-            self._m_step(soft, proba)
-            log_post = np.asarray(matrix @ _by_vote(self.log_obs_)) + self.log_prior_
-            proba, norm = normalise_log(log_post)
-            loss = float(norm.sum() / len(votes.t))
+        for i in range(max(n_iter, 1)):
+            soft = by_vote.reshape(votes.n_workers, k, k).transpose(0, 2, 1)
+            self._m_step(soft, class_totals)
+            loglik, class_totals, by_vote = matrix.posterior(
+                _by_vote(self.log_obs_), self.log_prior_, out=proba, next_soft=i < n_iter - 1
+            )
+            loss = loglik / len(votes.t)
             if previous is not None and abs(loss - previous) < self.tol:
                 break
             previous = loss
@@ -172,14 +181,15 @@ class OnlineMulticlass:
         np.fill_diagonal(base, self.prior_accuracy)
         return base
 
-    def _m_step(self, soft: np.ndarray, proba: np.ndarray) -> None:
-        """`soft[w, true, observed]` expected counts -> pooled prior and per-worker log confusions."""
+    def _m_step(self, soft: np.ndarray, class_totals: np.ndarray) -> None:
+        """`soft[w, true, observed]` expected counts, `class_totals` the posteriors summed over
+        tasks -> pooled prior and per-worker log confusions."""
         k = soft.shape[1]
         pooled = soft.sum(axis=0) + self.pooled_strength * self._base_belief(k)
         pooled /= pooled.sum(axis=1, keepdims=True)
         per_worker = soft + self.prior_strength * pooled
         per_worker /= per_worker.sum(axis=2, keepdims=True)
-        class_totals = proba.sum(axis=0) + 1.0
+        class_totals = class_totals + 1.0
         self.pooled_ = pooled
         self.log_pooled_ = np.log(pooled)
         self.log_obs_ = np.log(per_worker)
@@ -308,6 +318,8 @@ class OnlineBinary(OnlineMulticlass):
         if index is self._class_index:
             arr = _as_1d(values, name)
             if arr.dtype.kind == "b":
+                return arr.astype(np.intp)
+            if arr.dtype.kind in "iu" and ((arr == 0) | (arr == 1)).all():
                 return arr.astype(np.intp)
             bad = [v for v in arr.tolist() if v not in (0, 1) or isinstance(v, str)]
             if bad:

@@ -10,12 +10,17 @@ import hashlib
 import heapq
 import json
 import os
+import pickle
 import tempfile
 from contextlib import contextmanager
+from operator import itemgetter
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
 
-DEFAULT_CHUNK = 100_000
+DEFAULT_CHUNK = 100_000  # records per sort chunk at most
+DEFAULT_CHUNK_BYTES = 32 << 20  # estimated bytes per sort chunk at most
+ITEM_OVERHEAD = 400  # bytes a sorted item costs in memory besides its text (tuples, key, headers)
+SPILL_BATCH = 1_000  # items per pickle in a spill file
 
 
 def dumps(value: Any) -> str:
@@ -76,71 +81,103 @@ def sort_tag(value: Any) -> list:
     return [2, str(value)]
 
 
-class SortedRecords:
-    """Records sorted by `key(record) + [canonical JSON]` (a total order, so equal inputs in any
-    order give equal outputs); iterable several times. Records must be JSON-native."""
+class SortedItems:
+    """Items in key order (`item[0]`), from memory or merged lazily from the spilled chunks;
+    iterable several times while the context is open."""
 
-    def __init__(self, directory: Path, in_memory: list | None, path: Path | None, count: int):
-        self._dir = directory
+    def __init__(self, in_memory: list | None, spills: list[Path], count: int):
         self._items = in_memory
-        self._path = path
+        self._spills = spills
         self.count = count
 
-    def __iter__(self) -> Iterator[Any]:
+    def __iter__(self) -> Iterator[tuple]:
         if self._items is not None:
-            yield from self._items
+            return iter(self._items)
+        return heapq.merge(*(_read_spill(p) for p in self._spills), key=itemgetter(0))
+
+
+def _read_spill(path: Path) -> Iterator[tuple]:
+    with open(path, "rb") as fh:
+        while True:
+            try:
+                batch = pickle.load(fh)
+            except EOFError:
+                return
+            yield from batch
+
+
+@contextmanager
+def sorted_items(
+    items: Iterable[tuple], chunk_size: int | None = DEFAULT_CHUNK, chunk_bytes: int = DEFAULT_CHUNK_BYTES
+) -> Iterator[SortedItems]:
+    """Sort `(key, text, ...)` tuples by key with bounded memory: a chunk is spilled once it holds
+    `chunk_size` items or its estimated size (`len(text)` plus a fixed overhead per item) reaches
+    `chunk_bytes`, so that a few large records (whole images) cost as much as many small ones."""
+    with tempfile.TemporaryDirectory(prefix="crowdset-sort-") as tmp:
+        tmpdir = Path(tmp)
+        chunk: list[tuple] = []
+        spills: list[Path] = []
+        count = size = 0
+        limit = chunk_size if chunk_size is not None else -1
+        by_key = itemgetter(0)
+
+        def spill() -> None:
+            chunk.sort(key=by_key)
+            path = tmpdir / f"chunk{len(spills):05d}.pickle"
+            with open(path, "wb") as fh:
+                # One dump per batch: a single Pickler would memoise (keep) every item of the chunk.
+                for start in range(0, len(chunk), SPILL_BATCH):
+                    pickle.dump(chunk[start:start + SPILL_BATCH], fh, pickle.HIGHEST_PROTOCOL)
+            spills.append(path)
+            chunk.clear()
+
+        for item in items:
+            chunk.append(item)
+            count += 1
+            size += len(item[1]) + ITEM_OVERHEAD
+            if size >= chunk_bytes or len(chunk) == limit:
+                spill()
+                size = 0
+        if not spills:
+            chunk.sort(key=by_key)
+            yield SortedItems(chunk, [], count)
             return
-        with open(self._path, encoding="utf-8") as fh:
-            for line in fh:
-                yield json.loads(line)
+        if chunk:
+            spill()
+        yield SortedItems(None, spills, count)
+
+
+class SortedRecords:
+    """Records sorted by `key(record) + [canonical JSON]` (a total order, so equal inputs in any
+    order give equal outputs); iterable several times. Records are read back from their canonical
+    JSON, so what is sorted (and yielded) is what a JSON file of them holds."""
+
+    def __init__(self, items: SortedItems):
+        self._items = items
+        self.count = items.count
+
+    def __iter__(self) -> Iterator[Any]:
+        loads = json.loads
+        for item in self._items:
+            yield loads(item[1])
 
 
 @contextmanager
 def sorted_records(
-    records: Iterable[Any], key: Callable[[Any], list], chunk_size: int = DEFAULT_CHUNK
+    records: Iterable[Any],
+    key: Callable[[Any], list],
+    chunk_size: int | None = DEFAULT_CHUNK,
+    chunk_bytes: int = DEFAULT_CHUNK_BYTES,
 ) -> Iterator[SortedRecords]:
-    with tempfile.TemporaryDirectory(prefix="crowdset-sort-") as tmp:
-        tmpdir = Path(tmp)
-        chunk: list[tuple[list, str]] = []
-        spills: list[Path] = []
-        count = 0
-
-        def spill() -> None:
-            chunk.sort()
-            path = tmpdir / f"chunk{len(spills):05d}.jsonl"
-            with open(path, "w", encoding="utf-8") as fh:
-                for k, line in chunk:
-                    fh.write(json.dumps([k, line]) + "\n")
-            spills.append(path)
-            chunk.clear()
-
+    def keyed() -> Iterator[tuple]:
+        loads = json.loads
         for record in records:
             line = dumps(record)
-            # The record goes through JSON once so that what is sorted is what will be read back.
-            chunk.append((key(json.loads(line)) + [line], line))
-            count += 1
-            if len(chunk) >= chunk_size:
-                spill()
-        if not spills:
-            chunk.sort()
-            yield SortedRecords(tmpdir, [json.loads(line) for _, line in chunk], None, count)
-            return
-        if chunk:
-            spill()
+            # The key is computed on the record as read back, so that what is sorted is what is yielded.
+            yield (*key(loads(line)), line), line
 
-        def read(path: Path) -> Iterator[tuple[list, str]]:
-            with open(path, encoding="utf-8") as fh:
-                for row in fh:
-                    k, line = json.loads(row)
-                    yield k, line
-
-        merged = tmpdir / "merged.jsonl"
-        with open(merged, "w", encoding="utf-8") as out:
-            for _, line in heapq.merge(*(read(p) for p in spills)):
-                out.write(line + "\n")
-        for p in spills:
-            p.unlink()
-        yield SortedRecords(tmpdir, None, merged, count)
+    with sorted_items(keyed(), chunk_size, chunk_bytes) as items:
+        yield SortedRecords(items)
 
 
 def sha256_file(path: Path) -> str:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+import shutil
 import zipfile
 from pathlib import Path
 from typing import Any, Iterable
@@ -15,6 +16,7 @@ from typing import Any, Iterable
 from exports._io import sha256_file, write_json
 
 MANIFEST = "manifest.json"
+COPY_BLOCK = 1 << 20
 FORMAT_VERSIONS: dict[str, str] = {
     "cocoa": "1.0", "lsp_relative": "1.0", "co_lsp": "1.0", "cmdp": "1.0", "votes": "1.0", "coco_keypoints": "1.0",
 }
@@ -81,5 +83,9 @@ def zip_export(directory: str | Path, zip_path: str | Path) -> Path:
                 info = zipfile.ZipInfo(p.relative_to(directory).as_posix(), date_time=(1980, 1, 1, 0, 0, 0))
                 info.compress_type = zipfile.ZIP_DEFLATED
                 info.external_attr = 0o644 << 16
-                zf.writestr(info, p.read_bytes())
+                # What `writestr(info, p.read_bytes())` writes, in blocks: the size is known up front
+                # so the local header (zip64 or not) is the same.
+                info.file_size = p.stat().st_size
+                with open(p, "rb") as src, zf.open(info, "w") as dst:
+                    shutil.copyfileobj(src, dst, COPY_BLOCK)
     return zip_path

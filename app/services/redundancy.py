@@ -6,14 +6,16 @@ from sqlalchemy.orm import Session
 from app.models import Project, Task
 
 
-def update_task_requirement(session: Session, project: Project, task: Task) -> None:
-    """Called in the answer's transaction, after `task.answers_count` counts the new answer."""
-    if task.answers_count < task.required_answers:
-        return
-    if project.adaptive:
+def next_state(session: Session, project_id: int, task_id: int, answers_count: int, required: int,
+               adaptive: bool) -> tuple[str, int]:
+    """(status, required answers) of a task that now counts `answers_count` answers, the new one included.
+
+    Called in the answer's transaction, after the answer row is written."""
+    if answers_count < required:
+        return "open", required
+    if adaptive:
         from app.services.adaptive import needs_more_votes
 
-        if needs_more_votes(session, project, task):
-            task.required_answers = task.answers_count + 1
-            return
-    task.status = "complete"
+        if needs_more_votes(session, session.get(Project, project_id), session.get(Task, task_id)):
+            return "open", answers_count + 1
+    return "complete", required

@@ -51,128 +51,143 @@ class SubmitResult:
     project_id: int | None = None
 
 
+# The two hot paths (lease, answer) run as SQLAlchemy Core statements on the session's connection: the
+# ORM's identity map and unit of work cost more than the SQL itself at hundreds of requests per second.
+TASKS, ASSIGNMENTS, PROJECTS = Task.__table__, Assignment.__table__, Project.__table__
+WORKERS, ANSWERS = Worker.__table__, Answer.__table__
+
+
+def _is_postgres(session: Session) -> bool:
+    return session.get_bind().dialect.name == "postgresql"
+
+
 def _for_update(stmt, session: Session, skip_locked: bool = False):
-    if session.get_bind().dialect.name == "postgresql":
+    if _is_postgres(session):
         return stmt.with_for_update(skip_locked=skip_locked)
     return stmt
 
 
-def get_or_create_worker(session: Session, source: str, external_id: str, now: datetime) -> Worker:
+def _worker_row(session: Session, source: str, external_id: str, now: datetime):
+    """(id, blocked, flagged) of a worker, created on first sight."""
     if not external_id or len(external_id) > 200:
         raise Invalid("worker_id must be 1 to 200 characters")
-    dialect = session.get_bind().dialect.name
-    insert = pg_insert if dialect == "postgresql" else sqlite_insert
-    session.execute(
-        insert(Worker)
+    conn = session.connection()
+    query = select(WORKERS.c.id, WORKERS.c.blocked, WORKERS.c.flagged).where(
+        WORKERS.c.source == source, WORKERS.c.external_id == external_id)
+    found = conn.execute(query).first()
+    if found is not None:  # the common case: one indexed read, no write
+        return found
+    insert = pg_insert if _is_postgres(session) else sqlite_insert
+    conn.execute(
+        insert(WORKERS)
         .values(source=source, external_id=external_id, blocked=False, flagged=False, skill={}, created_at=now)
         .on_conflict_do_nothing(index_elements=["source", "external_id"])
     )
-    return session.scalars(
-        select(Worker).where(Worker.source == source, Worker.external_id == external_id)
-    ).one()
+    return conn.execute(query).one()
+
+
+def get_or_create_worker(session: Session, source: str, external_id: str, now: datetime) -> Worker:
+    return session.get(Worker, _worker_row(session, source, external_id, now).id)
 
 
 def used_slots(session: Session, task_id: int, now: datetime, exclude_assignment: str | None = None) -> int:
     """Active leases plus counted answers of a task, read fresh (never from the identity map)."""
-    cond = [
-        Assignment.task_id == task_id,
-        or_(Assignment.status.in_(COUNTED), and_(Assignment.status == "leased", Assignment.expires_at > now)),
-    ]
+    a = ASSIGNMENTS.c
+    cond = [a.task_id == task_id, or_(a.status.in_(COUNTED), and_(a.status == "leased", a.expires_at > now))]
     if exclude_assignment is not None:
-        cond.append(Assignment.id != exclude_assignment)
-    return session.scalar(select(func.count()).select_from(Assignment).where(*cond)) or 0
+        cond.append(a.id != exclude_assignment)
+    return session.connection().execute(select(func.count()).select_from(ASSIGNMENTS).where(*cond)).scalar() or 0
 
 
 def _active_leases_subquery(now: datetime):
+    a = ASSIGNMENTS.c
     return (
-        select(func.count())
-        .select_from(Assignment)
-        .where(Assignment.task_id == Task.id, Assignment.status == "leased", Assignment.expires_at > now)
-        .correlate(Task)
-        .scalar_subquery()
+        select(func.count()).select_from(ASSIGNMENTS)
+        .where(a.task_id == TASKS.c.id, a.status == "leased", a.expires_at > now)
+        .correlate(TASKS).scalar_subquery()
     )
 
 
 def lease_next(session: Session, project_id: int, source: str, external_id: str, now: datetime,
                rng: random.Random | None = None) -> Lease | None:
     """Lease the next task of a project to a worker, or None when nothing is left for them."""
-    project = session.get(Project, project_id)
+    conn = session.connection()
+    project = conn.execute(select(PROJECTS.c.kind, PROJECTS.c.lease_seconds, PROJECTS.c.status, PROJECTS.c.config)
+                           .where(PROJECTS.c.id == project_id)).first()
     if project is None:
         raise NotFound(f"project {project_id} not found")
-    worker = get_or_create_worker(session, source, external_id, now)
+    worker = _worker_row(session, source, external_id, now)
     if worker.blocked:
+        session.commit()
         raise Forbidden(f"worker {external_id!r} is blocked from this service")
     if project.status != "active":
         session.commit()
         return None
+    t, a = TASKS.c, ASSIGNMENTS.c
 
     # A worker who reloads the page resumes the lease they hold instead of taking a second slot.
-    held = session.scalars(
-        select(Assignment).where(
-            Assignment.project_id == project_id, Assignment.worker_id == worker.id,
-            Assignment.status == "leased", Assignment.expires_at > now,
-        ).order_by(Assignment.leased_at).limit(1)
+    held = conn.execute(
+        select(a.id, a.task_id, a.expires_at, t.payload, t.external_id).join(TASKS, t.id == a.task_id)
+        .where(a.project_id == project_id, a.worker_id == worker.id, a.status == "leased", a.expires_at > now)
+        .order_by(a.leased_at).limit(1)
     ).first()
     if held is not None:
         token = new_submit_token()
-        held.submit_token_hash = hash_token(token)
-        task = session.get(Task, held.task_id)
+        conn.execute(update(ASSIGNMENTS).where(a.id == held.id).values(submit_token_hash=hash_token(token)))
         session.commit()
-        return Lease(held.id, token, held.expires_at, task.id, project.kind, task.payload, project_id,
-                     task.external_id)
+        return Lease(held.id, token, held.expires_at, held.task_id, project.kind, held.payload, project_id,
+                     held.external_id)
 
     gold_rate = float((project.config or {}).get("gold_rate", 0) or 0)
     prefer_gold = gold_rate > 0 and (rng or random).random() < gold_rate
-    orders = ([Task.is_gold.desc()] if prefer_gold else [Task.is_gold.asc()] if gold_rate > 0 else [])
-    orders += [Task.answers_count.desc(), Task.id]
+    orders = ([t.is_gold.desc()] if prefer_gold else [t.is_gold.asc()] if gold_rate > 0 else [])
+    orders += [t.answers_count.desc(), t.id]
+    # On SQLite the whole lease runs alone (BEGIN IMMEDIATE): the candidate query is already exact. On
+    # PostgreSQL the locked rows are counted again with a fresh snapshot.
+    recount = _is_postgres(session)
 
     skip: set[int] = set()
     for attempt in range(MAX_LEASE_ROUNDS):
-        mine = exists().where(Assignment.task_id == Task.id, Assignment.worker_id == worker.id)
+        mine = exists().where(a.task_id == t.id, a.worker_id == worker.id)
         stmt = (
-            select(Task.id, Task.required_answers)
-            .where(
-                Task.project_id == project_id, Task.status == "open", ~mine,
-                Task.answers_count + _active_leases_subquery(now) < Task.required_answers,
-            )
+            select(t.id, t.required_answers, t.payload, t.external_id)
+            .where(t.project_id == project_id, t.status == "open", ~mine,
+                   t.answers_count + _active_leases_subquery(now) < t.required_answers)
             .order_by(*orders)
             .limit(CANDIDATES_PER_ROUND)
         )
         if skip:
-            stmt = stmt.where(Task.id.not_in(skip))
-        rows = session.execute(_for_update(stmt, session, skip_locked=True)).all()
-        for task_id, required in rows:
-            # The lock is held now: count again with a fresh snapshot.
-            if used_slots(session, task_id, now) >= required:
+            stmt = stmt.where(t.id.not_in(skip))
+        rows = conn.execute(_for_update(stmt, session, skip_locked=True)).all()
+        for task_id, required, payload, task_external_id in rows:
+            if recount and used_slots(session, task_id, now) >= required:
                 skip.add(task_id)
                 continue
             token = new_submit_token()
-            assignment = Assignment(
-                id=new_assignment_id(), project_id=project_id, task_id=task_id, worker_id=worker.id,
-                status="leased", submit_token_hash=hash_token(token), leased_at=now,
-                expires_at=now + timedelta(seconds=project.lease_seconds),
-            )
-            # An expired or returned assignment of this worker on this task never comes back.
-            session.add(assignment)
+            assignment_id = new_assignment_id()
+            expires_at = now + timedelta(seconds=project.lease_seconds)
             try:
-                session.flush()
+                # An expired or returned assignment of this worker on this task never comes back.
+                conn.execute(ASSIGNMENTS.insert().values(
+                    id=assignment_id, project_id=project_id, task_id=task_id, worker_id=worker.id, status="leased",
+                    submit_token_hash=hash_token(token), leased_at=now, expires_at=expires_at))
             except IntegrityError:
                 # The same worker leased this task from another request at the same moment.
                 session.rollback()
                 return lease_next(session, project_id, source, external_id, now, rng)
-            task = session.get(Task, task_id)
             session.commit()
-            return Lease(assignment.id, token, assignment.expires_at, task_id, project.kind, task.payload,
-                         project_id, task.external_id)
+            return Lease(assignment_id, token, expires_at, task_id, project.kind, payload, project_id,
+                         task_external_id)
         if len(rows) == CANDIDATES_PER_ROUND:
             continue  # every candidate of this round was full; look further
         # Nothing unlocked is left. Tasks locked by other leases in flight may still have a slot once those
         # commit: only answer "nothing left" when no eligible task exists at all.
         session.commit()
-        if session.execute(stmt.limit(1)).first() is None:
+        if session.connection().execute(stmt.limit(1)).first() is None:
             session.commit()
             return None
         session.commit()
+        conn = session.connection()
         time.sleep(min(0.002 * (attempt + 1), 0.05))
     raise Conflict("the service is busy: try again")
 
@@ -207,54 +222,67 @@ def validate_answer(kind_name: str, payload: dict, answer: Any) -> dict:
 def submit_answer(session: Session, assignment_id: str, submit_token: str, answer: Any,
                   client_submission_id: str | None, active_ms: int | None, now: datetime,
                   min_seconds_on_task: float = 0.0) -> SubmitResult:
-    assignment = _load_assignment(session, assignment_id, submit_token)
-    receipt = receipt_for(assignment.id, assignment.submit_token_hash)
-    if assignment.status in ("submitted", "approved", "rejected"):
-        stored = assignment.answer
+    if len(assignment_id) > 64:
+        raise NotFound("assignment not found")
+    conn = session.connection()
+    a, t, w = ASSIGNMENTS.c, TASKS.c, WORKERS.c
+    row = conn.execute(
+        select(a.id, a.status, a.submit_token_hash, a.task_id, a.worker_id, a.project_id, a.leased_at, a.expires_at,
+               w.blocked, w.flagged).join(WORKERS, w.id == a.worker_id).where(a.id == assignment_id)
+    ).first()
+    if row is None:
+        raise NotFound(f"assignment {assignment_id} not found")
+    if not submit_token or not token_matches(submit_token, row.submit_token_hash):
+        raise Forbidden("submit_token does not belong to this assignment")
+    receipt = receipt_for(row.id, row.submit_token_hash)
+    if row.status in ("submitted", "approved", "rejected"):
+        stored = conn.execute(select(ANSWERS.c.client_submission_id, t.status).join(TASKS, t.id == ANSWERS.c.task_id)
+                              .where(ANSWERS.c.assignment_id == row.id)).first()
         if stored is not None and client_submission_id and stored.client_submission_id == client_submission_id:
             session.commit()
-            task = session.get(Task, assignment.task_id)
-            return SubmitResult("submitted", receipt, task.status == "complete", duplicate=True,
-                                project_id=assignment.project_id)
+            return SubmitResult("submitted", receipt, stored.status == "complete", duplicate=True,
+                                project_id=row.project_id)
         raise Conflict("this assignment was already answered")
-    if assignment.status == "returned":
+    if row.status == "returned":
         raise Conflict("this assignment was returned; lease a new task")
-    worker = session.get(Worker, assignment.worker_id)
-    if worker.blocked:
+    if row.blocked:
         raise Forbidden("this worker is blocked from this service")
 
-    task = session.scalars(_for_update(select(Task).where(Task.id == assignment.task_id), session)).one()
-    project = session.get(Project, assignment.project_id)
+    task = conn.execute(_for_update(
+        select(t.id, t.payload, t.status, t.required_answers, t.answers_count, t.is_gold).where(t.id == row.task_id),
+        session)).one()
+    project = conn.execute(select(PROJECTS.c.kind, PROJECTS.c.adaptive).where(PROJECTS.c.id == row.project_id)).one()
     stored_answer = validate_answer(project.kind, task.payload, answer)
 
-    if assignment.status == "expired" or assignment.expires_at <= now:
+    if row.status == "expired" or row.expires_at <= now:
         # A late answer keeps its slot only if nobody took the slot meanwhile.
-        if task.status != "open" or used_slots(session, task.id, now, exclude_assignment=assignment.id) \
+        if task.status != "open" or used_slots(session, task.id, now, exclude_assignment=row.id) \
                 + 1 > task.required_answers:
-            assignment.status = "expired"
+            conn.execute(update(ASSIGNMENTS).where(a.id == row.id).values(status="expired"))
             session.commit()
             raise Conflict("the lease expired and its slot was given to another worker")
 
     flagged_fast = bool(min_seconds_on_task and active_ms is not None and active_ms < min_seconds_on_task * 1000)
-    session.add(Answer(
-        assignment_id=assignment.id, project_id=assignment.project_id, task_id=task.id,
-        worker_id=assignment.worker_id, answer=stored_answer, client_submission_id=client_submission_id,
-        started_at=assignment.leased_at, submitted_at=now, active_ms=active_ms, flagged_fast=flagged_fast,
-    ))
-    assignment.status = "submitted"
-    assignment.submitted_at = now
-    task.answers_count += 1
-    if flagged_fast and not worker.flagged:
-        worker.flagged = True
-        worker.flag_reason = f"answered in {active_ms} ms (minimum {min_seconds_on_task:g} s)"
+    conn.execute(ANSWERS.insert().values(
+        assignment_id=row.id, project_id=row.project_id, task_id=task.id, worker_id=row.worker_id,
+        answer=stored_answer, client_submission_id=client_submission_id, started_at=row.leased_at,
+        submitted_at=now, active_ms=active_ms, flagged_fast=flagged_fast))
+    conn.execute(update(ASSIGNMENTS).where(a.id == row.id).values(status="submitted", submitted_at=now))
+    if flagged_fast and not row.flagged:
+        conn.execute(update(WORKERS).where(w.id == row.worker_id).values(
+            flagged=True, flag_reason=f"answered in {active_ms} ms (minimum {min_seconds_on_task:g} s)"))
     from app.services import gold, redundancy  # late import: both depend on consolidation
 
-    redundancy.update_task_requirement(session, project, task)
+    answers_count = task.answers_count + 1
+    status, required = redundancy.next_state(session, row.project_id, task.id, answers_count,
+                                             task.required_answers, bool(project.adaptive))
+    conn.execute(update(TASKS).where(t.id == task.id).values(answers_count=answers_count, status=status,
+                                                             required_answers=required))
     if task.is_gold:
-        session.flush()
-        gold.enforce_gold_threshold(session, project, worker)
+        gold.enforce_gold_threshold(session, session.get(Project, row.project_id),
+                                    session.get(Worker, row.worker_id))
     session.commit()
-    return SubmitResult("submitted", receipt, task.status == "complete", project_id=assignment.project_id)
+    return SubmitResult("submitted", receipt, status == "complete", project_id=row.project_id)
 
 
 def return_assignment(session: Session, assignment_id: str, submit_token: str) -> None:

@@ -1,0 +1,102 @@
+"""The fast EM path (blocked, fused, float32, scipy's C kernels) against its plain fallback."""
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+import consolidation.dawid_skene as ds_module
+from consolidation import DawidSkene, OneCoinDawidSkene, OnlineMulticlass
+from consolidation._encoding import encode_ids, encode_votes
+from consolidation.dawid_skene import TaskVoteMatrix, vote_matrix
+from consolidation.synthetic import make_crowd
+
+MODELS = [DawidSkene, OneCoinDawidSkene, OnlineMulticlass]
+
+
+def test_scipy_kernels_are_found():
+    # Without them every fit silently takes the slower `@` path: this says so.
+    assert ds_module._KERNELS is not None
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_kernels_and_plain_products_give_the_same_fit(model, monkeypatch):
+    t, w, y, _, _ = make_crowd(n_tasks=500, n_workers=25, votes_per_task=4, n_classes=4, seed=11)
+    fast = model(n_iter=30, tol=0.0).fit(t, w, y)
+    monkeypatch.setattr(ds_module, "_KERNELS", None)
+    plain = model(n_iter=30, tol=0.0).fit(t, w, y)
+    assert (fast.labels_ == plain.labels_).all()
+    assert np.allclose(fast.proba_, plain.proba_, atol=1e-5)
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_block_boundaries_do_not_change_the_fit(model, monkeypatch):
+    t, w, y, truth, _ = make_crowd(n_tasks=300, n_workers=12, votes_per_task=3, n_classes=3, seed=12)
+    gold = {k: int(truth[k]) for k in range(0, 300, 13)}
+    fit = (lambda m: m.fit(t, w, y, gold=gold)) if model is not OnlineMulticlass else (lambda m: m.fit(t, w, y))
+    whole = fit(model(n_iter=25, tol=0.0))
+    monkeypatch.setattr(ds_module, "_BLOCK_TASKS", 7)  # many blocks, gold rows on their edges
+    blocked = fit(model(n_iter=25, tol=0.0))
+    assert (whole.labels_ == blocked.labels_).all()
+    assert np.allclose(whole.proba_, blocked.proba_, atol=1e-6)
+    if model is not OnlineMulticlass:
+        pinned = np.searchsorted(blocked.tasks_, list(gold))
+        assert (blocked.label_index_[pinned] == np.searchsorted(blocked.classes_, list(gold.values()))).all()
+
+
+@pytest.mark.parametrize("model", [DawidSkene, OneCoinDawidSkene])
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_row_order_does_not_change_a_single_bit(model, seed):
+    # Sums run in a fixed order (by task, then by worker), so float32 rounding cannot depend on
+    # how the rows arrived.
+    t, w, y, _, _ = make_crowd(n_tasks=60, n_workers=9, votes_per_task=4, seed=seed)
+    perm = np.random.default_rng(seed).permutation(len(t))
+    a = model(n_iter=15, tol=0.0).fit(t, w, y)
+    b = model(n_iter=15, tol=0.0).fit(t[perm], w[perm], y[perm])
+    assert np.array_equal(a.proba_, b.proba_)
+
+
+def test_vote_matrix_is_the_same_whether_tasks_come_sorted_or_not():
+    t, w, y, _, _ = make_crowd(n_tasks=50, n_workers=8, votes_per_task=3, seed=13, distinct_workers=False)
+    perm = np.random.default_rng(0).permutation(len(t))
+    grouped = vote_matrix(encode_votes(t, w, y))
+    shuffled = vote_matrix(encode_votes(t[perm], w[perm], y[perm]))
+    assert grouped.has_canonical_format and shuffled.has_canonical_format
+    assert (grouped != shuffled).nnz == 0
+    assert grouped.sum() == len(t)  # a worker voting twice on a task counts twice
+
+
+def test_posterior_rows_sum_to_one_and_soft_counts_count_every_vote():
+    t, w, y, _, _ = make_crowd(n_tasks=40, n_workers=6, votes_per_task=3, seed=14)
+    votes = encode_votes(t, w, y)
+    matrix = TaskVoteMatrix(votes, block_tasks=9)
+    k = votes.n_classes
+    log_obs = np.log(np.random.default_rng(1).dirichlet(np.ones(k), size=votes.n_workers * k))
+    out = np.empty((votes.n_tasks, k), matrix.dtype)
+    loglik, class_totals, soft = matrix.posterior(log_obs, np.full(k, -np.log(k)), out, next_soft=True)
+    assert np.allclose(out.sum(axis=1), 1.0, atol=1e-6)
+    assert np.allclose(class_totals, out.sum(axis=0), rtol=1e-5)
+    assert soft.sum() == pytest.approx(len(t), rel=1e-5)
+    assert np.isfinite(loglik) and loglik < 0
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    values=st.lists(st.integers(-5, 40), min_size=1, max_size=60),
+    dtype=st.sampled_from([np.int64, np.int32, np.uint16]),
+)
+def test_encode_ids_inverts_for_any_integer_ids(values, dtype):
+    arr = np.asarray([v % 40 for v in values] if dtype is np.uint16 else values, dtype=dtype)
+    uniques, codes = encode_ids(arr)
+    assert (uniques[codes] == arr).all()
+    assert (np.diff(uniques) > 0).all()
+    assert codes.dtype == np.intp
+
+
+def test_ids_that_are_already_codes_are_not_copied_and_cannot_be_written():
+    arr = np.array([2, 0, 1, 1, 0], dtype=np.intp)
+    uniques, codes = encode_ids(arr)
+    assert uniques.tolist() == [0, 1, 2] and codes.tolist() == arr.tolist()
+    assert np.shares_memory(codes, arr)
+    with pytest.raises(ValueError):
+        codes[0] = 5
+    assert arr.flags.writeable  # the caller's array is untouched
