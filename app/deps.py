@@ -16,7 +16,8 @@ from app.security import hash_token
 from app.settings import Settings
 
 
-def get_settings(request: Request) -> Settings:
+# Trivial dependencies are `async def`: a sync one costs a hop to the thread pool on every request.
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
@@ -30,7 +31,7 @@ def get_read_session(request: Request) -> Iterator[Session]:
         yield session
 
 
-def get_clock(request: Request) -> Callable[[], datetime]:
+async def get_clock(request: Request) -> Callable[[], datetime]:
     return request.app.state.clock
 
 

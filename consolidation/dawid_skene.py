@@ -90,7 +90,8 @@ class TaskVoteMatrix:
     (``block @ log_obs``, one class at a time into rows of a `(K, tasks)` buffer that stays in
     cache), normalises them there, and, while the block is still in cache, adds its posteriors
     into the next M step's per-worker soft counts (``block.T @ proba``). Each is a fixed-order
-    loop in scipy's C code, one pass over the block's votes; nothing is allocated per iteration.
+    loop in scipy's C code, one pass over the block's votes; no array that grows with the votes
+    or the tasks is allocated per iteration.
     """
 
     def __init__(self, votes: Votes, dtype=None, block_tasks: int | None = None, kernels="auto"):

@@ -20,7 +20,8 @@ from typing import Any, Callable, Iterable, Iterator
 DEFAULT_CHUNK = 100_000  # records per sort chunk at most
 DEFAULT_CHUNK_BYTES = 32 << 20  # estimated bytes per sort chunk at most
 ITEM_OVERHEAD = 400  # bytes a sorted item costs in memory besides its text (tuples, key, headers)
-SPILL_BATCH = 1_000  # items per pickle in a spill file
+SPILL_BATCH = 1_000  # items per pickle in a spill file at most
+SPILL_BATCH_BYTES = 256 << 10  # estimated bytes per pickle in a spill file at most
 
 
 def dumps(value: Any) -> str:
@@ -125,9 +126,18 @@ def sorted_items(
             chunk.sort(key=by_key)
             path = tmpdir / f"chunk{len(spills):05d}.pickle"
             with open(path, "wb") as fh:
-                # One dump per batch: a single Pickler would memoise (keep) every item of the chunk.
-                for start in range(0, len(chunk), SPILL_BATCH):
-                    pickle.dump(chunk[start:start + SPILL_BATCH], fh, pickle.HIGHEST_PROTOCOL)
+                # One dump per small batch: a single Pickler would memoise (keep) every item of the
+                # chunk, and the merge holds one batch of every spill at a time.
+                batch: list[tuple] = []
+                batch_size = 0
+                for item in chunk:
+                    batch.append(item)
+                    batch_size += len(item[1]) + ITEM_OVERHEAD
+                    if batch_size >= SPILL_BATCH_BYTES or len(batch) == SPILL_BATCH:
+                        pickle.dump(batch, fh, pickle.HIGHEST_PROTOCOL)
+                        batch, batch_size = [], 0
+                if batch:
+                    pickle.dump(batch, fh, pickle.HIGHEST_PROTOCOL)
             spills.append(path)
             chunk.clear()
 

@@ -33,9 +33,6 @@ CSV_COLUMNS = VOTE_FIELDS + (DEPTH_KEY,)
 _KEY_FIELDS = ("project_id", "task_id", "submitted_at", "worker_id", "assignment_id")
 _ENCODER = json.JSONEncoder(sort_keys=True, ensure_ascii=False, allow_nan=False, separators=(", ", ": "))
 _SCALARS = frozenset({str, int, float, bool, type(None)})
-_LITERALS = {None: "null", True: "true", False: "false"}
-_LINE_ORDER = tuple(sorted(CSV_COLUMNS))  # the canonical line's key order (sort_keys)
-_KEY_TEXT = {k: encode_basestring(k) + ": " for k in CSV_COLUMNS}
 _INF = float("inf")
 
 
@@ -58,28 +55,37 @@ def _is_plain(value: Any) -> bool:
     return False
 
 
-def _scalar_text(value: Any) -> str | None:
-    """`dumps(value)` for an exact str/int/bool/None or finite float; None for anything else."""
-    kind = type(value)
-    if kind is str:
-        return encode_basestring(value)
-    if kind is int:
-        return int.__repr__(value)
-    if kind is float:
-        return float.__repr__(value) if -_INF < value < _INF else None
-    if value is None or kind is bool:
-        return _LITERALS[value]
-    return None
+def _float_text(value: float) -> str:
+    if not -_INF < value < _INF:
+        raise ValueError("not a finite float")
+    return float.__repr__(value)
+
+
+# `dumps` of an exact scalar, by type; a type not here (or a non-finite float) takes the slow path.
+_SCALAR_TEXT: dict[type, Callable[[Any], str]] = {
+    str: encode_basestring, int: int.__repr__, float: _float_text, bool: lambda v: "true" if v else "false",
+    type(None): lambda v: "null",
+}
+# `sort_tag` of an exact scalar, as a tuple.
+_SCALAR_TAG: dict[type, Callable[[Any], tuple]] = {
+    str: lambda v: (2, v), int: lambda v: (1, v), float: lambda v: (1, v), bool: lambda v: (1, int(v)),
+    type(None): lambda v: (0, 0),
+}
+_ANSWER = VOTE_FIELDS.index("answer")
+_KEY_INDEX = tuple(VOTE_FIELDS.index(k) for k in _KEY_FIELDS)
+_REQUIRED_INDEX = tuple(VOTE_FIELDS.index(k) for k in REQUIRED)
+# (prefix "key": , index in the values) in the canonical line's key order (sort_keys), without
+# and with the depth coding (which comes last in the values).
+_LINE_PLAN = tuple(
+    tuple((encode_basestring(k) + ": ", columns.index(k)) for k in sorted(columns))
+    for columns in (VOTE_FIELDS, CSV_COLUMNS)
+)
 
 
 def _tagged(value: Any) -> tuple:
     """`sort_tag` as a tuple."""
-    kind = type(value)
-    if kind is str:
-        return 2, value
-    if kind is int or kind is float:
-        return 1, value
-    return tuple(sort_tag(value))
+    tag = _SCALAR_TAG.get(type(value))
+    return tag(value) if tag is not None else tuple(sort_tag(value))
 
 
 def _key(line: dict) -> tuple:
@@ -98,70 +104,67 @@ def _csv_rows() -> Callable[[Iterable], str]:
     return csv.writer(_Echo(), lineterminator="\n").writerow
 
 
-def _csv_row(csv_row: Callable, line: dict, answer_text: str) -> str:
-    return csv_row([answer_text if k == "answer" else ("" if line.get(k) is None else line[k]) for k in CSV_COLUMNS])
-
-
 def _items(votes: Iterable[dict]) -> Iterator[tuple]:
     """Each vote checked and encoded once: (sort key, canonical line, CSV row).
 
-    The line and the row are what the vote reads back as from its JSON (as a JSON file of the votes
-    would give them); for plain values that is the vote itself, so nothing is decoded again."""
+    The line and the row are what the vote reads back as from its JSON (what a JSON file of the
+    votes gives); for exact scalars and a plain answer that is the vote itself, so the line is
+    assembled from its encoded fields and nothing is decoded again. Anything else (tuples, dates
+    elsewhere than in scalars, non-str keys) goes through `dumps` and `json.loads` as it is."""
     c = Checker("write_votes input")
     csv_row = _csv_rows()
     allowed = frozenset(VOTE_FIELDS) | {"task_kind"}
+    scalars, scalar_text, scalar_tag = _SCALARS, _SCALAR_TEXT, _SCALAR_TAG
+    answer_at = _ANSWER
+    p, t, s, w, a = _KEY_INDEX
     for i, vote in enumerate(votes):
         if not isinstance(vote, dict):
             c.obj(vote, "a vote", f"#{i}")
-        for key in REQUIRED:
-            if vote.get(key) is None:
+        values = [v if type(v) in scalars else _plain(v) for v in map(vote.get, VOTE_FIELDS)]
+        for j, key in zip(_REQUIRED_INDEX, REQUIRED):
+            if values[j] is None:
                 c.fail(f"missing field {key!r}", f"#{i}")
         if not allowed.issuperset(vote):
             c.fail(f"unknown fields {sorted(set(vote) - allowed)}", f"#{i}")
-        line = {key: _plain(vote.get(key)) for key in VOTE_FIELDS}
-        if vote.get("task_kind") == "pairwise_depth":
-            closer = line["answer"].get("closer") if isinstance(line["answer"], dict) else None
+        answer = values[answer_at]
+        pairwise = vote.get("task_kind") == "pairwise_depth"
+        if pairwise:
+            closer = answer.get("closer") if isinstance(answer, dict) else None
             if closer not in (0, 1) or isinstance(closer, bool):
                 c.fail("a pairwise_depth answer must have closer = 0 or 1", f"#{i}")
-            line[DEPTH_KEY] = -1 if closer == 0 else 1
-        item = _fast_item(line, csv_row)
-        if item is None:
-            try:
-                text = dumps(line)
-            except (TypeError, ValueError) as exc:
-                c.fail(f"not JSON-serialisable: {exc}", f"#{i}")
-            back = json.loads(text)
-            out = dumps(back)
-            item = (_key(back) + (text,), out, _csv_row(csv_row, back, dumps(back["answer"])))
-        yield item
-
-
-def _fast_item(line: dict, csv_row: Callable) -> tuple | None:
-    """The item of a vote whose fields are exact scalars and whose answer is plain JSON, with the
-    line assembled from the encoded fields (the same text as `dumps(line)`); None otherwise."""
-    answer = line["answer"]
-    if not _is_plain(answer):
-        return None
-    parts = []
-    for k in _LINE_ORDER:
-        if k == "answer":
-            try:
-                text = answer_text = _ENCODER.encode(answer)
-            except (TypeError, ValueError):
-                return None
-        elif k in line:
-            text = _scalar_text(line[k])
-            if text is None:
-                return None
-        else:
+            values.append(-1 if closer == 0 else 1)
+        try:
+            if not _is_plain(answer):
+                raise TypeError("not plain JSON")
+            answer_text = _ENCODER.encode(answer)
+            values[answer_at] = None
+            texts = [scalar_text[type(v)](v) for v in values]
+            texts[answer_at] = answer_text
+            values[answer_at] = answer
+            line = "{" + ", ".join([prefix + texts[j] for prefix, j in _LINE_PLAN[pairwise]]) + "}"
+            key = (*scalar_tag[type(values[p])](values[p]), *scalar_tag[type(values[t])](values[t]),
+                   *scalar_tag[type(values[s])](values[s]), *scalar_tag[type(values[w])](values[w]),
+                   *scalar_tag[type(values[a])](values[a]), line)
+        except (KeyError, TypeError, ValueError):
+            values[answer_at] = answer
+            yield _slow_item(dict(zip(CSV_COLUMNS, values)), csv_row, c, f"#{i}")
             continue
-        parts.append(_KEY_TEXT[k] + text)
-    text = "{" + ", ".join(parts) + "}"
-    key = []
-    for k in _KEY_FIELDS:
-        key += _tagged(line[k])
-    key.append(text)
-    return tuple(key), text, _csv_row(csv_row, line, answer_text)
+        row = ["" if v is None else v for v in values]
+        row[answer_at] = answer_text
+        if not pairwise:
+            row.append("")
+        yield key, line, csv_row(row)
+
+
+def _slow_item(line: dict, csv_row: Callable, c: Checker, where: str) -> tuple:
+    """The item of a vote that is not plain: sorted as its canonical JSON, written as read back."""
+    try:
+        text = dumps(line)
+    except (TypeError, ValueError) as exc:
+        c.fail(f"not JSON-serialisable: {exc}", where)
+    back = json.loads(text)
+    row = [dumps(back["answer"]) if k == "answer" else ("" if back.get(k) is None else back[k]) for k in CSV_COLUMNS]
+    return _key(back) + (text,), dumps(back), csv_row(row)
 
 
 def write_votes(

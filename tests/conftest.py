@@ -141,10 +141,7 @@ def _service(url, tmp_path, **overrides):
     app.state.engine.dispose()
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from support import free_port  # noqa: E402  (shared with test modules)
 
 
 @dataclass

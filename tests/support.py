@@ -15,3 +15,11 @@ def depth_payload(i: int = 0) -> dict:
         "keypoint_names": ["nose", "left_wrist", "right_wrist"],
         "pair": [1, 2],
     }
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
