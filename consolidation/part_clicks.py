@@ -149,7 +149,10 @@ class PartClicks:
             has = wsum > 1e-12
             mu = np.where(has[:, None], new_mu / np.maximum(wsum, 1e-300)[:, None], mu)
             mu_c = mu[g_idx]
-            d2 = ((xy - mu_c) ** 2).sum(axis=1)
+            # Spreads are fitted on leave-one-out residuals (each click against the others' mean): with
+            # its own click in the mean a worker looks precise, gets more weight, and EM collapses every
+            # location onto that one worker's clicks.
+            d2 = self._leave_one_out_d2(xy, wgt, g_idx, n_g, new_mu, wsum, mu_c)
             a0 = self.spread_strength
             s0 = (self.prior_spread * scale_t) ** 2
             num = np.bincount(c_task, resp * d2 / tau_w[c_worker] ** 2, n_t) + a0 * s0
@@ -215,6 +218,16 @@ class PartClicks:
         self.click_inlier_proba_ = resp
         self.n_votes_ = np.bincount(t_code, minlength=n_t)
         return self
+
+    @staticmethod
+    def _leave_one_out_d2(xy, wgt, g_idx, n_g, sums, wsum, mu_c):
+        """Squared distance of each click to the weighted mean of the other clicks on its part (to the
+        full mean when it is the only one)."""
+        w_rest = wsum[g_idx] - wgt
+        alone = w_rest <= 1e-12 * np.maximum(wsum[g_idx], 1e-300)
+        rest = (sums[g_idx] - wgt[:, None] * xy) / np.where(alone, 1.0, w_rest)[:, None]
+        rest = np.where(alone[:, None], mu_c, rest)
+        return ((xy - rest) ** 2).sum(axis=1)
 
     @staticmethod
     def _medians(xy, g_idx, n_g):
