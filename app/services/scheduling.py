@@ -14,7 +14,7 @@ from datetime import datetime, timedelta
 from typing import Any
 
 from pydantic import ValidationError
-from sqlalchemy import and_, exists, func, or_, select, update
+from sqlalchemy import and_, bindparam, exists, func, or_, select, update
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.exc import IntegrityError
@@ -55,6 +55,56 @@ class SubmitResult:
 # ORM's identity map and unit of work cost more than the SQL itself at hundreds of requests per second.
 TASKS, ASSIGNMENTS, PROJECTS = Task.__table__, Assignment.__table__, Project.__table__
 WORKERS, ANSWERS = Worker.__table__, Answer.__table__
+_t, _a, _w, _p = TASKS.c, ASSIGNMENTS.c, WORKERS.c, PROJECTS.c
+
+# Statements built once: building and cache-keying a statement costs as much as running it.
+_PROJECT_FOR_LEASE = select(_p.kind, _p.lease_seconds, _p.status, _p.config).where(_p.id == bindparam("pid"))
+_PROJECT_FOR_ANSWER = select(_p.kind, _p.adaptive).where(_p.id == bindparam("pid"))
+_WORKER = select(_w.id, _w.blocked, _w.flagged).where(_w.source == bindparam("source"),
+                                                       _w.external_id == bindparam("external_id"))
+_HELD_LEASE = (
+    select(_a.id, _a.task_id, _a.expires_at, _t.payload, _t.external_id).join(TASKS, _t.id == _a.task_id)
+    .where(_a.project_id == bindparam("pid"), _a.worker_id == bindparam("wid"), _a.status == "leased",
+           _a.expires_at > bindparam("now", type_=_a.expires_at.type))
+    .order_by(_a.leased_at).limit(1)
+)
+_NEW_TOKEN = update(ASSIGNMENTS).where(_a.id == bindparam("aid")).values(submit_token_hash=bindparam("token_hash"))
+_ASSIGNMENT_FOR_ANSWER = (
+    select(_a.id, _a.status, _a.submit_token_hash, _a.task_id, _a.worker_id, _a.project_id, _a.leased_at,
+           _a.expires_at, _w.blocked, _w.flagged)
+    .join(WORKERS, _w.id == _a.worker_id).where(_a.id == bindparam("aid"))
+)
+_TASK_FOR_ANSWER = select(_t.id, _t.payload, _t.status, _t.required_answers, _t.answers_count,
+                          _t.is_gold).where(_t.id == bindparam("tid"))
+_MARK_SUBMITTED = update(ASSIGNMENTS).where(_a.id == bindparam("aid")).values(
+    status="submitted", submitted_at=bindparam("now", type_=_a.submitted_at.type))
+_COUNT_ANSWER = update(TASKS).where(_t.id == bindparam("tid")).values(
+    answers_count=bindparam("count"), status=bindparam("new_status"), required_answers=bindparam("required"))
+
+
+def _candidates(orders_key: str, with_skip: bool):
+    """The lease's candidate query for one ordering; built once per ordering (and skip variant)."""
+    key = (orders_key, with_skip)
+    stmt = _CANDIDATE_QUERIES.get(key)
+    if stmt is None:
+        now = bindparam("now", type_=_a.expires_at.type)
+        active = (select(func.count()).select_from(ASSIGNMENTS)
+                  .where(_a.task_id == _t.id, _a.status == "leased", _a.expires_at > now)
+                  .correlate(TASKS).scalar_subquery())
+        mine = exists().where(_a.task_id == _t.id, _a.worker_id == bindparam("wid"))
+        orders = {"gold_first": [_t.is_gold.desc()], "gold_last": [_t.is_gold.asc()], "plain": []}[orders_key]
+        stmt = (select(_t.id, _t.required_answers, _t.payload, _t.external_id)
+                .where(_t.project_id == bindparam("pid"), _t.status == "open", ~mine,
+                       _t.answers_count + active < _t.required_answers)
+                .order_by(*orders, _t.answers_count.desc(), _t.id)
+                .limit(CANDIDATES_PER_ROUND))
+        if with_skip:
+            stmt = stmt.where(_t.id.not_in(bindparam("skip", expanding=True)))
+        _CANDIDATE_QUERIES[key] = stmt
+    return stmt
+
+
+_CANDIDATE_QUERIES: dict = {}
 
 
 def _is_postgres(session: Session) -> bool:
@@ -72,9 +122,8 @@ def _worker_row(session: Session, source: str, external_id: str, now: datetime):
     if not external_id or len(external_id) > 200:
         raise Invalid("worker_id must be 1 to 200 characters")
     conn = session.connection()
-    query = select(WORKERS.c.id, WORKERS.c.blocked, WORKERS.c.flagged).where(
-        WORKERS.c.source == source, WORKERS.c.external_id == external_id)
-    found = conn.execute(query).first()
+    params = {"source": source, "external_id": external_id}
+    found = conn.execute(_WORKER, params).first()
     if found is not None:  # the common case: one indexed read, no write
         return found
     insert = pg_insert if _is_postgres(session) else sqlite_insert
@@ -83,7 +132,7 @@ def _worker_row(session: Session, source: str, external_id: str, now: datetime):
         .values(source=source, external_id=external_id, blocked=False, flagged=False, skill={}, created_at=now)
         .on_conflict_do_nothing(index_elements=["source", "external_id"])
     )
-    return conn.execute(query).one()
+    return conn.execute(_WORKER, params).one()
 
 
 def get_or_create_worker(session: Session, source: str, external_id: str, now: datetime) -> Worker:
@@ -99,21 +148,11 @@ def used_slots(session: Session, task_id: int, now: datetime, exclude_assignment
     return session.connection().execute(select(func.count()).select_from(ASSIGNMENTS).where(*cond)).scalar() or 0
 
 
-def _active_leases_subquery(now: datetime):
-    a = ASSIGNMENTS.c
-    return (
-        select(func.count()).select_from(ASSIGNMENTS)
-        .where(a.task_id == TASKS.c.id, a.status == "leased", a.expires_at > now)
-        .correlate(TASKS).scalar_subquery()
-    )
-
-
 def lease_next(session: Session, project_id: int, source: str, external_id: str, now: datetime,
                rng: random.Random | None = None) -> Lease | None:
     """Lease the next task of a project to a worker, or None when nothing is left for them."""
     conn = session.connection()
-    project = conn.execute(select(PROJECTS.c.kind, PROJECTS.c.lease_seconds, PROJECTS.c.status, PROJECTS.c.config)
-                           .where(PROJECTS.c.id == project_id)).first()
+    project = conn.execute(_PROJECT_FOR_LEASE, {"pid": project_id}).first()
     if project is None:
         raise NotFound(f"project {project_id} not found")
     worker = _worker_row(session, source, external_id, now)
@@ -126,39 +165,28 @@ def lease_next(session: Session, project_id: int, source: str, external_id: str,
     t, a = TASKS.c, ASSIGNMENTS.c
 
     # A worker who reloads the page resumes the lease they hold instead of taking a second slot.
-    held = conn.execute(
-        select(a.id, a.task_id, a.expires_at, t.payload, t.external_id).join(TASKS, t.id == a.task_id)
-        .where(a.project_id == project_id, a.worker_id == worker.id, a.status == "leased", a.expires_at > now)
-        .order_by(a.leased_at).limit(1)
-    ).first()
+    held = conn.execute(_HELD_LEASE, {"pid": project_id, "wid": worker.id, "now": now}).first()
     if held is not None:
         token = new_submit_token()
-        conn.execute(update(ASSIGNMENTS).where(a.id == held.id).values(submit_token_hash=hash_token(token)))
+        conn.execute(_NEW_TOKEN, {"aid": held.id, "token_hash": hash_token(token)})
         session.commit()
         return Lease(held.id, token, held.expires_at, held.task_id, project.kind, held.payload, project_id,
                      held.external_id)
 
     gold_rate = float((project.config or {}).get("gold_rate", 0) or 0)
     prefer_gold = gold_rate > 0 and (rng or random).random() < gold_rate
-    orders = ([t.is_gold.desc()] if prefer_gold else [t.is_gold.asc()] if gold_rate > 0 else [])
-    orders += [t.answers_count.desc(), t.id]
+    orders_key = "gold_first" if prefer_gold else "gold_last" if gold_rate > 0 else "plain"
     # On SQLite the whole lease runs alone (BEGIN IMMEDIATE): the candidate query is already exact. On
     # PostgreSQL the locked rows are counted again with a fresh snapshot.
     recount = _is_postgres(session)
 
     skip: set[int] = set()
     for attempt in range(MAX_LEASE_ROUNDS):
-        mine = exists().where(a.task_id == t.id, a.worker_id == worker.id)
-        stmt = (
-            select(t.id, t.required_answers, t.payload, t.external_id)
-            .where(t.project_id == project_id, t.status == "open", ~mine,
-                   t.answers_count + _active_leases_subquery(now) < t.required_answers)
-            .order_by(*orders)
-            .limit(CANDIDATES_PER_ROUND)
-        )
+        stmt = _for_update(_candidates(orders_key, bool(skip)), session, skip_locked=True)
+        params = {"pid": project_id, "wid": worker.id, "now": now}
         if skip:
-            stmt = stmt.where(t.id.not_in(skip))
-        rows = conn.execute(_for_update(stmt, session, skip_locked=True)).all()
+            params["skip"] = sorted(skip)
+        rows = conn.execute(stmt, params).all()
         for task_id, required, payload, task_external_id in rows:
             if recount and used_slots(session, task_id, now) >= required:
                 skip.add(task_id)
@@ -183,7 +211,7 @@ def lease_next(session: Session, project_id: int, source: str, external_id: str,
         # Nothing unlocked is left. Tasks locked by other leases in flight may still have a slot once those
         # commit: only answer "nothing left" when no eligible task exists at all.
         session.commit()
-        if session.connection().execute(stmt.limit(1)).first() is None:
+        if session.connection().execute(_candidates(orders_key, bool(skip)).limit(1), params).first() is None:
             session.commit()
             return None
         session.commit()
@@ -226,10 +254,7 @@ def submit_answer(session: Session, assignment_id: str, submit_token: str, answe
         raise NotFound("assignment not found")
     conn = session.connection()
     a, t, w = ASSIGNMENTS.c, TASKS.c, WORKERS.c
-    row = conn.execute(
-        select(a.id, a.status, a.submit_token_hash, a.task_id, a.worker_id, a.project_id, a.leased_at, a.expires_at,
-               w.blocked, w.flagged).join(WORKERS, w.id == a.worker_id).where(a.id == assignment_id)
-    ).first()
+    row = conn.execute(_ASSIGNMENT_FOR_ANSWER, {"aid": assignment_id}).first()
     if row is None:
         raise NotFound(f"assignment {assignment_id} not found")
     if not submit_token or not token_matches(submit_token, row.submit_token_hash):
@@ -248,10 +273,8 @@ def submit_answer(session: Session, assignment_id: str, submit_token: str, answe
     if row.blocked:
         raise Forbidden("this worker is blocked from this service")
 
-    task = conn.execute(_for_update(
-        select(t.id, t.payload, t.status, t.required_answers, t.answers_count, t.is_gold).where(t.id == row.task_id),
-        session)).one()
-    project = conn.execute(select(PROJECTS.c.kind, PROJECTS.c.adaptive).where(PROJECTS.c.id == row.project_id)).one()
+    task = conn.execute(_for_update(_TASK_FOR_ANSWER, session), {"tid": row.task_id}).one()
+    project = conn.execute(_PROJECT_FOR_ANSWER, {"pid": row.project_id}).one()
     stored_answer = validate_answer(project.kind, task.payload, answer)
 
     if row.status == "expired" or row.expires_at <= now:
@@ -267,7 +290,7 @@ def submit_answer(session: Session, assignment_id: str, submit_token: str, answe
         assignment_id=row.id, project_id=row.project_id, task_id=task.id, worker_id=row.worker_id,
         answer=stored_answer, client_submission_id=client_submission_id, started_at=row.leased_at,
         submitted_at=now, active_ms=active_ms, flagged_fast=flagged_fast))
-    conn.execute(update(ASSIGNMENTS).where(a.id == row.id).values(status="submitted", submitted_at=now))
+    conn.execute(_MARK_SUBMITTED, {"aid": row.id, "now": now})
     if flagged_fast and not row.flagged:
         conn.execute(update(WORKERS).where(w.id == row.worker_id).values(
             flagged=True, flag_reason=f"answered in {active_ms} ms (minimum {min_seconds_on_task:g} s)"))
@@ -276,8 +299,8 @@ def submit_answer(session: Session, assignment_id: str, submit_token: str, answe
     answers_count = task.answers_count + 1
     status, required = redundancy.next_state(session, row.project_id, task.id, answers_count,
                                              task.required_answers, bool(project.adaptive))
-    conn.execute(update(TASKS).where(t.id == task.id).values(answers_count=answers_count, status=status,
-                                                             required_answers=required))
+    conn.execute(_COUNT_ANSWER, {"tid": task.id, "count": answers_count, "new_status": status,
+                                 "required": required})
     if task.is_gold:
         gold.enforce_gold_threshold(session, session.get(Project, row.project_id),
                                     session.get(Worker, row.worker_id))
