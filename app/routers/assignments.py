@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Request, Response
+from starlette.concurrency import run_in_threadpool
 
 from app.deps import AdminDep, ClockDep, SessionDep
 from app.schemas import AnswerIn, AnswerOut, BlockIn, LeaseOut, LeaseRequest, ReturnIn, StatusOut, TaskForWorker, WorkerOut
@@ -14,9 +15,9 @@ router = APIRouter(prefix="/api/v1")
 @router.post("/projects/{project_id}/assignments", status_code=201, response_model=LeaseOut,
              responses={204: {"description": "nothing is left for this worker"},
                         403: {"description": "the worker is blocked"}}, tags=["worker"])
-def lease(project_id: int, body: LeaseRequest, request: Request, session: SessionDep, clock: ClockDep):
+async def lease(project_id: int, body: LeaseRequest, request: Request, clock: ClockDep):
     request.app.state.rate_limiter.check(request, body.worker_id)
-    leased = scheduling.lease_next(session, project_id, body.source, body.worker_id, clock())
+    leased = await run_in_threadpool(_lease, request.app.state.sessionmaker, project_id, body, clock())
     if leased is None:
         return Response(status_code=204)
     return LeaseOut(assignment_id=leased.assignment_id, submit_token=leased.submit_token,
@@ -29,17 +30,30 @@ def lease(project_id: int, body: LeaseRequest, request: Request, session: Sessio
              responses={403: {"description": "wrong submit token or blocked worker"},
                         409: {"description": "lease expired and slot taken, or already answered"},
                         422: {"description": "the answer does not fit the task"}})
-def answer(assignment_id: str, body: AnswerIn, request: Request, session: SessionDep, clock: ClockDep) -> AnswerOut:
+async def answer(assignment_id: str, body: AnswerIn, request: Request, clock: ClockDep) -> AnswerOut:
     request.app.state.rate_limiter.check(request, assignment_id)
-    result = scheduling.submit_answer(
-        session, assignment_id, body.submit_token, body.answer, body.client_submission_id, body.active_ms, clock(),
-        min_seconds_on_task=request.app.state.settings.min_seconds_on_task,
-    )
-    if result.task_complete and not result.duplicate:
-        # A build's next stage starts as soon as its current stage is done.
-        builds.advance_for_project(session, result.project_id, clock())
+    result = await run_in_threadpool(_answer, request.app.state.sessionmaker, assignment_id, body, clock,
+                                     request.app.state.settings.min_seconds_on_task)
     return AnswerOut(status="submitted", receipt=result.receipt, task_complete=result.task_complete,
                      duplicate=result.duplicate)
+
+
+# The two hot routes are `async def` and do all their database work in ONE thread-pool call: a sync
+# route plus a sync session dependency cost three thread hops per request, more CPU than the SQL.
+def _lease(make_session, project_id: int, body: LeaseRequest, now):
+    with make_session() as session:
+        return scheduling.lease_next(session, project_id, body.source, body.worker_id, now)
+
+
+def _answer(make_session, assignment_id: str, body: AnswerIn, clock, min_seconds_on_task: float):
+    with make_session() as session:
+        result = scheduling.submit_answer(session, assignment_id, body.submit_token, body.answer,
+                                          body.client_submission_id, body.active_ms, clock(),
+                                          min_seconds_on_task=min_seconds_on_task)
+        if result.task_complete and not result.duplicate:
+            # A build's next stage starts as soon as its current stage is done.
+            builds.advance_for_project(session, result.project_id, clock())
+        return result
 
 
 @router.post("/assignments/{assignment_id}/return", response_model=StatusOut, tags=["worker"])

@@ -107,6 +107,13 @@ def _candidates(orders_key: str, with_skip: bool):
 _CANDIDATE_QUERIES: dict = {}
 
 
+def _candidate_params(project_id: int, worker_id: int, now: datetime, skip: set[int]) -> dict:
+    params = {"pid": project_id, "wid": worker_id, "now": now}
+    if skip:
+        params["skip"] = sorted(skip)
+    return params
+
+
 def _is_postgres(session: Session) -> bool:
     return session.get_bind().dialect.name == "postgresql"
 
@@ -182,11 +189,8 @@ def lease_next(session: Session, project_id: int, source: str, external_id: str,
 
     skip: set[int] = set()
     for attempt in range(MAX_LEASE_ROUNDS):
-        stmt = _for_update(_candidates(orders_key, bool(skip)), session, skip_locked=True)
-        params = {"pid": project_id, "wid": worker.id, "now": now}
-        if skip:
-            params["skip"] = sorted(skip)
-        rows = conn.execute(stmt, params).all()
+        rows = conn.execute(_for_update(_candidates(orders_key, bool(skip)), session, skip_locked=True),
+                            _candidate_params(project_id, worker.id, now, skip)).all()
         for task_id, required, payload, task_external_id in rows:
             if recount and used_slots(session, task_id, now) >= required:
                 skip.add(task_id)
@@ -211,7 +215,8 @@ def lease_next(session: Session, project_id: int, source: str, external_id: str,
         # Nothing unlocked is left. Tasks locked by other leases in flight may still have a slot once those
         # commit: only answer "nothing left" when no eligible task exists at all.
         session.commit()
-        if session.connection().execute(_candidates(orders_key, bool(skip)).limit(1), params).first() is None:
+        if session.connection().execute(_candidates(orders_key, bool(skip)).limit(1),
+                                        _candidate_params(project_id, worker.id, now, skip)).first() is None:
             session.commit()
             return None
         session.commit()
