@@ -11,7 +11,9 @@ Writers (exports/, synthetic records):
 - lsp_relative: `write_lsp_relative` of N/5 pairs (5 votes each), 10 pairs per image, 14 joints;
 - zip(votes): `zip_export` of the votes export (what `GET /exports/{id}/file` serves);
 Service (app/services/exporting.py, SQLite with the votes inserted in bulk, seeded in a separate
-process): `start` + `execute` of an `lsp_relative` export (consolidation, dataset, votes, manifest).
+process): `start` + `execute` of an `lsp_relative` export (consolidation, dataset, votes, manifest);
+"again" exports the same database a second time, when the first export's consolidation is stored,
+so that row is the export alone (the consolidation fits on all votes in memory).
 
     .venv/bin/python bench/export.py                      # 10^5 and 10^6 votes, writers and service
     .venv/bin/python bench/export.py --sizes 1e5 --no-service
@@ -42,7 +44,7 @@ PAIRS_PER_IMAGE = 10
 N_JOINTS = 14
 T0 = datetime(2026, 1, 5, 9, 0, 0, tzinfo=timezone.utc)
 WRITER_STEPS = ("votes", "cocoa", "lsp_relative", "zip_votes")
-SERVICE_STEPS = ("service_lsp_relative",)
+SERVICE_STEPS = ("service_lsp_relative", "service_lsp_relative_again")
 
 
 # ------------------------------------------------------------------------- synthetic input ---------
@@ -179,7 +181,7 @@ def child(step: str, n: int, out: Path, db: str | None) -> dict:
                       growth_mb=traced / 2**20, growth_how="tracemalloc peak",
                       files={"export.zip": (out / "export.zip").stat().st_size}, counts={})
         return result
-    elif step == "service_lsp_relative":
+    elif step in ("service_lsp_relative", "service_lsp_relative_again"):
         return service_child(n, out, db, result)
     else:
         raise SystemExit(f"unknown step {step!r}")
@@ -293,7 +295,7 @@ def report(results: list[dict], seeds: dict[int, dict]) -> None:
     rows = []
     for r in results:
         files = ", ".join(f"{name} {_mb(size)}" for name, size in r["files"].items() if name != "manifest.json")
-        rows.append([r["step"].replace("_votes", "(votes)").replace("service_", "service: "), f"{r['votes']:,}",
+        rows.append([r["step"].replace("_votes", "(votes)").replace("service_", "service: ").replace("_again", " again"), f"{r['votes']:,}",
                      f"{r['seconds']:.1f}", f"{r['votes'] / r['seconds']:,.0f}" if r["seconds"] else "-",
                      f"{r['peak_mb']:.0f}" if r["peak_mb"] == r["peak_mb"] else "-", f"{r['growth_mb']:.0f}",
                      files])

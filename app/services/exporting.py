@@ -6,23 +6,83 @@ parameters; the manifest carries the creation time.
 """
 from __future__ import annotations
 
+import itertools
 import shutil
+from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 import exports
+import exports._io
 from consolidation import kendall_tau, position_accuracy
-from app.models import Build, Consolidation, Export, Project, Task
+from app.db import read_only_bind
+from app.models import Answer, Build, Consolidation, Export, Project, Task
 from app.services import consolidate, projects
 from app.services.errors import Conflict, Invalid, NotFound
 
 FORMAT_OF_KIND = {"coco_a_actions": "cocoa", "coco_a_interactions": "cocoa", "pairwise_depth": "lsp_relative",
                   "orientation": "co_lsp", "portrait_reorder": "cmdp", "keypoints": "coco_keypoints"}
 FORMATS = set(FORMAT_OF_KIND.values()) | {"votes"}
+
+
+TASK_BATCH = 2_000  # task rows per query
+PROGRESS_EVERY = 20_000  # records between two updates of the export row's progress
+DATASET_SHARE = 0.9  # progress when the dataset and the votes are written (the manifest is the rest)
+
+
+class _Progress:
+    """The export row's progress while records stream by: `DATASET_SHARE` × records read / records
+    expected, committed every `PROGRESS_EVERY` records in its own short transaction of the writing
+    session (the reads go through another session, so no transaction stays open across them)."""
+
+    def __init__(self, session: Session | None = None, export: Export | None = None, total: int = 0,
+                 every: int | None = None):
+        self.session, self.export, self.total = session, export, max(total, 1)
+        self.every = every or PROGRESS_EVERY
+        self.done = 0
+        self._next = self.every
+
+    def counted(self, records: Iterable[Any]) -> Iterator[Any]:
+        for record in records:
+            self.done += 1
+            if self.done >= self._next:
+                self._next += self.every
+                self._report()
+            yield record
+
+    def _report(self) -> None:
+        if self.session is None:
+            return
+        self.export.progress = round(DATASET_SHARE * min(self.done / self.total, 1.0), 4)
+        self.session.commit()
+
+
+def _task_rows(reader: Session, project_id: int, batch: int = TASK_BATCH) -> Iterator[tuple[int, dict]]:
+    """(id, payload) of a project's tasks in id order, in keyset batches of plain rows (no ORM
+    objects, so nothing accumulates in the identity map)."""
+    last = 0
+    while True:
+        rows = reader.execute(
+            select(Task.id, Task.payload).where(Task.project_id == project_id, Task.id > last)
+            .order_by(Task.id).limit(batch)
+        ).all()
+        if not rows:
+            return
+        for task_id, payload in rows:
+            yield task_id, payload
+        last = rows[-1][0]
+
+
+def _count_tasks(reader: Session, project_ids: list[int]) -> int:
+    return int(reader.scalar(select(func.count(Task.id)).where(Task.project_id.in_(project_ids))) or 0)
+
+
+def _count_answers(reader: Session, project_ids: list[int]) -> int:
+    return int(reader.scalar(select(func.count(Answer.id)).where(Answer.project_id.in_(project_ids))) or 0)
 
 
 def _votes_for(session: Session, project_ids: list[int], kind_of: dict[int, str]) -> Iterator[dict]:
@@ -55,9 +115,24 @@ def _result(run: Consolidation, task_id: int) -> dict | None:
     return {**rec, **rec["override"]} if "override" in rec else rec
 
 
-# -- one writer per format -------------------------------------------------------------------------
+@dataclass
+class _Job:
+    """What a format's writer needs: the write session (consolidations it runs, progress), a
+    read session for the bulk reads, the project, its consolidation and the output directory."""
 
-def _write_cocoa(session: Session, project: Project, run: Consolidation, out: Path) -> tuple[dict, list[int]]:
+    session: Session
+    reader: Session
+    project: Project
+    run: Consolidation
+    out: Path
+    progress: _Progress
+
+    def tasks(self, project_id: int) -> Iterator[tuple[int, dict]]:
+        return self.progress.counted(_task_rows(self.reader, project_id))
+
+
+def _plan_cocoa(session: Session, project: Project, run: Consolidation) -> dict:
+    """The COCO-a stages' projects and consolidations (run now if missing), before anything streams."""
     build = _build_of(session, project)
     actions_project, interactions_project = project, None
     if build is not None:
@@ -69,42 +144,58 @@ def _write_cocoa(session: Session, project: Project, run: Consolidation, out: Pa
         raise Invalid("a cocoa export needs the consolidated actions stage of a COCO-a build")
     if actions_project is not project:
         run = _consolidation_for(session, actions_project, None)
-    tasks = consolidate.task_payloads(session, actions_project.id)
-    records = []
-    for task_id in sorted(tasks):
-        result = _result(run, task_id)
-        payload = tasks[task_id].payload
-        obj = payload.get("object")
-        records.append({
-            "image_id": int(payload["image"].get("coco_image_id") or 0),
-            "subject_id": int(payload["subject"]["ann_id"]),
-            "object_id": int(obj["ann_id"]) if obj else -1,
-            "action_votes": (result or {}).get("action_votes", {}),
-            "adverb_votes": (result or {}).get("adverb_votes", {}),
-        })
-    interactions = []
+    stage1 = _consolidation_for(session, interactions_project, None) if interactions_project is not None else None
     project_ids = [actions_project.id]
     if interactions_project is not None:
-        stage1 = _consolidation_for(session, interactions_project, None)
-        stage1_tasks = consolidate.task_payloads(session, interactions_project.id)
-        for task_id in sorted(stage1_tasks):
+        project_ids = [interactions_project.id, actions_project.id]
+    return {"actions": (actions_project.id, run), "interactions": (interactions_project.id, stage1) if stage1 else None,
+            "project_ids": project_ids}
+
+
+# -- one writer per format -------------------------------------------------------------------------
+
+def _write_cocoa(job: _Job, plan: dict) -> tuple[dict, list[int]]:
+    actions_id, run = plan["actions"]
+
+    def records() -> Iterator[dict]:
+        for task_id, payload in job.tasks(actions_id):
+            result = _result(run, task_id)
+            obj = payload.get("object")
+            yield {
+                "image_id": int(payload["image"].get("coco_image_id") or 0),
+                "subject_id": int(payload["subject"]["ann_id"]),
+                "object_id": int(obj["ann_id"]) if obj else -1,
+                "action_votes": (result or {}).get("action_votes", {}),
+                "adverb_votes": (result or {}).get("adverb_votes", {}),
+            }
+
+    def interactions() -> Iterator[dict]:
+        if plan["interactions"] is None:
+            return
+        stage1_id, stage1 = plan["interactions"]
+        for task_id, payload in job.tasks(stage1_id):
             result = _result(stage1, task_id)
             if result is None:
                 continue
-            payload = stage1_tasks[task_id].payload
-            interactions.append({
+            yield {
                 "image_id": int(payload["image"].get("coco_image_id") or 0),
                 "subject_id": int(payload["subject"]["ann_id"]),
                 "object_ids": result["object_ids"], "votes": result["votes"], "occluded": result["occluded"],
-                "occluded_votes": result["occluded_votes"], "n_workers": result["n_votes"]})
-        project_ids = [interactions_project.id, actions_project.id]
-    counts = exports.write_cocoa(records, out, interactions=interactions)
-    return counts, project_ids
+                "occluded_votes": result["occluded_votes"], "n_workers": result["n_votes"]}
+
+    counts = exports.write_cocoa(records(), job.out, interactions=interactions())
+    return counts, plan["project_ids"]
 
 
-def _write_lsp_relative(session: Session, project: Project, run: Consolidation, out: Path):
-    build = _build_of(session, project)
-    tasks = consolidate.task_payloads(session, project.id)
+def _lsp_im_file(payload: dict, build: Build | None) -> str:
+    return payload["image"]["url"].rsplit("/media/", 1)[-1].split("/", 2)[-1] if build else payload["image"]["url"]
+
+
+def _write_lsp_relative(job: _Job, plan: dict):
+    """Images are the build's poses plus, for an image without one, the fields of its first task (in
+    id order); each task's pair joins its image. Tasks are grouped by image with the bounded sort."""
+    build = _build_of(job.reader, job.project)
+    run = job.run
     poses: dict[str, dict] = {}
     joint_names = None
     if build is not None:
@@ -113,104 +204,142 @@ def _write_lsp_relative(session: Session, project: Project, run: Consolidation, 
             poses[pose["im_file"]] = {"im_file": pose["im_file"], "keypoints": pose["keypoints"],
                                       "occluded": [0 if v == 2 else 1 for v in pose["visibility"]],
                                       "is_train": pose["is_train"], "image_id": pose.get("image_id"), "anns": []}
-    for task_id in sorted(tasks):
-        payload = tasks[task_id].payload
-        im_file = payload["image"]["url"].rsplit("/media/", 1)[-1].split("/", 2)[-1] if build else payload["image"]["url"]
-        joint_names = joint_names or payload["keypoint_names"]
-        image = poses.setdefault(im_file, {
-            "im_file": im_file, "keypoints": [v for xy in payload["keypoints"] for v in xy],
-            "occluded": [0 if v == 2 else 1 for v in payload.get("visibility", [2] * len(payload["keypoints"]))],
-            "is_train": True, "image_id": payload["image"].get("coco_image_id"), "anns": []})
-        result = _result(run, task_id)
-        if result is None:
-            continue
-        kp0, kp1 = payload["pair"]
-        image["anns"].append({"kp0": kp0, "kp1": kp1, "label": int(result["label"]), "prob": float(result["prob"])})
-    for img in poses.values():
-        if img.get("image_id") is None:  # the release keys pairs by image id; a file stem stands in for one
-            img["image_id"] = Path(img["im_file"]).stem.replace("_", "-")
-    counts = exports.write_lsp_relative(list(poses.values()), out, joint_names=joint_names)
-    return counts, [project.id]
+    if not joint_names:
+        first = next(_task_rows(job.reader, job.project.id, batch=1), None)
+        joint_names = first[1]["keypoint_names"] if first is not None else joint_names
+
+    def task_records() -> Iterator[dict]:
+        for task_id, payload in job.tasks(job.project.id):
+            im_file = _lsp_im_file(payload, build)
+            result = _result(run, task_id)
+            ann = None
+            if result is not None:
+                kp0, kp1 = payload["pair"]
+                ann = {"kp0": kp0, "kp1": kp1, "label": int(result["label"]), "prob": float(result["prob"])}
+            image = None
+            if im_file not in poses:
+                image = {"im_file": im_file, "keypoints": [v for xy in payload["keypoints"] for v in xy],
+                         "occluded": [0 if v == 2 else 1 for v in payload.get("visibility",
+                                                                                 [2] * len(payload["keypoints"]))],
+                         "is_train": True, "image_id": payload["image"].get("coco_image_id")}
+            yield {"im_file": im_file, "task_id": task_id, "image": image, "ann": ann}
+
+    def with_image_id(image: dict) -> dict:
+        if image.get("image_id") is None:  # the release keys pairs by image id; a file stem stands in for one
+            image["image_id"] = Path(image["im_file"]).stem.replace("_", "-")
+        return image
+
+    def images(grouped: Iterable[dict]) -> Iterator[dict]:
+        current = None
+        for rec in grouped:
+            if current is None or rec["im_file"] != current["im_file"]:
+                if current is not None:
+                    yield with_image_id(current)
+                pose = poses.pop(rec["im_file"], None)
+                current = pose if pose is not None else {**rec["image"], "anns": []}
+            if rec["ann"] is not None:
+                current["anns"].append(rec["ann"])
+        if current is not None:
+            yield with_image_id(current)
+        for pose in poses.values():  # poses no task asks about
+            yield with_image_id(pose)
+
+    key = lambda r: [exports._io.sort_tag(r["im_file"]), r["task_id"]]  # noqa: E731
+    with exports._io.sorted_records(task_records(), key) as grouped:
+        counts = exports.write_lsp_relative(images(grouped), job.out, joint_names=joint_names)
+    return counts, [job.project.id]
 
 
-def _write_co_lsp(session: Session, project: Project, run: Consolidation, out: Path):
-    build = _build_of(session, project)
-    tasks = consolidate.task_payloads(session, project.id)
+def _write_co_lsp(job: _Job, plan: dict):
+    build = _build_of(job.reader, job.project)
+    run = job.run
     meta_poses = build.state["meta"]["poses"] if build else []
-    annotations = []
-    for n, task_id in enumerate(sorted(tasks), start=1):
-        result = _result(run, task_id)
-        if result is None:
-            continue
-        payload = tasks[task_id].payload
-        pose = meta_poses[payload["pose_index"]] if "pose_index" in payload and meta_poses else None
-        if pose is not None:
-            kps = list(zip(pose["keypoints"][0::2], pose["keypoints"][1::2]))
-            visibility = [1 if v > 0 else 0 for v in pose["visibility"]]
-            image = pose["im_file"]
-        else:
-            kps = payload.get("keypoints", [])
-            visibility = [1] * len(kps)
-            image = payload["image"]["url"]
-        annotations.append(exports.co_lsp_annotation(n, image, kps, visibility, result["angle_avg"],
-                                                     result["angle_dev"]))
-    n_points = len(annotations[0]["visibility"]) if annotations else 14
+
+    def annotations() -> Iterator[dict]:
+        for n, (task_id, payload) in enumerate(job.tasks(job.project.id), start=1):
+            result = _result(run, task_id)
+            if result is None:
+                continue
+            pose = meta_poses[payload["pose_index"]] if "pose_index" in payload and meta_poses else None
+            if pose is not None:
+                kps = list(zip(pose["keypoints"][0::2], pose["keypoints"][1::2]))
+                visibility = [1 if v > 0 else 0 for v in pose["visibility"]]
+                image = pose["im_file"]
+            else:
+                kps = payload.get("keypoints", [])
+                visibility = [1] * len(kps)
+                image = payload["image"]["url"]
+            yield exports.co_lsp_annotation(n, image, kps, visibility, result["angle_avg"], result["angle_dev"])
+
+    stream = annotations()
+    first = next(stream, None)
+    n_points = len(first["visibility"]) if first is not None else 14
     names = (build.state["meta"]["joint_names"] if build else None) or [f"kp{i}" for i in range(n_points)]
-    info = {"description": f"crowdset {project.name}", "method": run.method}
+    info = {"description": f"crowdset {job.project.name}", "method": run.method}
     kwargs = {}
     if len(names) != len(exports.co_lsp.CO_LSP_KEYPOINTS):
         kwargs = {"keypoints": names, "skeleton": []}
-    counts = exports.write_co_lsp(annotations, out, info=info, **kwargs)
-    return counts, [project.id]
+    counts = exports.write_co_lsp(itertools.chain([first] if first is not None else [], stream), job.out,
+                                  info=info, **kwargs)
+    return counts, [job.project.id]
 
 
-def _write_cmdp(session: Session, project: Project, run: Consolidation, out: Path):
-    build = _build_of(session, project)
+def _write_cmdp(job: _Job, plan: dict):
+    build = _build_of(job.reader, job.project)
+    run = job.run
     subjects = build.state["meta"]["subjects"] if build else []
     truth = {s["subject_id"]: [p["portrait_id"] for p in sorted(s["portraits"], key=lambda p: p["distance_cm"])]
              for s in subjects}
-    tasks = consolidate.task_payloads(session, project.id)
-    reorder = []
-    for task_id in sorted(tasks):
-        result = _result(run, task_id)
-        if result is None:
-            continue
-        sid = tasks[task_id].payload["subject_id"]
-        order = result["consensus_order"]
-        true_order = truth.get(sid)
-        reorder.append({"subject_id": sid, "consensus_order": order,
-                        "position_agreement": result["position_agreement"], "n_workers": result["n_workers"],
-                        "accuracy_vs_truth": position_accuracy(order, true_order) if true_order else None,
-                        "kendall_tau": kendall_tau(order, true_order) if true_order else None})
-    records = [{"subject_id": s["subject_id"], "split": s.get("split", "train"),
+    accuracies: list[float] = []
+
+    def reorder() -> Iterator[dict]:
+        for task_id, payload in job.tasks(job.project.id):
+            result = _result(run, task_id)
+            if result is None:
+                continue
+            sid = payload["subject_id"]
+            order = result["consensus_order"]
+            true_order = truth.get(sid)
+            accuracy = position_accuracy(order, true_order) if true_order else None
+            if accuracy is not None:
+                accuracies.append(accuracy)
+            yield {"subject_id": sid, "consensus_order": order,
+                   "position_agreement": result["position_agreement"], "n_workers": result["n_workers"],
+                   "accuracy_vs_truth": accuracy, "kendall_tau": kendall_tau(order, true_order) if true_order else None}
+
+    records = ({"subject_id": s["subject_id"], "split": s.get("split", "train"),
                 "portraits": [{"portrait_id": p["portrait_id"], "distance_cm": p["distance_cm"],
                                "image": p["image"], "landmarks": p.get("landmarks")} for p in s["portraits"]]}
-               for s in subjects]
-    counts = exports.write_cmdp(records, out, reorder=reorder)
-    accuracies = [r["accuracy_vs_truth"] for r in reorder if r["accuracy_vs_truth"] is not None]
+               for s in subjects)
+    counts = exports.write_cmdp(records, job.out, reorder=reorder())
     if accuracies:
         counts["human_position_accuracy"] = sum(accuracies) / len(accuracies)
-    return counts, [project.id]
+    return counts, [job.project.id]
 
 
-def _write_coco_keypoints(session: Session, project: Project, run: Consolidation, out: Path):
+def _write_coco_keypoints(job: _Job, plan: dict):
     """Persons with their merged parts; the file's `info.stopping` says how sure each one is, as
-    COCO's annotation records have no room for it (each keeps only its `keypoint_risk`)."""
+    COCO's annotation records have no room for it (each keeps only its `keypoint_risk`).
+
+    Two passes over the tasks: the images and the parts' layout, then the persons (the stopping
+    list goes into the file's info, so it is built whole: one small record per person)."""
     from consolidation.part_clicks import PartClicks
     from annotation_tasks.keypoints import KeypointsPayload
 
-    tasks = consolidate.task_payloads(session, project.id)
-    parsed = {task_id: KeypointsPayload.model_validate(tasks[task_id].payload) for task_id in tasks}
-    layouts = {(tuple(p.names()), tuple(p.limbs())) for p in parsed.values()}
+    project, run = job.project, job.run
+    layouts: set = set()
+    image_of_url: dict[str, dict] = {}
+    n_tasks = 0
+    for _, payload in _task_rows(job.reader, project.id):
+        parsed = KeypointsPayload.model_validate(payload)
+        layouts.add((tuple(parsed.names()), tuple(parsed.limbs())))
+        image_of_url.setdefault(payload["image"]["url"], payload["image"])
+        n_tasks += 1
     if len(layouts) > 1:
         raise Invalid("a coco_keypoints export needs one list of parts for the whole project; its tasks name "
                       f"{len(layouts)} different ones")
     names, skeleton = next(iter(layouts)) if layouts else ((), ())
     # COCO ids are numbers: images without a COCO id are numbered after the largest one, by url.
-    image_of_url: dict[str, dict] = {}
-    for task_id in sorted(tasks):
-        image = tasks[task_id].payload["image"]
-        image_of_url.setdefault(image["url"], image)
     numbered = [img["coco_image_id"] for img in image_of_url.values() if img.get("coco_image_id") is not None]
     next_id = max(numbered, default=0) + 1
     image_id_of: dict[str, int] = {}
@@ -224,12 +353,12 @@ def _write_coco_keypoints(session: Session, project: Project, run: Consolidation
     for url, image in image_of_url.items():
         images.setdefault(image_id_of[url], {"id": image_id_of[url], "file_name": url, "width": image["width"],
                                              "height": image["height"]})
+    del image_of_url
     persons, stopping = [], []
-    for task_id in sorted(tasks):
+    for task_id, payload in job.tasks(project.id):
         result = _result(run, task_id)
         if result is None:
             continue
-        payload = tasks[task_id].payload
         override = run.results[str(task_id)].get("override") or {}
         risk = result.get("risk")
         if "keypoints" in override and "risk" not in override:
@@ -247,11 +376,11 @@ def _write_coco_keypoints(session: Session, project: Project, run: Consolidation
             "stopping": {"min_risk": min_risk, "adaptive": project.adaptive, "persons_finished": finished,
                          "persons_unfinished": len(stopping) - finished,
                          "persons": sorted(stopping, key=lambda s: s["id"])}}
-    counts = exports.write_coco_keypoints(list(images.values()), persons, out, keypoint_names=names or
+    counts = exports.write_coco_keypoints(list(images.values()), persons, job.out, keypoint_names=names or
                                           exports.coco_keypoints.COCO_KEYPOINT_NAMES,
                                           skeleton=skeleton or exports.coco_keypoints.COCO_SKELETON, info=info)
     counts.update({"persons_finished": finished, "persons_unfinished": len(stopping) - finished,
-                   "tasks_without_votes": len(tasks) - len(stopping)})
+                   "tasks_without_votes": n_tasks - len(stopping)})
     return counts, [project.id]
 
 
@@ -282,7 +411,11 @@ def start(session: Session, project: Project, fmt: str | None, consolidation_id:
 
 
 def execute(make_session, export_id: int, exports_root: Path) -> None:
-    """Write the export; on any failure the partial directory is removed and the error recorded."""
+    """Write the export; on any failure the partial directory is removed and the error recorded.
+
+    The tasks and votes are read in batches through a second, read-only session (on SQLite a
+    deferred transaction, which holds no write slot), so the export's own short transactions
+    (progress) and the service's writers are not kept waiting behind a long export."""
     with make_session() as session:
         export = session.get(Export, export_id)
         project = session.get(Project, export.project_id)
@@ -292,8 +425,9 @@ def execute(make_session, export_id: int, exports_root: Path) -> None:
         partial = out.with_name(out.name + ".partial")
         shutil.rmtree(partial, ignore_errors=True)
         try:
-            counts, method, params, project_ids = _write(session, project, export, partial)
-            export.progress = 0.9
+            with make_session(bind=read_only_bind(session.get_bind())) as reader:
+                counts, method, params, project_ids = _write(session, reader, project, export, partial)
+            export.progress = DATASET_SHARE
             session.commit()
             manifest = exports.write_manifest(
                 partial, format=export.format, created_at=export.created_at, source=_source(session, project),
@@ -325,17 +459,27 @@ def _source(session: Session, project: Project) -> dict:
         else {"project_id": project.id, "name": project.name}
 
 
-def _write(session: Session, project: Project, export: Export, out: Path):
+def _write(session: Session, reader: Session, project: Project, export: Export, out: Path):
     kind_of = {}
     if export.format == "votes":
         kind_of[project.id] = project.kind
-        counts = exports.write_votes(_votes_for(session, [project.id], kind_of), out)
+        progress = _Progress(session, export, _count_answers(reader, [project.id]))
+        counts = exports.write_votes(progress.counted(_votes_for(reader, [project.id], kind_of)), out)
         return counts, None, None, [project.id]
     run = _consolidation_for(session, project, export.consolidation_id)
-    counts, project_ids = WRITERS[export.format](session, project, run, out)
+    plan = _plan_cocoa(session, project, run) if export.format == "cocoa" else {"project_ids": [project.id]}
+    project_ids = plan["project_ids"]
+    # A consolidation run here is kept even if the export fails: it is a finished run of its own,
+    # and an open transaction would hold the write slot for the whole export.
+    session.commit()
     for pid in project_ids:
         kind_of[pid] = session.get(Project, pid).kind
-    counts.update(exports.write_votes(_votes_for(session, project_ids, kind_of), out))
+    session.commit()
+    progress = _Progress(session, export, _count_tasks(reader, project_ids) + _count_answers(reader, project_ids))
+    job = _Job(session=session, reader=reader, project=reader.get(Project, project.id), run=run, out=out,
+               progress=progress)
+    counts, project_ids = WRITERS[export.format](job, plan)
+    counts.update(exports.write_votes(progress.counted(_votes_for(reader, project_ids, kind_of)), out))
     corrections = _overrides(run)
     if corrections:
         counts["author_corrections"] = len(corrections)

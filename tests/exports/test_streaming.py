@@ -43,7 +43,8 @@ def reference_write_votes(votes: list[dict], directory: Path) -> None:
 
 
 text = st.text(st.characters(blacklist_categories=("Cs",)), max_size=6) | st.sampled_from(["w1", "w2", 'a"b,c\nd'])
-scalar = st.none() | st.booleans() | st.integers(-3, 3) | st.integers() | st.floats(allow_nan=False, allow_infinity=False) | text
+scalar = (st.none() | st.booleans() | st.integers(-3, 3) | st.integers()
+          | st.floats(allow_nan=False, allow_infinity=False) | text)
 json_value = st.recursive(
     scalar,
     lambda inner: st.lists(inner, max_size=3) | st.dictionaries(text, inner, max_size=3)
@@ -93,7 +94,8 @@ def vote_lists(draw) -> list[dict]:
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
                                                                    HealthCheck.too_slow])
-@given(votes=vote_lists(), chunk_size=st.sampled_from([1, 3, 7, None]), chunk_bytes=st.sampled_from([1, 2_000, 32 << 20]))
+@given(votes=vote_lists(), chunk_size=st.sampled_from([1, 3, 7, None]),
+       chunk_bytes=st.sampled_from([1, 2_000, 32 << 20]))
 def test_write_votes_equals_the_reference_byte_for_byte(tmp_path_factory, votes, chunk_size, chunk_bytes):
     out = tmp_path_factory.mktemp("fast")
     ref = tmp_path_factory.mktemp("ref")

@@ -1,0 +1,88 @@
+"""The export service streams: its progress moves while it reads, and the files do not depend on it."""
+from __future__ import annotations
+
+import itertools
+from datetime import datetime, timedelta, timezone
+from pathlib import Path
+
+from sqlalchemy import event, insert
+
+from app.db import make_engine, make_sessionmaker
+from app.migrate import upgrade_to_head
+from app.models import Answer, Assignment, Export, Project, Task, Worker
+from app.services import exporting
+
+T0 = datetime(2026, 1, 5, 9, 0, 0, tzinfo=timezone.utc)
+N_TASKS, VOTES_PER_TASK, N_JOINTS = 60, 3, 14
+
+
+def _seed(url: str) -> None:
+    upgrade_to_head(url)
+    engine = make_engine(url)
+    pairs = list(itertools.combinations(range(N_JOINTS), 2))
+    with engine.begin() as conn:
+        conn.execute(insert(Project).values(id=1, name="depth", kind="pairwise_depth", redundancy=VOTES_PER_TASK,
+                                            lease_seconds=900, adaptive=None, instructions="", config={},
+                                            status="active", created_at=T0))
+        conn.execute(insert(Worker), [dict(id=w + 1, source="local", external_id=f"w{w}", blocked=False,
+                                           flagged=False, skill={}, created_at=T0) for w in range(VOTES_PER_TASK)])
+        conn.execute(insert(Task), [dict(
+            id=t + 1, project_id=1, external_id=f"im{t // 6:03d}_{t}", status="complete",
+            required_answers=VOTES_PER_TASK, answers_count=VOTES_PER_TASK, is_gold=False, created_at=T0,
+            payload={"image": {"url": f"images/im{t // 6:03d}.jpg", "width": 300, "height": 300},
+                     "keypoints": [[float(3 * k + t % 7), float(5 * k)] for k in range(N_JOINTS)],
+                     "keypoint_names": [f"j{k}" for k in range(N_JOINTS)], "pair": list(pairs[(t * 5) % len(pairs)]),
+                     "visibility": [2] * N_JOINTS}) for t in range(N_TASKS)])
+        rows = [(t + 1, w + 1, v) for v, (t, w) in enumerate(itertools.product(range(N_TASKS), range(VOTES_PER_TASK)))]
+        conn.execute(insert(Assignment), [dict(
+            id=f"{v:032x}", project_id=1, task_id=t, worker_id=w, status="submitted", submit_token_hash=f"{v:064x}",
+            leased_at=T0 + timedelta(seconds=v), expires_at=T0 + timedelta(hours=1),
+            submitted_at=T0 + timedelta(seconds=v + 3)) for t, w, v in rows])
+        conn.execute(insert(Answer), [dict(
+            assignment_id=f"{v:032x}", project_id=1, task_id=t, worker_id=w, answer={"closer": (t * w) % 2},
+            client_submission_id=None, started_at=T0 + timedelta(seconds=v), submitted_at=T0 + timedelta(seconds=v + 3),
+            active_ms=2500, flagged_fast=False) for t, w, v in rows])
+    engine.dispose()
+
+
+def _export(make_session, root: Path, fmt: str) -> Export:
+    with make_session() as session:
+        export_id = exporting.start(session, session.get(Project, 1), fmt, None, T0).id
+    exporting.execute(make_session, export_id, root)
+    with make_session() as session:
+        return session.get(Export, export_id)
+
+
+def test_progress_is_committed_while_the_export_streams_and_changes_no_file(tmp_path, monkeypatch):
+    url = f"sqlite:///{tmp_path / 'db.sqlite'}"
+    _seed(url)
+    engine = make_engine(url)
+    make_session = make_sessionmaker(engine)
+    reference = _export(make_session, tmp_path / "reference", "lsp_relative")
+    assert reference.status == "done", reference.error
+
+    committed: list[float] = []
+    pending: list[float] = []
+
+    @event.listens_for(engine, "before_cursor_execute")
+    def _watch(conn, cursor, statement, parameters, context, executemany):
+        if statement.startswith("UPDATE exports SET progress"):
+            pending.append(parameters[0])
+
+    @event.listens_for(engine, "commit")
+    def _on_commit(conn):
+        committed.extend(pending)
+        pending.clear()
+
+    monkeypatch.setattr(exporting, "PROGRESS_EVERY", 25)
+    streamed = _export(make_session, tmp_path / "streamed", "lsp_relative")
+    assert streamed.status == "done", streamed.error
+    # 60 tasks + 180 votes, one update every 25 records, each in its own committed transaction.
+    moving = [p for p in committed if p < exporting.DATASET_SHARE]
+    assert len(moving) == (N_TASKS + N_TASKS * VOTES_PER_TASK) // 25
+    assert moving == sorted(moving) and 0 < moving[0] and moving[-1] < exporting.DATASET_SHARE
+    assert streamed.progress == 1.0
+    for name in ("lsp_relative.json", "votes.jsonl", "votes.csv"):
+        assert (Path(streamed.path) / name).read_bytes() == (Path(reference.path) / name).read_bytes()
+    assert streamed.manifest["counts"] == reference.manifest["counts"]
+    engine.dispose()
