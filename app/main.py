@@ -45,6 +45,11 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
     app.state.sessionmaker = make_sessionmaker(engine)
     app.state.clock = clock or Clock()
     app.state.rate_limiter = RateLimiter(settings.rate_limit_per_minute)
+    # Threads for the worker routes' database work. More threads than the database can use at once only
+    # queue on its locks and the GIL; the waiting requests stay cheap coroutines instead.
+    from anyio import CapacityLimiter
+
+    app.state.db_limiter = CapacityLimiter(settings.db_threads)
     from app.console_auth import read_console_token
 
     # The console's session cookie also authorises the JSON API (writes need its CSRF header).

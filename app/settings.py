@@ -28,5 +28,7 @@ class Settings(BaseSettings):
     min_seconds_on_task: float = 0.0
     # Per worker and per client IP: requests per minute on lease and answer routes (0 = off).
     rate_limit_per_minute: int = 0
+    # Threads that run the lease and answer routes' database work in each server process.
+    db_threads: int = Field(4, ge=1, le=256)
     secure_cookies: bool = True
     check_schema: bool = True

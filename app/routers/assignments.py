@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Request, Response
-from starlette.concurrency import run_in_threadpool
+from anyio import to_thread
 
 from app.deps import AdminDep, ClockDep, SessionDep
 from app.schemas import AnswerIn, AnswerOut, BlockIn, LeaseOut, LeaseRequest, ReturnIn, StatusOut, TaskForWorker, WorkerOut
@@ -17,7 +17,8 @@ router = APIRouter(prefix="/api/v1")
                         403: {"description": "the worker is blocked"}}, tags=["worker"])
 async def lease(project_id: int, body: LeaseRequest, request: Request, clock: ClockDep):
     request.app.state.rate_limiter.check(request, body.worker_id)
-    leased = await run_in_threadpool(_lease, request.app.state.sessionmaker, project_id, body, clock())
+    leased = await to_thread.run_sync(_lease, request.app.state.sessionmaker, project_id, body, clock(),
+                                      limiter=request.app.state.db_limiter)
     if leased is None:
         return Response(status_code=204)
     return LeaseOut(assignment_id=leased.assignment_id, submit_token=leased.submit_token,
@@ -32,8 +33,9 @@ async def lease(project_id: int, body: LeaseRequest, request: Request, clock: Cl
                         422: {"description": "the answer does not fit the task"}})
 async def answer(assignment_id: str, body: AnswerIn, request: Request, clock: ClockDep) -> AnswerOut:
     request.app.state.rate_limiter.check(request, assignment_id)
-    result = await run_in_threadpool(_answer, request.app.state.sessionmaker, assignment_id, body, clock,
-                                     request.app.state.settings.min_seconds_on_task)
+    result = await to_thread.run_sync(_answer, request.app.state.sessionmaker, assignment_id, body, clock,
+                                      request.app.state.settings.min_seconds_on_task,
+                                      limiter=request.app.state.db_limiter)
     return AnswerOut(status="submitted", receipt=result.receipt, task_complete=result.task_complete,
                      duplicate=result.duplicate)
 
