@@ -107,7 +107,7 @@ class OnlineMulticlass:
         return mapped[codes]
 
     def _add_and_refit(self, tasks, workers, labels, n_iter: int) -> "OnlineMulticlass":
-        tasks, workers, labels = (_as_1d(v, name) for v, name in ((tasks, "tasks"), (workers, "workers"), (labels, "labels")))
+        tasks, workers, labels = _as_1d(tasks, "tasks"), _as_1d(workers, "workers"), _as_1d(labels, "labels")
         if not (len(tasks) == len(workers) == len(labels)):
             raise ValueError(
                 f"tasks, workers and labels must have the same length, got "
