@@ -1,4 +1,5 @@
 """The serving and export benchmarks keep running: their --tiny modes, once each (not timed tests)."""
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -34,7 +35,9 @@ def test_serve_tiny_prints_ceiling_and_lease_answer_tables_with_answers_served()
     assert [row[0] for row in ceiling] == ["2"]
     assert float(ceiling[0][1]) > 0, "the trivial endpoint served nothing"
     pairs = table_rows(out, "db")
-    assert [(row[0], row[1]) for row in pairs] == [("sqlite", "2")]
+    # PostgreSQL joins when the suite runs with the throw-away cluster (make test).
+    backends = ["sqlite"] + (["postgres"] if os.environ.get("CROWDSET_TEST_POSTGRES_URL") else [])
+    assert [(row[0], row[1]) for row in pairs] == [(b, "2") for b in backends]
     assert float(pairs[0][2]) > 0, "no lease → answer pair completed in the window"
     assert pairs[0][11] == "0", f"requests failed: {out}"
 
@@ -44,7 +47,8 @@ def test_export_tiny_prints_every_step_at_both_sizes_with_files_written():
     out = run_tiny("bench/export.py")
     rows = table_rows(out, "step")
     steps = {row[0] for row in rows}
-    assert steps == {"votes", "cocoa", "lsp_relative", "zip(votes)", "service: lsp_relative"}
+    assert steps == {"votes", "cocoa", "lsp_relative", "zip(votes)", "service: lsp_relative",
+                     "service: lsp_relative again"}
     assert len(rows) == 2 * len(steps)
     by_step = {(row[0], row[1]): row for row in rows}
     assert "votes.jsonl" in by_step[("votes", "3,000")][6]
