@@ -47,20 +47,15 @@ def _model(session: Session, project: Project) -> cons.OnlineBinary:
 
 def task_risk(session: Session, project: Project, task: Task) -> tuple[float, float, int]:
     """(P(label = 1), risk, votes) of one task under the project's current crowd model."""
-    rows = session.execute(
-        select(Worker.source, Worker.external_id, Answer.answer)
-        .join(Worker, Worker.id == Answer.worker_id)
-        .join(Assignment, Assignment.id == Answer.assignment_id)
-        .where(Answer.task_id == task.id, Assignment.status.in_(("submitted", "approved")),
-               Worker.blocked.is_(False))
-    ).all()
+    rows = _counted_task_answers(session, task)
     extract = LABEL_OF[project.kind]
     model = _model(session, project)
-    prob, risk = model.task_posterior([f"{s}:{e}" for s, e, _ in rows], [extract(a) for _, _, a in rows])
+    prob, risk = model.task_posterior([w for w, _ in rows], [extract(a) for _, a in rows])
     return prob, risk, len(rows)
 
 
 def _counted_task_answers(session: Session, task: Task) -> list[tuple[str, dict]]:
+    """("source:worker", answer) of the task's answers that count (not rejected, worker not blocked)."""
     rows = session.execute(
         select(Worker.source, Worker.external_id, Answer.answer)
         .join(Worker, Worker.id == Answer.worker_id)
