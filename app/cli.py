@@ -144,13 +144,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     else:  # --help or an unknown command: list everything
         modules = list(dict.fromkeys(COMMAND_MODULES.values()))
     for module_name in modules:
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            if exc.name and (module_name == exc.name or module_name.startswith(exc.name + ".")):
-                continue
-            raise
-        module.add_commands(sub)
+        importlib.import_module(module_name).add_commands(sub)
     return parser
 
 

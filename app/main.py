@@ -73,29 +73,12 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
                   for e in exc.errors()]
         return JSONResponse({"detail": errors}, status_code=422)
 
-    from app.routers import assignments, health, media, projects
+    from app.routers import annotate, assignments, builds, console, consolidations, health, media, projects
 
-    app.include_router(health.router)
-    app.include_router(projects.router)
-    app.include_router(assignments.router)
-    app.include_router(media.router)
-    _include_optional_routers(app)
+    for module in (health, projects, assignments, consolidations, builds, media, annotate, console):
+        app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=str(STATIC_DIR)), name="static")
 
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes, max_depth=settings.max_json_depth)
     app.add_middleware(SecurityHeadersMiddleware)
     return app
-
-
-def _include_optional_routers(app: FastAPI) -> None:
-    """Routers of features that live in their own modules (pages, builds, console)."""
-    import importlib
-
-    for name in ("annotate", "consolidations", "builds", "console"):
-        try:
-            module = importlib.import_module(f"app.routers.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"app.routers.{name}":
-                continue
-            raise
-        app.include_router(module.router)
