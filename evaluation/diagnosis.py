@@ -151,7 +151,6 @@ def diagnose(gt: Mapping[str, Any], detections: Sequence[Mapping[str, Any]], *, 
     k = data.n_keypoints
     names = next(c for c in gt["categories"] if c["id"] == data.category_ids[0])["keypoints"]
     flip = flip_index(names)
-    cat = data.category_ids[0]
     thr = np.array([oks])
 
     # 1. keypoint errors of every detection matched to a person at the localisation threshold

@@ -169,7 +169,6 @@ def lease_next(session: Session, project_id: int, source: str, external_id: str,
     if project.status != "active":
         session.commit()
         return None
-    t, a = TASKS.c, ASSIGNMENTS.c
 
     # A worker who reloads the page resumes the lease they hold instead of taking a second slot.
     held = conn.execute(_HELD_LEASE, {"pid": project_id, "wid": worker.id, "now": now}).first()

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import time
 from pathlib import Path
 
 import pytest
@@ -123,7 +122,7 @@ def test_lsp_orientation_circular_merge_and_co_lsp_export(builder):
     pid = build["stages"][0]["project_id"]
     angles = {0: 350.0, 1: 10.0, 2: 0.0}  # around the wrap: the mean is 0, not 120
     answer_all(builder, pid, lambda w, task: {"angle_deg": angles[w]}, workers=3)
-    export = export_and_wait(builder, pid)
+    export_and_wait(builder, pid)
     out = Path(builder.settings.exports_root) / f"project-{pid}" / "co_lsp-v1"
     data = json.loads((out / "co_lsp.json").read_text())
     assert set(data) == {"info", "licenses", "keypoints", "skeleton", "annotations"}

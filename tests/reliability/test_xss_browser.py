@@ -1,7 +1,6 @@
 """Hostile strings in project names, instructions and task payloads render as text: no script runs."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import pytest
 
