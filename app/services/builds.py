@@ -163,8 +163,10 @@ def _stage_payloads(recipe: Recipe, source: Path, images: Path | None, params: d
 
 
 def _external_id(kind_name: str, payload: dict, index: int) -> str:
-    module = __import__(f"annotation_tasks.{kind_name}", fromlist=["external_id"])
-    make = getattr(module, "external_id", None)
+    """The kind's stable task id for a payload (e.g. "<image>_<subject>"), else the position."""
+    import importlib
+
+    make = getattr(importlib.import_module(f"annotation_tasks.{kind_name}"), "external_id", None)
     return make(payload) if make else str(index)
 
 
