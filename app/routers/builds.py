@@ -6,8 +6,10 @@ from typing import Any
 
 from fastapi import APIRouter
 from pydantic import Field
+from sqlalchemy import select
 
 from app.deps import AdminDep, ClockDep, SessionDep, SettingsDep
+from app.models import Build
 from app.paths import resolve_under
 from app.schemas import Body
 from app.services import builds
@@ -50,10 +52,6 @@ def get_build(build_id: int, session: SessionDep, clock: ClockDep, _: AdminDep) 
 
 @router.get("/builds")
 def list_builds(session: SessionDep, clock: ClockDep, _: AdminDep) -> list[dict]:
-    from sqlalchemy import select
-
-    from app.models import Build
-
     return [builds.describe(session, b, clock()) for b in session.scalars(select(Build).order_by(Build.id))]
 
 

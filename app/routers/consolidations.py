@@ -6,12 +6,14 @@ from typing import Any
 from fastapi import APIRouter, BackgroundTasks, Request
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, Field
+from sqlalchemy import select
 
 from app.deps import AdminDep, ClockDep, ReadSessionDep, SessionDep
 from app.models import Consolidation, Export
 from app.schemas import Body
 from app.services import consolidate, exporting
 from app.services import projects as project_svc
+from app.services.errors import NotFound
 
 router = APIRouter(prefix="/api/v1", tags=["admin: results"])
 
@@ -68,8 +70,6 @@ def override_result(project_id: int, consolidation_id: int, task_id: int, body: 
     run = consolidate.get(session, project_id, consolidation_id)
     key = str(task_id)
     if key not in run.results:
-        from app.services.errors import NotFound
-
         raise NotFound(f"task {task_id} has no result in consolidation {consolidation_id}")
     results = dict(run.results)
     results[key] = {**results[key], "override": body.result, **({"override_note": body.note} if body.note else {})}
@@ -114,8 +114,6 @@ def create_export(project_id: int, body: ExportIn, request: Request, background:
 
 @router.get("/projects/{project_id}/exports", response_model=list[ExportOut])
 def list_exports(project_id: int, session: ReadSessionDep, _: AdminDep) -> list[ExportOut]:
-    from sqlalchemy import select
-
     project_svc.get_project(session, project_id)
     return [export_out(e) for e in session.scalars(select(Export).where(Export.project_id == project_id)
                                                    .order_by(Export.id))]

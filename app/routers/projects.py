@@ -4,15 +4,18 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 from typing import Iterator, Literal
 
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import StreamingResponse
+from sqlalchemy import select
 
 from app.db import read_only_bind
 from app.deps import AdminDep, ClockDep, ReadSessionDep, SessionDep
 from app.models import Project
 from app.schemas import (
+    AdaptivePolicy,
     GoldIn,
     Progress,
     ProjectCreate,
@@ -24,6 +27,8 @@ from app.schemas import (
     TasksCreated,
 )
 from app.services import projects as svc
+from app.services.errors import Invalid
+from app.services.gold import kofn_against_gold
 
 router = APIRouter(prefix="/api/v1", tags=["admin: projects"])
 
@@ -41,13 +46,9 @@ def project_out(project: Project) -> ProjectOut:
 def create_project(body: ProjectCreate, session: SessionDep, clock: ClockDep, _: AdminDep) -> ProjectOut:
     adaptive = body.adaptive
     if adaptive is True:
-        from app.schemas import AdaptivePolicy
-
         adaptive = AdaptivePolicy()
     adaptive_dict = adaptive.model_dump() if adaptive else None
     if adaptive_dict and adaptive_dict["min_votes"] > adaptive_dict["max_votes"]:
-        from app.services.errors import Invalid
-
         raise Invalid([{"loc": ["body", "adaptive", "min_votes"], "msg": "min_votes must not exceed max_votes",
                         "type": "value_error"}])
     project = svc.create_project(
@@ -59,8 +60,6 @@ def create_project(body: ProjectCreate, session: SessionDep, clock: ClockDep, _:
 
 @router.get("/projects", response_model=list[ProjectOut])
 def list_projects(session: ReadSessionDep, _: AdminDep) -> list[ProjectOut]:
-    from sqlalchemy import select
-
     return [project_out(p) for p in session.scalars(select(Project).order_by(Project.id))]
 
 
@@ -83,8 +82,6 @@ def create_tasks(project_id: int, body: TasksCreate, request: Request, session: 
                  _: AdminDep) -> TasksCreated:
     limit = request.app.state.settings.max_tasks_per_request
     if len(body.tasks) > limit:
-        from app.services.errors import Invalid
-
         raise Invalid([{"loc": ["body", "tasks"], "msg": f"at most {limit} tasks per request", "type": "too_long"}])
     project = svc.get_project(session, project_id)
     ids = svc.add_tasks(session, project, [t.model_dump() for t in body.tasks], clock())
@@ -163,9 +160,5 @@ def project_workers(project_id: int, session: ReadSessionDep, _: AdminDep) -> li
 @router.get("/projects/{project_id}/quality/kofn")
 def kofn_quality(project_id: int, session: ReadSessionDep, _: AdminDep) -> list[dict]:
     """Precision and recall of each k-of-n rule against the gold tasks (NaN precision: nothing kept)."""
-    import math
-
-    from app.services.gold import kofn_against_gold
-
     rows = kofn_against_gold(session, svc.get_project(session, project_id))
     return [{k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in row.items()} for row in rows]

@@ -22,26 +22,33 @@ import consolidation as cons
 from app.models import Answer, Assignment, Project, Task, Worker
 from app.services.consolidate import LABEL_OF, counted_votes
 
-_cache: dict[int, tuple[int, cons.OnlineBinary]] = {}
+# project id -> (votes seen, last answer id seen, fitted model)
+_cache: dict[int, tuple[int, int, cons.OnlineBinary]] = {}
 _lock = threading.Lock()
 REFIT_GROWTH = 1.10
 
 
 def _model(session: Session, project: Project) -> cons.OnlineBinary:
-    policy = project.adaptive or {}
-    n_votes = session.scalar(select(func.count()).select_from(Answer).where(Answer.project_id == project.id)) or 0
     with _lock:
         cached = _cache.get(project.id)
-    if cached is not None and n_votes <= cached[0] * REFIT_GROWTH + 20:
-        return cached[1]
+    if cached is not None:
+        seen, last_id, model = cached
+        # Only the answers since the last fit are counted (index on project_id, id): this runs on every
+        # answer of an adaptive project, so it must not scan the project.
+        new = session.scalar(select(func.count()).select_from(Answer)
+                             .where(Answer.project_id == project.id, Answer.id > last_id)) or 0
+        if seen + new <= seen * REFIT_GROWTH + 20:
+            return model
+    policy = project.adaptive or {}
     model = cons.OnlineBinary(min_risk=policy.get("min_risk", 0.02), min_votes=policy.get("min_votes", 2),
                               max_votes=policy.get("max_votes", 5))
+    last_id = session.scalar(select(func.max(Answer.id)).where(Answer.project_id == project.id)) or 0
     votes = counted_votes(session, project.id)
     if votes.task_ids:
         extract = LABEL_OF[project.kind]
         model.fit(votes.task_ids, votes.workers, [extract(a) for a in votes.answers])
     with _lock:
-        _cache[project.id] = (n_votes, model)
+        _cache[project.id] = (len(votes.task_ids), last_id, model)
     return model
 
 

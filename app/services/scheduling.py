@@ -142,10 +142,6 @@ def _worker_row(session: Session, source: str, external_id: str, now: datetime):
     return conn.execute(_WORKER, params).one()
 
 
-def get_or_create_worker(session: Session, source: str, external_id: str, now: datetime) -> Worker:
-    return session.get(Worker, _worker_row(session, source, external_id, now).id)
-
-
 def used_slots(session: Session, task_id: int, now: datetime, exclude_assignment: str | None = None) -> int:
     """Active leases plus counted answers of a task, read fresh (never from the identity map)."""
     a = ASSIGNMENTS.c
@@ -318,16 +314,6 @@ def return_assignment(session: Session, assignment_id: str, submit_token: str) -
         raise Conflict(f"assignment is {assignment.status}; only a leased assignment can be returned")
     assignment.status = "returned"
     session.commit()
-
-
-def expire_leases(session: Session, now: datetime) -> int:
-    """Mark leases past their expiry (housekeeping: correctness never depends on it)."""
-    result = session.execute(
-        update(Assignment).where(Assignment.status == "leased", Assignment.expires_at <= now)
-        .values(status="expired")
-    )
-    session.commit()
-    return result.rowcount or 0
 
 
 def review_assignment(session: Session, assignment_id: str, decision: str) -> Assignment:

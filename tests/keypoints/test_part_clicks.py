@@ -74,7 +74,8 @@ def test_worker_spread_and_mistakes_are_learned():
     spread, mistake = sim[2], sim[3]
     order = [int(w[1:]) for w in model.workers_]
     assert np.corrcoef(model.worker_spread_, spread[order])[0, 1] > 0.8
-    assert model.worker_mistake_[order.index(0)] == model.worker_mistake_.max()
+    # The worker planted with the most mistakes is the one the model finds most mistaken.
+    assert model.worker_mistake_[order.index(int(np.argmax(mistake)))] == model.worker_mistake_.max()
 
 
 def test_risk_is_calibrated_and_flags_uncertain_parts():

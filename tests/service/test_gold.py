@@ -1,8 +1,6 @@
 """Gold tasks: mixed into a worker's stream, accuracy per worker, automatic block, k-of-n against gold."""
 from __future__ import annotations
 
-import random
-
 from support import depth_payload
 
 
@@ -50,13 +48,11 @@ def test_kofn_precision_recall_against_gold(service):
                                                        "redundancy": 5}).json()["id"]
     service.admin.post(f"/api/v1/projects/{pid}/tasks", json={"tasks": [
         {"payload": interactions_payload(i), "gold": {"occluded": False, "interactions": [1]}} for i in range(3)]})
-    rng = random.Random(0)
     for w in range(5):
         for _ in range(3):
             lease = service.anon.post(f"/api/v1/projects/{pid}/assignments", json={"worker_id": f"w{w}"}).json()
-            clicked = [1] if w < 4 else [2]  # four workers right, one clicks the dog
-            if w == 3 and rng.random() < 2:
-                clicked = [1, 2]
+            # Workers 0-2 click the ball, worker 3 the ball and the dog, worker 4 the dog only.
+            clicked = [1] if w < 3 else [1, 2] if w == 3 else [2]
             service.anon.post(f"/api/v1/assignments/{lease['assignment_id']}/answer",
                               json={"submit_token": lease["submit_token"],
                                     "answer": {"occluded": False, "interactions": clicked}})
