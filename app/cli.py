@@ -42,6 +42,7 @@ def cmd_serve(args) -> int:
         os.environ["CROWDSET_MEDIA_ROOT"] = args.media_root
     if args.exports_root:
         os.environ["CROWDSET_EXPORTS_ROOT"] = args.exports_root
+    os.environ.setdefault("CROWDSET_FREEZE_GC", "true")
     try:
         from app.main import create_app
 

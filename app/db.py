@@ -1,7 +1,10 @@
 """Engine and sessions. SQLite gets WAL and BEGIN IMMEDIATE so writers queue instead of failing."""
 from __future__ import annotations
 
+import fcntl
+import os
 import threading
+import time
 from pathlib import Path
 
 from sqlalchemy import Engine, create_engine, event
@@ -10,6 +13,8 @@ from sqlalchemy.orm import Session, sessionmaker
 
 SQLITE_BUSY_TIMEOUT_MS = 60_000
 _WRITE_LOCK_KEY = "crowdset_write_lock"
+_FLOCK_KEY = "crowdset_flock_held"
+_FLOCK_FD_KEY = "crowdset_flock_fd"
 
 
 def make_engine(database_url: str, **kwargs) -> Engine:
@@ -24,7 +29,7 @@ def make_engine(database_url: str, **kwargs) -> Engine:
             max_overflow=kwargs.pop("max_overflow", 20),
             **kwargs,
         )
-        _configure_sqlite(engine)
+        _configure_sqlite(engine, url.database if url.database and url.database != ":memory:" else None)
         return engine
     return create_engine(
         url,
@@ -35,7 +40,7 @@ def make_engine(database_url: str, **kwargs) -> Engine:
     )
 
 
-def _configure_sqlite(engine: Engine) -> None:
+def _configure_sqlite(engine: Engine, path: str | None) -> None:
     @event.listens_for(engine, "connect")
     def _on_connect(dbapi_conn, _record):
         # Let SQLAlchemy's "begin" event issue BEGIN itself (pysqlite's implicit BEGIN is DEFERRED,
@@ -48,15 +53,27 @@ def _configure_sqlite(engine: Engine) -> None:
         cursor.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
         cursor.close()
 
-    # Within one process, writers queue on a lock instead of in SQLite's busy handler: the handler sleeps
-    # in growing steps and wakes late, which turned a few ms of waiting into seconds of tail latency.
-    # Between processes the busy timeout still arbitrates. The lock is released as COMMIT/ROLLBACK is
-    # issued, so a next writer waits at most one first busy-handler step for it to finish.
+    # Writers queue on locks instead of in SQLite's busy handler: the handler sleeps in growing steps
+    # (up to 100 ms) and wakes late, which turned a few ms of waiting into seconds of tail latency.
+    # Within a process a threading lock; between processes (two `crowdset serve`, a CLI build) an
+    # exclusive flock on `<database>.writelock`, which the kernel hands to the next waiter at once.
+    # The busy timeout is left to arbitrate only with programs that do not take the flock.
     write_lock = threading.Lock()
+    lock_path = f"{path}.writelock" if path else None
 
     def release(info: dict) -> None:
         if info.pop(_WRITE_LOCK_KEY, False):
+            fd = info.pop(_FLOCK_KEY, None)
+            if fd is not None:
+                fcntl.flock(fd, fcntl.LOCK_UN)
             write_lock.release()
+
+    def take_file_lock(info: dict) -> None:
+        fd = info.get(_FLOCK_FD_KEY)
+        if fd is None:
+            fd = info[_FLOCK_FD_KEY] = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        fcntl.flock(fd, fcntl.LOCK_EX)  # blocks without the GIL
+        info[_FLOCK_KEY] = fd
 
     @event.listens_for(engine, "begin")
     def _on_begin(conn):
@@ -66,23 +83,46 @@ def _configure_sqlite(engine: Engine) -> None:
             if not write_lock.acquire(timeout=SQLITE_BUSY_TIMEOUT_MS / 1000):
                 raise TimeoutError("the database is busy: no write slot within the busy timeout")
             info[_WRITE_LOCK_KEY] = True
+            if lock_path is not None:
+                try:
+                    take_file_lock(info)
+                except BaseException:
+                    release(info)
+                    raise
         try:
             conn.exec_driver_sql(f"BEGIN {mode}")
         except BaseException:
             release(info)
             raise
 
+    # These events run before SQLAlchemy commits: end the transaction here, so that the locks are free
+    # only once it is over (the driver's own commit/rollback that follows finds nothing left to do).
     @event.listens_for(engine, "commit")
     def _on_commit(conn):
+        raw = conn.connection.driver_connection
+        if raw.in_transaction:
+            raw.execute("COMMIT")
         release(conn.connection.info)
 
     @event.listens_for(engine, "rollback")
     def _on_rollback(conn):
-        release(conn.connection.info)
+        raw = conn.connection.driver_connection
+        try:
+            if raw.in_transaction:
+                raw.execute("ROLLBACK")
+        finally:
+            release(conn.connection.info)
 
     @event.listens_for(engine.pool, "checkin")
     def _on_checkin(_dbapi_conn, record):
         release(record.info)  # a connection given back mid-transaction must not keep the lock
+
+    @event.listens_for(engine.pool, "close")
+    def _on_close(_dbapi_conn, record):
+        release(record.info)
+        fd = record.info.pop(_FLOCK_FD_KEY, None)
+        if fd is not None:
+            os.close(fd)
 
 
 def is_sqlite(engine: Engine) -> bool:
@@ -98,3 +138,49 @@ def read_only_bind(engine: Engine) -> Engine:
     if is_sqlite(engine):
         return engine.execution_options(sqlite_begin="DEFERRED")
     return engine
+
+
+class WalCheckpointer:
+    """Runs SQLite's WAL checkpoints on a thread of its own, off the request path.
+
+    By default the connection whose commit pushes the WAL past 1,000 pages copies it into the database
+    and fsyncs it, inside that commit: 10-100 ms that the requests of a group commit all wait for. The
+    worker routes' connection turns that off (`PRAGMA wal_autocheckpoint=0` for its transactions) and
+    asks for a PASSIVE checkpoint here after committing; PASSIVE never takes the write lock, so writers
+    go on while it runs. Requests are coalesced to one checkpoint per `interval` seconds."""
+
+    def __init__(self, engine: Engine, interval: float = 0.5, idle_seconds: float = 5.0):
+        self._engine = engine
+        self._interval = interval
+        self._idle_seconds = idle_seconds
+        self._wanted = threading.Event()
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self.checkpoints = 0
+
+    def request(self) -> None:
+        self._wanted.set()
+        with self._lock:
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="crowdset-checkpoint", daemon=True)
+                self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            if not self._wanted.wait(self._idle_seconds):
+                with self._lock:
+                    if not self._wanted.is_set():
+                        self._thread = None
+                        return
+            self._wanted.clear()
+            self.checkpoint()
+            time.sleep(self._interval)
+
+    def checkpoint(self) -> None:
+        raw = self._engine.raw_connection()
+        try:
+            # On the driver connection: through SQLAlchemy it would run inside BEGIN IMMEDIATE.
+            raw.driver_connection.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+            self.checkpoints += 1
+        finally:
+            raw.close()

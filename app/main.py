@@ -1,6 +1,7 @@
 """The FastAPI application: wiring only (routers, middleware, error mapping, state)."""
 from __future__ import annotations
 
+import gc
 from contextlib import asynccontextmanager
 from typing import Callable
 
@@ -12,7 +13,9 @@ from sqlalchemy import Engine
 from sqlalchemy.exc import DataError
 
 from app.clock import Clock
+from app import http_errors
 from app.db import make_engine, make_sessionmaker
+from app.dispatch import WorkerDispatcher
 from app.middleware import BodyLimitMiddleware, SecurityHeadersMiddleware
 from app.migrate import check_schema_at_head
 from app.ratelimit import RateLimiter
@@ -36,49 +39,48 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        if settings.freeze_gc:
+            # The ~200,000 objects of the loaded app never become garbage; left to the collector, every
+            # full collection walks them all (100-300 ms on a small VM, a stall of every request in
+            # flight). Frozen, a full collection sees only what requests created.
+            gc.collect()
+            gc.freeze()
         yield
+        app.state.dispatcher.close()
         engine.dispose()
 
-    app = FastAPI(title="crowdset", version="1", description=API_DESCRIPTION, lifespan=lifespan)
+    # FastAPI's native OpenTelemetry looks up the global providers on every request; off unless asked for.
+    telemetry = None if settings.telemetry else {"tracing": False, "metrics": False, "logs": False}
+    app = FastAPI(title="crowdset", version="1", description=API_DESCRIPTION, lifespan=lifespan, telemetry=telemetry)
     app.state.settings = settings
     app.state.engine = engine
     app.state.sessionmaker = make_sessionmaker(engine)
     app.state.clock = clock or Clock()
     app.state.rate_limiter = RateLimiter(settings.rate_limit_per_minute)
-    # Threads for the worker routes' database work. More threads than the database can use at once only
-    # queue on its locks and the GIL; the waiting requests stay cheap coroutines instead.
-    from anyio import CapacityLimiter
-
-    app.state.db_limiter = CapacityLimiter(settings.db_threads)
+    # The worker routes' database work: many leases and answers per transaction.
+    app.state.dispatcher = WorkerDispatcher(engine, max_batch=settings.dispatch_batch,
+                                            threads=settings.dispatch_threads or None)
     from app.console_auth import read_console_token
 
     # The console's session cookie also authorises the JSON API (writes need its CSRF header).
     app.state.console_token_reader = read_console_token
 
     @app.exception_handler(ServiceError)
-    async def service_error(_: Request, exc: ServiceError) -> JSONResponse:
-        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code)
-
     @app.exception_handler(OverflowError)
     @app.exception_handler(DataError)
-    async def out_of_range(_: Request, exc: Exception) -> JSONResponse:
-        # A number (an id in the path, a cursor) beyond what the column stores: 64 bits on SQLite,
-        # 32 on PostgreSQL. Nothing can match it, and it is the client's value, not our bug.
-        return JSONResponse({"detail": "a value in the request is out of the range the database stores"},
-                            status_code=422)
-
     @app.exception_handler(RequestValidationError)
-    async def validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
-        errors = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")}
-                  for e in exc.errors()]
-        return JSONResponse({"detail": errors}, status_code=422)
+    async def client_error(_: Request, exc: Exception) -> JSONResponse:
+        status, detail, headers = http_errors.render(exc)
+        return JSONResponse({"detail": detail}, status_code=status, headers=headers or None)
 
     from app.routers import annotate, assignments, builds, console, consolidations, health, media, projects
 
-    for module in (health, projects, assignments, consolidations, builds, media, annotate, console):
+    # The worker routes first: routes are matched in order, and they carry nearly all of the traffic.
+    for module in (assignments, health, projects, consolidations, builds, media, annotate, console):
         app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=str(STATIC_DIR)), name="static")
 
+    app.add_middleware(assignments.WorkerFastPath)  # inside the body limit and the security headers
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes, max_depth=settings.max_json_depth)
     app.add_middleware(SecurityHeadersMiddleware)
     return app

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -11,6 +12,8 @@ CROWD_PLATFORMS = "https://www.mturk.com https://workersandbox.mturk.com https:/
 
 def json_depth_exceeds(body: bytes, limit: int) -> bool:
     """True when brackets nest deeper than limit (strings are skipped), without parsing."""
+    if body.count(b"[") + body.count(b"{") <= limit:
+        return False  # the common case, decided at C speed
     depth = 0
     in_string = False
     escaped = False
@@ -33,13 +36,28 @@ def json_depth_exceeds(body: bytes, limit: int) -> bool:
     return False
 
 
+# NUL and lone surrogates can only be written as \u escapes inside strings; NaN and Infinity are bare
+# words outside strings, and a float overflows to infinity only with a 3-digit exponent or hundreds of
+# digits. A body with no backslash and none of those outside its strings needs no parse.
+_STRING = re.compile(rb'"[^"]*"')
+_MAYBE_PROBLEM = re.compile(rb"NaN|Infinity|[eE][+-]?[0-9]{3}|[0-9]{300}")
+
+
 def json_value_problem(body: bytes) -> str | None:
     """Why a JSON body cannot be stored as-is, or None: NaN/Infinity, NUL characters, lone surrogates.
 
     Python's parser accepts all three, but they are not JSON text PostgreSQL can store (jsonb and text
     refuse NUL and NaN, UTF-8 has no surrogates), and SQLite stores NaN that no response can encode.
-    Invalid JSON passes through: the app reports its own parse error.
+    Invalid JSON passes through: the app reports its own parse error. The body is valid UTF-8 (checked
+    before).
     """
+    if b"\\" not in body and _MAYBE_PROBLEM.search(_STRING.sub(b'""', body)) is None:
+        return None  # the common case, decided by two regular expressions
+    return parsed_value_problem(body)
+
+
+def parsed_value_problem(body: bytes) -> str | None:
+    """`json_value_problem` by parsing the body and walking every value."""
     problems: list[str] = []
 
     def constant(name: str) -> None:
@@ -142,6 +160,34 @@ class BodyLimitMiddleware:
         await self.app(scope, replay, send)
 
 
+def _security_headers(annotate: bool, docs: bool, no_store: bool) -> tuple[tuple[bytes, bytes], ...]:
+    ancestors = f"'self' {CROWD_PLATFORMS}" if annotate else "'none'"
+    extra = {
+        b"x-content-type-options": b"nosniff",
+        b"referrer-policy": b"same-origin",
+        b"content-security-policy": (
+            "default-src 'self'; img-src 'self' data: https:; style-src 'self'; script-src 'self'; "
+            f"object-src 'none'; base-uri 'none'; form-action 'self' https://www.mturk.com "
+            f"https://workersandbox.mturk.com https://app.prolific.com; frame-ancestors {ancestors}"
+        ).encode(),
+    }
+    if docs:
+        # The interactive API docs load their own inline bootstrap script.
+        extra[b"content-security-policy"] = (
+            b"default-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net; img-src 'self' data: https:; "
+            b"frame-ancestors 'none'")
+    if not annotate:
+        extra[b"x-frame-options"] = b"DENY"
+    if no_store:
+        extra[b"cache-control"] = b"no-store"
+    return tuple(extra.items())
+
+
+# Built once per kind of path, not per response.
+_HEADERS = {(a, d, n): _security_headers(a, d, n) for a in (False, True) for d in (False, True)
+            for n in (False, True)}
+
+
 class SecurityHeadersMiddleware:
     """CSP, nosniff, framing only by the crowd platforms on task pages, no caching of API answers."""
 
@@ -153,33 +199,14 @@ class SecurityHeadersMiddleware:
             await self.app(scope, receive, send)
             return
         path: str = scope.get("path", "")
+        extra = _HEADERS[(path.startswith("/annotate"), path.startswith(("/docs", "/redoc")),
+                          path.startswith(("/api/", "/admin")))]
 
         async def send_with_headers(message: Message) -> None:
             if message["type"] == "http.response.start":
-                headers = [(k, v) for k, v in message.get("headers", [])]
+                headers = list(message.get("headers", []))
                 names = {k.lower() for k, _ in headers}
-                ancestors = f"'self' {CROWD_PLATFORMS}" if path.startswith("/annotate") else "'none'"
-                extra = {
-                    b"x-content-type-options": b"nosniff",
-                    b"referrer-policy": b"same-origin",
-                    b"content-security-policy": (
-                        "default-src 'self'; img-src 'self' data: https:; style-src 'self'; script-src 'self'; "
-                        f"object-src 'none'; base-uri 'none'; form-action 'self' https://www.mturk.com "
-                        f"https://workersandbox.mturk.com https://app.prolific.com; frame-ancestors {ancestors}"
-                    ).encode(),
-                }
-                if path.startswith("/docs") or path.startswith("/redoc"):
-                    # The interactive API docs load their own inline bootstrap script.
-                    extra[b"content-security-policy"] = (
-                        b"default-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net; img-src 'self' data: https:; "
-                        b"frame-ancestors 'none'")
-                if not path.startswith("/annotate"):
-                    extra[b"x-frame-options"] = b"DENY"
-                if path.startswith("/api/") or path.startswith("/admin"):
-                    extra[b"cache-control"] = b"no-store"
-                for k, v in extra.items():
-                    if k not in names:
-                        headers.append((k, v))
+                headers.extend(item for item in extra if item[0] not in names)
                 message["headers"] = headers
             await send(message)
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import threading
 import time
 
-from fastapi import HTTPException, Request
+from fastapi import HTTPException
 
 
 class RateLimiter:
@@ -29,10 +29,9 @@ class RateLimiter:
                 self._hits = {k: v for k, v in self._hits.items() if v and now - v[-1] < 60.0}
             return True
 
-    def check(self, request: Request, worker_key: str) -> None:
+    def check(self, client_ip: str | None, worker_key: str) -> None:
         if self.per_minute <= 0:
             return
-        ip = request.client.host if request.client else "unknown"
-        for key in (f"ip:{ip}", f"worker:{worker_key}"):
+        for key in (f"ip:{client_ip or 'unknown'}", f"worker:{worker_key}"):
             if not self._allow(key):
                 raise HTTPException(429, "too many requests: slow down", headers={"Retry-After": "60"})

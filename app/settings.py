@@ -28,7 +28,14 @@ class Settings(BaseSettings):
     min_seconds_on_task: float = 0.0
     # Per worker and per client IP: requests per minute on lease and answer routes (0 = off).
     rate_limit_per_minute: int = 0
-    # Threads that run the lease and answer routes' database work in each server process.
-    db_threads: int = Field(4, ge=1, le=256)
+    # FastAPI's native OpenTelemetry (traces, metrics, logs to the globally configured providers).
+    telemetry: bool = False
+    # Freeze the loaded app's objects out of the garbage collector at startup (`crowdset serve` sets it;
+    # off by default so that test processes, which create many apps, keep collecting them).
+    freeze_gc: bool = False
+    # Most leases and answers one transaction of the worker routes' group commit takes (app/dispatch.py).
+    dispatch_batch: int = Field(64, ge=1, le=10_000)
+    # Threads (and connections) of that group commit; 0: one on SQLite, four on PostgreSQL.
+    dispatch_threads: int = Field(0, ge=0, le=64)
     secure_cookies: bool = True
     check_schema: bool = True

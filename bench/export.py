@@ -19,6 +19,9 @@ so that row is the export alone (the consolidation fits on all votes in memory).
     .venv/bin/python bench/export.py --sizes 1e5 --no-service
     .venv/bin/python bench/export.py --tiny               # seconds: a smoke test
     .venv/bin/python bench/export.py --profile            # cProfile of write_votes at 10^5 votes
+    .venv/bin/python bench/export.py --service-only --sizes 1e6 --keep var/bench-export
+                                                          # service rows only; keep (and reuse) the
+                                                          # seeded databases and the outputs there
 """
 from __future__ import annotations
 
@@ -27,6 +30,7 @@ import itertools
 import json
 import random
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -335,6 +339,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sizes", default="1e5,1e6", help="numbers of votes, comma-separated")
     parser.add_argument("--steps", default=",".join(WRITER_STEPS + SERVICE_STEPS))
     parser.add_argument("--no-service", action="store_true", help="writers only")
+    parser.add_argument("--service-only", action="store_true", help="the service rows only")
+    parser.add_argument("--keep", metavar="DIR",
+                        help="keep the outputs in DIR and the seeded service databases as DIR/seed-N.db, reusing "
+                             "one that is there already (each service run starts from a fresh copy of it)")
     parser.add_argument("--tiny", action="store_true", help="seconds, not minutes: a smoke test")
     parser.add_argument("--profile", action="store_true", help="cProfile write_votes instead")
     parser.add_argument("--child", help=argparse.SUPPRESS)
@@ -353,22 +361,39 @@ def main(argv: list[str] | None = None) -> int:
         profile(2_000 if args.tiny else 100_000)
         return 0
     sizes = [1_000, 3_000] if args.tiny else [int(float(s)) for s in args.sizes.split(",")]
-    steps = [s for s in args.steps.split(",") if not (args.no_service and s.startswith("service_"))]
+    steps = [s for s in args.steps.split(",") if not (args.no_service and s.startswith("service_"))
+             and not (args.service_only and not s.startswith("service_"))]
     results, seeds = [], {}
     with tempfile.TemporaryDirectory(prefix="crowdset-bench-export-") as tmp:
         tmp = Path(tmp)
+        keep = Path(args.keep).resolve() if args.keep else None
+        if keep is not None:
+            keep.mkdir(parents=True, exist_ok=True)
         for step in steps:
             for n in sizes:
                 db = None
                 if step.startswith("service_"):
-                    db = f"sqlite:///{tmp / f'service-{n}.db'}"
+                    path = tmp / f"service-{n}.db"
+                    db = f"sqlite:///{path}"
                     if n not in seeds:
-                        proc = subprocess.run([sys.executable, __file__, "--seed-db", "--db", db, "--n", str(n)],
-                                              cwd=ROOT, capture_output=True, text=True)
-                        if proc.returncode != 0:
-                            raise RuntimeError(f"seeding {n} votes failed:\n{proc.stderr[-3000:]}")
-                        seeds[n] = json.loads(proc.stdout.strip().splitlines()[-1])
+                        seed_copy = keep / f"seed-{n}.db" if keep is not None else None
+                        if seed_copy is not None and seed_copy.exists():
+                            shutil.copyfile(seed_copy, path)
+                            seeds[n] = json.loads(seed_copy.with_suffix(".json").read_text())
+                        else:
+                            proc = subprocess.run([sys.executable, __file__, "--seed-db", "--db", db, "--n", str(n)],
+                                                  cwd=ROOT, capture_output=True, text=True)
+                            if proc.returncode != 0:
+                                raise RuntimeError(f"seeding {n} votes failed:\n{proc.stderr[-3000:]}")
+                            seeds[n] = json.loads(proc.stdout.strip().splitlines()[-1])
+                            if seed_copy is not None:
+                                shutil.copyfile(path, seed_copy)
+                                seed_copy.with_suffix(".json").write_text(json.dumps(seeds[n]))
                 results.append(run_child(step, n, tmp, db))
+                if keep is not None:
+                    kept = keep / f"{step}-{n}"
+                    shutil.rmtree(kept, ignore_errors=True)
+                    shutil.copytree(tmp / f"{step}-{n}", kept)
                 r = results[-1]
                 print(f"{step} × {n:,}: {r['seconds']:.1f} s, growth {r['growth_mb']:.0f} MB", flush=True)
     report(results, seeds)

@@ -44,14 +44,6 @@ HOST = "127.0.0.1"
 TARGET_RATIO = 0.40
 TARGET_P99_MS = 100.0
 TASK_BATCH = 5_000
-# The index proposed for app/models.py + a migration (see docs/benchmarks.md, "Serving"): it lets the
-# lease's candidate query walk tasks in its ORDER BY and stop after LIMIT rows, instead of evaluating
-# its two correlated subqueries for every open task and sorting them all. `--with-index` adds it to the
-# benchmark's throw-away database only, to measure the change before it is made.
-CANDIDATE_INDEX = ("CREATE INDEX IF NOT EXISTS ix_tasks_lease_order "
-                   "ON tasks (project_id, status, answers_count DESC, id)")
-
-
 def depth_payload(i: int) -> dict:
     """A valid `pairwise_depth` payload (the shape of tests/support.py's), varied per task."""
     names = ["nose", "left_wrist", "right_wrist", "left_ankle", "right_ankle"]
@@ -121,7 +113,7 @@ def ceiling_argv(port: int, workers: int):
              "--log-level", "warning"], port)
 
 
-def migrate_and_token(database_url: str, with_index: bool = False) -> str:
+def migrate_and_token(database_url: str) -> str:
     """Migrate the database and create an admin token, in this process (cheaper than two CLI runs)."""
     from app.clock import utcnow
     from app.db import make_engine, make_sessionmaker
@@ -130,20 +122,11 @@ def migrate_and_token(database_url: str, with_index: bool = False) -> str:
 
     upgrade_to_head(database_url)
     engine = make_engine(database_url)
-    if with_index:
-        add_candidate_index(engine)
     try:
         with make_sessionmaker(engine)() as session:
             return create_token(session, f"bench-{uuid.uuid4().hex[:6]}", utcnow())
     finally:
         engine.dispose()
-
-
-def add_candidate_index(engine) -> None:
-    from sqlalchemy import text
-
-    with engine.begin() as conn:
-        conn.execute(text(CANDIDATE_INDEX))
 
 
 # ------------------------------------------------------------------------- databases ---------------
@@ -294,7 +277,7 @@ def run_crowdset(args, backend: str, processes: int, tmp: Path) -> dict:
     label = f"{backend}-{processes}"
     env = {**os.environ, "CROWDSET_MEDIA_ROOT": str(tmp / "media"), "CROWDSET_EXPORTS_ROOT": str(tmp / "exports")}
     with fresh_database(backend, tmp, args.postgres_url, label) as url:
-        token = migrate_and_token(url, args.with_index)
+        token = migrate_and_token(url)
         with start_servers(crowdset_argv(url), processes, args.mode, tmp, f"crowdset-{label}", env=env) as servers:
             pid, upload_s = make_project(servers.ports[0], token, args.tasks, args.redundancy)
             rec, cpu = asyncio.run(drive(
@@ -311,8 +294,7 @@ def report(args, results: list[dict], ceilings: dict[int, dict]) -> None:
     ms = lambda v: f"{v:.0f}" if v >= 10 else f"{v:.1f}"  # noqa: E731
     print(f"\nmachine: {machine_description()}; {args.clients} clients in one asyncio process; "
           f"{args.duration:g} s window after {args.warmup:g} s warm-up; {args.tasks} tasks, "
-          f"redundancy {args.redundancy}; server processes: {args.mode}"
-          + ("; WITH the proposed lease-order index (experiment)" if args.with_index else ""))
+          f"redundancy {args.redundancy}; server processes: {args.mode}")
     print("\nCeiling (trivial FastAPI JSON POST, same uvicorn options):\n")
     per_request = lambda cpu, rate: f"{cpu / rate * 1000:.2f}" if rate else "-"  # noqa: E731
     print(table(["processes", "req/s", "p50 ms", "p95 ms", "p99 ms", "client CPU", "server CPU",
@@ -346,87 +328,108 @@ def report(args, results: list[dict], ceilings: dict[int, dict]) -> None:
 
 
 # ------------------------------------------------------------------------- profile ------------------
+async def _asgi_post(app, path: str, body: bytes) -> tuple[int, bytes]:
+    """One POST through the ASGI app, no socket: what the server does per request, minus HTTP parsing."""
+    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST",
+             "scheme": "http", "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "",
+             "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())],
+             "client": ("127.0.0.1", 40000), "server": (HOST, 80), "state": {}}
+    messages = [{"type": "http.request", "body": body, "more_body": False}]
+    status, chunks = 0, []
+
+    async def receive():
+        if messages:
+            return messages.pop()
+        await asyncio.sleep(3600)
+
+    async def send(message):
+        nonlocal status
+        if message["type"] == "http.response.start":
+            status = message["status"]
+        else:
+            chunks.append(message.get("body", b""))
+
+    await app(scope, receive, send)
+    return status, b"".join(chunks)
+
+
 def profile(args) -> None:
-    """One process, no HTTP: lease_next + submit_answer in a loop, under cProfile, with the SQL timed."""
+    """One process, no sockets: `clients` coroutines doing lease → answer through the ASGI app (routes,
+    group commit and SQL as served), timed, then again under cProfile (the event loop's thread)."""
     import cProfile
     import pstats
-    from collections import defaultdict
-
-    from sqlalchemy import event
 
     from app.clock import Clock
-    from app.db import make_engine, make_sessionmaker
-    from app.migrate import upgrade_to_head
+    from app.main import create_app
     from app.services import projects as project_svc
-    from app.services import scheduling
+    from app.settings import Settings
 
     with tempfile.TemporaryDirectory(prefix="crowdset-bench-") as tmp:
-        url = args.postgres_url if args.postgres_url else f"sqlite:///{Path(tmp) / 'profile.db'}"
-        upgrade_to_head(url)
-        engine = make_engine(url)
-        if args.with_index:
-            add_candidate_index(engine)
-        make_session = make_sessionmaker(engine)
-        now = Clock()()
-        with make_session() as session:
-            project = project_svc.create_project(
-                session, name=f"profile {uuid.uuid4().hex[:6]}", kind="pairwise_depth",
-                redundancy=args.redundancy, lease_seconds=3600, adaptive=None, instructions=None, config={}, now=now)
-            for start in range(0, args.tasks, TASK_BATCH):
-                project_svc.add_tasks(session, project, [{"external_id": f"t{i}", "payload": depth_payload(i)}
-                                                         for i in range(start, min(args.tasks, start + TASK_BATCH))],
-                                      now)
-            pid = project.id
-        pairs = args.profile_pairs
-        counter = iter(range(10**9))
+        if args.postgres_url:
+            context = fresh_database("postgres", Path(tmp), args.postgres_url, "profile")
+        else:
+            context = fresh_database("sqlite", Path(tmp), None, "profile")
+        with context as url:
+            migrate_and_token(url)
+            app = create_app(Settings(database_url=url, media_root=Path(tmp) / "media",
+                                      exports_root=Path(tmp) / "exports"))
+            now = Clock()()
+            with app.state.sessionmaker() as session:
+                project = project_svc.create_project(
+                    session, name="profile", kind="pairwise_depth", redundancy=args.redundancy, lease_seconds=3600,
+                    adaptive=None, instructions=None, config={}, now=now)
+                for start in range(0, args.tasks, TASK_BATCH):
+                    project_svc.add_tasks(session, project, [{"external_id": f"t{i}", "payload": depth_payload(i)}
+                                                             for i in range(start, min(args.tasks, start + TASK_BATCH))],
+                                          now)
+                pid = project.id
+            counter = iter(range(10**9))
 
-        def run_pairs() -> tuple[float, float]:
-            """(wall, CPU) seconds of `pairs` lease+answer pairs by 64 rotating workers."""
-            w0, c0 = time.perf_counter(), time.process_time()
-            for _ in range(pairs):
-                i = next(counter)
-                with make_session() as session:
-                    got = scheduling.lease_next(session, pid, "local", f"p{i % args.clients}", now)
-                with make_session() as session:
-                    scheduling.submit_answer(session, got.assignment_id, got.submit_token, {"closer": i % 2},
-                                             got.assignment_id, 2500, now)
-            return time.perf_counter() - w0, time.process_time() - c0
+            async def pair() -> None:
+                status, body = await _asgi_post(app, f"/api/v1/projects/{pid}/assignments",
+                                                dumps({"worker_id": f"p{next(counter)}"}))
+                assert status == 201, (status, body[:300])
+                lease = json.loads(body)
+                status, body = await _asgi_post(app, f"/api/v1/assignments/{lease['assignment_id']}/answer",
+                                                dumps({"submit_token": lease["submit_token"], "answer": {"closer": 1},
+                                                       "client_submission_id": lease["assignment_id"],
+                                                       "active_ms": 2500}))
+                assert status == 200, (status, body[:300])
 
-        run_pairs()  # warm-up: caches, prepared statements, the first tasks' answers
-        plain_wall, plain_cpu = run_pairs()
+            async def run(pairs: int) -> tuple[float, float, float]:
+                per_client = max(1, pairs // args.clients)
 
-        sql_time: dict[str, list[float]] = defaultdict(lambda: [0, 0.0])
+                async def client():
+                    for _ in range(per_client):
+                        await pair()
 
-        @event.listens_for(engine, "before_cursor_execute")
-        def _before(conn, cursor, statement, parameters, context, executemany):
-            conn.info["t0"] = time.perf_counter()
+                w0, c0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
+                await asyncio.gather(*(client() for _ in range(args.clients)))
+                n = per_client * args.clients
+                return ((time.perf_counter() - w0) / n, (time.process_time() - c0) / n, (time.thread_time() - m0) / n)
 
-        @event.listens_for(engine, "after_cursor_execute")
-        def _after(conn, cursor, statement, parameters, context, executemany):
-            entry = sql_time[" ".join(statement.split())[:110]]
-            entry[0] += 1
-            entry[1] += time.perf_counter() - conn.info["t0"]
+            async def measure():
+                await run(args.clients * 2)  # warm-up: caches, prepared statements, the thread pool
+                dispatcher = app.state.dispatcher
+                batches, calls = dispatcher.batches, dispatcher.calls
+                timed = await run(args.profile_pairs)
+                per_batch = (dispatcher.calls - calls) / max(1, dispatcher.batches - batches)
+                profiler = cProfile.Profile()
+                profiler.enable()
+                await run(args.profile_pairs)
+                profiler.disable()
+                return timed, per_batch, profiler
 
-        sql_wall, _ = run_pairs()
-        event.remove(engine, "before_cursor_execute", _before)
-        event.remove(engine, "after_cursor_execute", _after)
-        profiler = cProfile.Profile()
-        profiler.enable()
-        run_pairs()
-        profiler.disable()
-        dialect = engine.dialect.name
-        engine.dispose()
-    total_sql = sum(t for _, t in sql_time.values())
-    print(f"\n{pairs} lease+answer pairs in one thread, no HTTP, {args.tasks} tasks, redundancy {args.redundancy} "
-          f"({dialect}{', with the proposed index' if args.with_index else ''}):")
-    print(f"  plain: {plain_wall / pairs * 1000:.2f} ms wall, {plain_cpu / pairs * 1000:.2f} ms CPU per pair "
-          f"({pairs / plain_wall:.0f} pairs/s in one thread)")
-    print(f"  SQL (cursor.execute): {total_sql / pairs * 1000:.2f} ms per pair, {total_sql / sql_wall:.0%} of the "
-          f"wall time\n")
-    rows = sorted(sql_time.items(), key=lambda kv: -kv[1][1])[:12]
-    print(table(["statement", "calls/pair", "ms/pair"],
-                [[s, f"{n / pairs:.2f}", f"{t / pairs * 1000:.3f}"] for s, (n, t) in rows]))
-    print("\ncProfile (one more round):")
+            (wall, cpu, loop_cpu), per_batch, profiler = asyncio.run(measure())
+            app.state.dispatcher.close()
+            dialect = app.state.engine.dialect.name
+            app.state.engine.dispose()
+    print(f"\n{args.profile_pairs} lease+answer pairs by {args.clients} concurrent clients through the ASGI app, "
+          f"no sockets, {args.tasks} tasks, redundancy {args.redundancy} ({dialect}):")
+    print(f"  {wall * 1000:.3f} ms wall, {cpu * 1000:.3f} ms CPU per pair ({1 / wall:.0f} pairs/s); "
+          f"event loop thread {loop_cpu * 1000:.3f} ms, database thread(s) {(cpu - loop_cpu) * 1000:.3f} ms; "
+          f"{per_batch:.1f} requests per group commit")
+    print("\ncProfile of the event loop's thread (one more round):")
     pstats.Stats(profiler).sort_stats("cumulative").print_stats(25)
 
 
@@ -443,14 +446,12 @@ def main(argv: list[str] | None = None) -> int:
                                                          "when a PostgreSQL URL is given)")
     parser.add_argument("--postgres-url", default=os.environ.get("CROWDSET_TEST_POSTGRES_URL"),
                         help="default $CROWDSET_TEST_POSTGRES_URL")
-    parser.add_argument("--with-index", action="store_true",
-                        help="experiment: add the proposed lease-order index to the throw-away databases")
     parser.add_argument("--tiny", action="store_true", help="seconds, not minutes: a smoke test")
     parser.add_argument("--profile", action="store_true", help="cProfile the service calls instead")
     parser.add_argument("--profile-pairs", type=int, default=500)
     args = parser.parse_args(argv)
     if args.tiny:
-        args.clients, args.duration, args.warmup, args.tasks = min(args.clients, 8), 1.0, 0.3, 200
+        args.clients, args.duration, args.warmup, args.tasks = min(args.clients, 8), 1.0, 0.3, 3_000
         args.profile_pairs = 50
     if args.profile:
         profile(args)

@@ -23,3 +23,26 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+# Worker-route helpers for a `pairwise_depth` project, over the service fixture's clients.
+def make_project(svc, n_tasks=5, redundancy=3, **extra) -> int:
+    r = svc.admin.post("/api/v1/projects", json={"name": "depth", "kind": "pairwise_depth",
+                                                 "redundancy": redundancy, **extra})
+    assert r.status_code == 201, r.text
+    pid = r.json()["id"]
+    r = svc.admin.post(f"/api/v1/projects/{pid}/tasks",
+                       json={"tasks": [{"external_id": f"t{i}", "payload": depth_payload(i)} for i in range(n_tasks)]})
+    assert r.status_code == 201, r.text
+    return pid
+
+
+def lease(svc, pid, worker):
+    return svc.anon.post(f"/api/v1/projects/{pid}/assignments", json={"worker_id": worker})
+
+
+def answer(svc, lease_body, closer=1, csid=None, token=None):
+    body = {"submit_token": token or lease_body["submit_token"], "answer": {"closer": closer}}
+    if csid:
+        body["client_submission_id"] = csid
+    return svc.anon.post(f"/api/v1/assignments/{lease_body['assignment_id']}/answer", json=body)

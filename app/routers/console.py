@@ -25,7 +25,6 @@ from app.deps import ClockDep, SessionDep
 from app.models import Answer, Assignment, Build, Consolidation, Export, GoldAnswer, Project, Task, Worker
 from app.services import consolidate, exporting, quality
 from app.services import projects as project_svc
-from app.services.consolidate import counted_votes
 from app.templating import templates
 
 router = APIRouter(prefix="/admin", include_in_schema=False)
@@ -275,7 +274,7 @@ def _keypoint_errors(session: Session, worker_id: int, project_id: int | None) -
 @router.get("/projects/{project_id}/quality", response_class=HTMLResponse)
 def quality_page(project_id: int, request: Request, console: ConsoleDep, session: SessionDep) -> HTMLResponse:
     project = project_svc.get_project(session, project_id)
-    votes = counted_votes(session, project_id)
+    votes = quality.votes_for(session, project)
     stats = quality.agreement(session, project, votes)
     kofn = quality.kofn_curve(session, project, votes) if get_kind(project.kind).answer_type in ("set", "multilabel") \
         else []

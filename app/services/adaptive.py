@@ -22,42 +22,44 @@ import consolidation as cons
 from app.models import Answer, Assignment, Project, Task, Worker
 from app.services.consolidate import LABEL_OF, counted_votes
 
-# project id -> (votes seen, last answer id seen, fitted model)
-_cache: dict[int, tuple[int, int, cons.OnlineBinary]] = {}
+# project id -> (votes seen, last answer id seen, fitted model, worker code of each worker name)
+_cache: dict[int, tuple[int, int, cons.OnlineBinary, dict[str, int]]] = {}
 _lock = threading.Lock()
 REFIT_GROWTH = 1.10
 
 
-def _model(session: Session, project: Project) -> cons.OnlineBinary:
+def _model(session: Session, project: Project) -> tuple[cons.OnlineBinary, dict[str, int]]:
+    """The project's crowd model, fitted on worker codes, and the code of each worker name."""
     with _lock:
         cached = _cache.get(project.id)
     if cached is not None:
-        seen, last_id, model = cached
+        seen, last_id, model, code_of = cached
         # Only the answers since the last fit are counted (index on project_id, id): this runs on every
         # answer of an adaptive project, so it must not scan the project.
         new = session.scalar(select(func.count()).select_from(Answer)
                              .where(Answer.project_id == project.id, Answer.id > last_id)) or 0
         if seen + new <= seen * REFIT_GROWTH + 20:
-            return model
+            return model, code_of
     policy = project.adaptive or {}
     model = cons.OnlineBinary(min_risk=policy.get("min_risk", 0.02), min_votes=policy.get("min_votes", 2),
                               max_votes=policy.get("max_votes", 5))
     last_id = session.scalar(select(func.max(Answer.id)).where(Answer.project_id == project.id)) or 0
-    votes = counted_votes(session, project.id)
-    if votes.task_ids:
-        extract = LABEL_OF[project.kind]
-        model.fit(votes.task_ids, votes.workers, [extract(a) for a in votes.answers])
+    votes = counted_votes(session, project.id, {"label": LABEL_OF[project.kind]})
+    if len(votes):
+        model.fit(votes.task_ids, votes.worker_codes, votes["label"])
+    code_of = {name: code for code, name in enumerate(votes.worker_names)}
     with _lock:
-        _cache[project.id] = (len(votes.task_ids), last_id, model)
-    return model
+        _cache[project.id] = (len(votes), last_id, model, code_of)
+    return model, code_of
 
 
 def task_risk(session: Session, project: Project, task: Task) -> tuple[float, float, int]:
     """(P(label = 1), risk, votes) of one task under the project's current crowd model."""
     rows = _counted_task_answers(session, task)
     extract = LABEL_OF[project.kind]
-    model = _model(session, project)
-    prob, risk = model.task_posterior([w for w, _ in rows], [extract(a) for _, a in rows])
+    model, code_of = _model(session, project)
+    # A worker the fit has not seen keeps their name: no code, so the model's pooled prior.
+    prob, risk = model.task_posterior([code_of.get(w, w) for w, _ in rows], [extract(a) for _, a in rows])
     return prob, risk, len(rows)
 
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import numpy as np
 from sqlalchemy import select
@@ -19,23 +19,138 @@ from app.models import Answer, Assignment, Consolidation, Project, Task, Worker
 from app.services.errors import Invalid, NotFound
 
 
-@dataclass
+VOTE_BATCH = 5_000  # counted votes per query (the rows and answer dicts of one batch are all that is held)
+COUNTED_STATUSES = ("submitted", "approved")
+
+
+@dataclass(frozen=True, eq=False)
 class Votes:
-    task_ids: list[int]
-    workers: list[str]
-    answers: list[dict]
+    """A project's counted votes in answer-id order, as compact columns (one row per vote).
+
+    `task_ids` (int64) and `worker_codes` (int32, indexes into `worker_names`) are numpy arrays;
+    `worker_names` are the workers' "source:external_id" in sorted order, so the codes sort as the
+    names do and a model fitted on the codes orders its workers exactly as on the names (its
+    `workers_` are codes: map them back with `names_of`). `columns` holds what the caller asked to
+    keep of each answer (`counted_votes(columns=...)`): a numpy array when every value is a plain
+    int, float or bool (int64 / float64 / bool, what `np.asarray` makes of the list), else a list.
+    """
+
+    task_ids: np.ndarray
+    worker_codes: np.ndarray
+    worker_names: tuple[str, ...]
+    columns: dict[str, np.ndarray | list]
+
+    def __len__(self) -> int:
+        return len(self.task_ids)
+
+    def __getitem__(self, column: str) -> np.ndarray | list:
+        return self.columns[column]
+
+    @property
+    def answers(self) -> list[dict]:
+        """The whole answers, when they were kept (`counted_votes` without `columns`)."""
+        return self.columns["answer"]
+
+    def names_of(self, codes) -> list[str]:
+        """Worker names of worker codes (a fitted model's `workers_`)."""
+        names = self.worker_names
+        return [names[c] for c in np.asarray(codes, dtype=np.intp).tolist()]
 
 
-def counted_votes(session: Session, project_id: int) -> Votes:
-    rows = session.execute(
-        select(Answer.task_id, Worker.source, Worker.external_id, Answer.answer)
-        .join(Worker, Worker.id == Answer.worker_id)
-        .join(Assignment, Assignment.id == Answer.assignment_id)
-        .where(Answer.project_id == project_id, Assignment.status.in_(("submitted", "approved")),
-               Worker.blocked.is_(False))
-        .order_by(Answer.id)
-    ).all()
-    return Votes([r[0] for r in rows], [f"{r[1]}:{r[2]}" for r in rows], [r[3] for r in rows])
+class _Column:
+    """One column of `Votes`, filled batch by batch: numpy chunks while every batch is of one plain
+    scalar type, a list from the first batch that is not (the chunks turned back into the same
+    Python values)."""
+
+    _DTYPES = {int: np.int64, float: np.float64, bool: np.bool_}
+
+    def __init__(self) -> None:
+        self.chunks: list[np.ndarray] = []
+        self.dtype = None
+        self.items: list | None = None
+
+    def add(self, values: list) -> None:
+        if self.items is None:
+            kinds = {type(v) for v in values}
+            dtype = self._DTYPES.get(kinds.pop()) if len(kinds) == 1 else None
+            if dtype is not None and self.dtype in (None, dtype):
+                try:
+                    self.chunks.append(np.array(values, dtype=dtype))
+                    self.dtype = dtype
+                    return
+                except OverflowError:  # an int beyond int64: np.asarray would make objects too
+                    pass
+            self.items = [v for chunk in self.chunks for v in chunk.tolist()]
+            self.chunks = []
+        self.items.extend(values)
+
+    def finish(self) -> np.ndarray | list:
+        if self.items is not None:
+            return self.items
+        return np.concatenate(self.chunks) if self.chunks else []
+
+
+def counted_votes(session: Session, project_id: int, columns: Mapping[str, Callable[[dict], Any]] | None = None,
+                  *, batch: int = VOTE_BATCH) -> Votes:
+    """The project's counted votes, read in keyset batches of `batch` answers (by answer id).
+
+    `columns` says what to keep of each answer: `{name: answer -> value}`; the answer dicts
+    themselves are dropped batch by batch, so memory is the columns (a few bytes a vote for scalar
+    values: 20 B a vote for a label), never the answers. Without `columns` the whole answers are
+    kept (`Votes.answers`), for small reads only.
+
+    Each batch is its own statement. On SQLite the session's read transaction spans them all (one
+    snapshot, as one query had); under PostgreSQL's read committed a later batch may see a newer
+    state (a vote rejected or a worker blocked meanwhile drops out of the batches still to come,
+    answers committed meanwhile join them if their ids come later), as a read a moment later would.
+    """
+    if columns is None:
+        columns = {"answer": lambda a: a}
+    extract = list(columns.items())
+    filled = {name: _Column() for name in columns}
+    task_chunks: list[np.ndarray] = []
+    worker_chunks: list[np.ndarray] = []
+    code_of_id: dict[int, int] = {}  # worker row id -> code (first seen)
+    code_of_name: dict[str, int] = {}  # "source:external_id" -> code (first seen)
+    last = 0
+    while True:
+        rows = session.execute(
+            select(Answer.id, Answer.task_id, Answer.worker_id, Worker.source, Worker.external_id, Answer.answer)
+            .join(Worker, Worker.id == Answer.worker_id)
+            .join(Assignment, Assignment.id == Answer.assignment_id)
+            .where(Answer.project_id == project_id, Answer.id > last, Assignment.status.in_(COUNTED_STATUSES),
+                   Worker.blocked.is_(False))
+            .order_by(Answer.id).limit(batch)
+        ).all()
+        if not rows:
+            break
+        codes = []
+        for row in rows:
+            code = code_of_id.get(row[2])
+            if code is None:
+                code = code_of_id[row[2]] = code_of_name.setdefault(f"{row[3]}:{row[4]}", len(code_of_name))
+            codes.append(code)
+        task_chunks.append(np.array([row[1] for row in rows], dtype=np.int64))
+        worker_chunks.append(np.array(codes, dtype=np.int32))
+        answers = [row[5] for row in rows]
+        for name, fn in extract:
+            filled[name].add([fn(a) for a in answers])
+        last = rows[-1][0]
+        del rows, answers
+        if len(task_chunks[-1]) < batch:
+            break
+    # Codes in the order of the sorted names (np.unique's order of the names as strings).
+    names = list(code_of_name)
+    order = sorted(range(len(names)), key=names.__getitem__)
+    rank = np.empty(len(names), dtype=np.int32)
+    rank[order] = np.arange(len(names), dtype=np.int32)
+    first_seen = np.concatenate(worker_chunks) if worker_chunks else np.empty(0, np.int32)
+    return Votes(
+        task_ids=np.concatenate(task_chunks) if task_chunks else np.empty(0, np.int64),
+        worker_codes=rank[first_seen],
+        worker_names=tuple(names[i] for i in order),
+        columns={name: column.finish() for name, column in filled.items()},
+    )
 
 
 # What one answer votes, for the kinds whose answer is a single label.
@@ -44,12 +159,24 @@ LABEL_OF: dict[str, Callable[[dict], Any]] = {
 }
 
 
-def _labels(kind: str, answers: list[dict]) -> list:
+def _label_of(kind: str) -> Callable[[dict], Any]:
     try:
-        extract = LABEL_OF[kind]
+        return LABEL_OF[kind]
     except KeyError:
-        raise Invalid(f"task kind {kind!r} has no single-label answer for this method") from None
-    return [extract(a) for a in answers]
+        def refuse(answer: dict):  # only once there is a vote to label, as the methods ran before
+            raise Invalid(f"task kind {kind!r} has no single-label answer for this method")
+        return refuse
+
+
+def _reads(columns_of: Callable[[str], dict[str, Callable[[dict], Any]]]):
+    """Declare what a method reads of each answer: `columns_of(kind)` -> `counted_votes` columns."""
+    def mark(run):
+        run.reads = columns_of
+        return run
+    return mark
+
+
+_LABEL = _reads(lambda kind: {"label": _label_of(kind)})
 
 
 def _label_results(model, extra: Callable[[int], dict] | None = None) -> dict[int, dict]:
@@ -70,46 +197,49 @@ def _label_results(model, extra: Callable[[int], dict] | None = None) -> dict[in
     return out
 
 
-def _skills(model) -> dict[str, Any]:
+def _skills(model, votes: Votes) -> dict[str, Any]:
+    """Per-worker skills keyed by worker name (the model was fitted on the worker codes)."""
     skills = getattr(model, "skills_", None)
     if skills is None:
         return {}
-    return {str(w): (None if s is None or (isinstance(s, float) and np.isnan(s)) else float(s))
-            for w, s in zip(np.asarray(model.workers_).tolist(), np.asarray(skills, dtype=float).tolist())}
+    return {w: (None if s is None or (isinstance(s, float) and np.isnan(s)) else float(s))
+            for w, s in zip(votes.names_of(model.workers_), np.asarray(skills, dtype=float).tolist())}
 
 
+@_LABEL
 def _binary_online(kind: str, votes: Votes, params: dict) -> tuple[dict, dict]:
-    model = cons.OnlineBinary(**params).fit(votes.task_ids, votes.workers, _labels(kind, votes.answers))
-    n_votes = np.bincount(np.unique(votes.task_ids, return_inverse=True)[1])
+    model = cons.OnlineBinary(**params).fit(votes.task_ids, votes.worker_codes, votes["label"])
 
     def extra(i: int) -> dict:
         prob = float(model.prob_[i])
         label = int(model.labels_[i])
-        return {"prob": prob, "risk": prob * (1 - label) + (1 - prob) * label, "n_votes": int(n_votes[i])}
+        # n_votes_ follows the model's task order (first seen), as every other fitted array does.
+        return {"prob": prob, "risk": prob * (1 - label) + (1 - prob) * label, "n_votes": int(model.n_votes_[i])}
 
-    skills = {str(w): {"tpr": float(a), "tnr": float(b)}
-              for w, a, b in zip(np.asarray(model.workers_).tolist(), model.tpr_, model.tnr_)}
+    skills = {w: {"tpr": float(a), "tnr": float(b)}
+              for w, a, b in zip(votes.names_of(model.workers_), model.tpr_, model.tnr_)}
     return _label_results(model, extra), skills
 
 
 def _label_model(factory):
+    @_LABEL
     def run(kind: str, votes: Votes, params: dict) -> tuple[dict, dict]:
-        labels = _labels(kind, votes.answers)
-        model = factory(**params).fit(votes.task_ids, votes.workers, labels)
+        model = factory(**params).fit(votes.task_ids, votes.worker_codes, votes["label"])
         results = _label_results(model)
         for rec in results.values():
             if rec.get("prob") is not None:
                 lab = rec["label"]
                 rec["risk"] = rec["prob"] * (1 - lab) + (1 - rec["prob"]) * lab if lab in (0, 1) else None
-        return results, _skills(model)
+        return results, _skills(model, votes)
     return run
 
 
+@_reads(lambda kind: {"interactions": lambda a: a.get("interactions", []),
+                      "occluded": lambda a: bool(a.get("occluded"))})
 def _interactions_kofn(kind: str, votes: Votes, params: dict) -> tuple[dict, dict]:
     k = int(params.get("k", 3))
-    objects = cons.SetKofN(k=k).fit(votes.task_ids, votes.workers,
-                                    [a.get("interactions", []) for a in votes.answers])
-    flags = cons.KofN(k=k).fit(votes.task_ids, votes.workers, [bool(a.get("occluded")) for a in votes.answers])
+    objects = cons.SetKofN(k=k).fit(votes.task_ids, votes.worker_codes, votes["interactions"])
+    flags = cons.KofN(k=k).fit(votes.task_ids, votes.worker_codes, votes["occluded"])
     results = {}
     for i, task in enumerate(np.asarray(objects.tasks_).tolist()):
         n = int(objects.n_votes_[i])
@@ -122,15 +252,15 @@ def _interactions_kofn(kind: str, votes: Votes, params: dict) -> tuple[dict, dic
             "n_votes": n,
             "k": k,
         }
-    return results, _skills(objects)
+    return results, _skills(objects, votes)
 
 
+@_reads(lambda kind: {"visual_actions": lambda a: a.get("visual_actions", []),
+                      "adverbs": lambda a: a.get("adverbs", [])})
 def _actions_agreement(kind: str, votes: Votes, params: dict) -> tuple[dict, dict]:
     k = int(params.get("k", 2))
-    actions = cons.MultiLabelAgreement(k=k).fit(
-        votes.task_ids, votes.workers, [a.get("visual_actions", []) for a in votes.answers])
-    adverbs = cons.MultiLabelAgreement(k=k).fit(
-        votes.task_ids, votes.workers, [a.get("adverbs", []) for a in votes.answers])
+    actions = cons.MultiLabelAgreement(k=k).fit(votes.task_ids, votes.worker_codes, votes["visual_actions"])
+    adverbs = cons.MultiLabelAgreement(k=k).fit(votes.task_ids, votes.worker_codes, votes["adverbs"])
     adverb_index = {t: i for i, t in enumerate(np.asarray(adverbs.tasks_).tolist())}
     results = {}
     for i, task in enumerate(np.asarray(actions.tasks_).tolist()):
@@ -144,34 +274,37 @@ def _actions_agreement(kind: str, votes: Votes, params: dict) -> tuple[dict, dic
             "adverbs": [int(x) for x in adverbs.labels_[j]],
             "k": k,
         }
-    return results, _skills(actions)
+    return results, _skills(actions, votes)
 
 
+@_reads(lambda kind: {"angle_deg": lambda a: float(a["angle_deg"])})
 def _circular(kind: str, votes: Votes, params: dict) -> tuple[dict, dict]:
-    model = cons.CircularMean(**params).fit(votes.task_ids, votes.workers,
-                                            [float(a["angle_deg"]) for a in votes.answers])
+    model = cons.CircularMean(**params).fit(votes.task_ids, votes.worker_codes, votes["angle_deg"])
     results = {int(t): {"angle_avg": float(model.labels_[i]), "angle_dev": float(model.std_[i]),
                         "n_votes": int(model.n_votes_[i])}
                for i, t in enumerate(np.asarray(model.tasks_).tolist())}
-    return results, _skills(model)
+    return results, _skills(model, votes)
 
 
 def _ranking(factory):
+    @_reads(lambda kind: {"order": lambda a: a["order"]})
     def run(kind: str, votes: Votes, params: dict) -> tuple[dict, dict]:
-        model = factory(**params).fit(votes.task_ids, votes.workers, [a["order"] for a in votes.answers])
+        model = factory(**params).fit(votes.task_ids, votes.worker_codes, votes["order"])
         results = {int(t): {"consensus_order": [str(x) for x in model.labels_[i]],
                             "position_agreement": [float(x) for x in model.position_agreement_[i]],
                             "n_workers": int(model.n_workers_[i])}
                    for i, t in enumerate(np.asarray(model.tasks_).tolist())}
-        return results, _skills(model)
+        return results, _skills(model, votes)
     return run
 
 
+@_reads(lambda kind: {"keypoints": lambda a: np.asarray(a["keypoints"], dtype=float)})
 def _part_clicks(kind: str, votes: Votes, params: dict) -> tuple[dict, dict]:
     from consolidation.part_clicks import part_clicks_results
 
-    results, model = part_clicks_results(votes.task_ids, votes.workers, votes.answers, **params)
-    return {int(t): r for t, r in results.items()}, _skills(model)
+    answers = [{"keypoints": clicks} for clicks in votes["keypoints"]]
+    results, model = part_clicks_results(votes.task_ids, votes.worker_codes, answers, **params)
+    return {int(t): r for t, r in results.items()}, _skills(model, votes)
 
 
 METHODS: dict[str, dict[str, Callable[[str, Votes, dict], tuple[dict, dict]]]] = {
@@ -196,8 +329,12 @@ def compute(session: Session, project: Project, method: str | None, params: dict
     if method not in available:
         raise Invalid([{"loc": ["body", "method"], "msg": f"method {method!r} does not apply to kind "
                         f"{project.kind!r}; choose one of {sorted(available)}", "type": "value_error"}])
-    votes = counted_votes(session, project.id)
-    if not votes.task_ids:
+    fit = available[method]
+    try:  # the method's fields of each answer are read here: a TypeError in them is the method's, as before
+        votes = counted_votes(session, project.id, fit.reads(project.kind))
+    except TypeError as exc:
+        raise _bad_params(method, exc) from None
+    if not len(votes):
         return method, {}, {}
     params = dict(params or {})
     if method == "part_clicks" and project.adaptive:
@@ -206,11 +343,14 @@ def compute(session: Session, project: Project, method: str | None, params: dict
             if key in project.adaptive:
                 params.setdefault(key, project.adaptive[key])
     try:
-        results, skills = available[method](project.kind, votes, params)
+        results, skills = fit(project.kind, votes, params)
     except TypeError as exc:
-        raise Invalid([{"loc": ["body", "params"], "msg": f"bad parameters for {method}: {exc}",
-                        "type": "value_error"}]) from None
+        raise _bad_params(method, exc) from None
     return method, results, skills
+
+
+def _bad_params(method: str, exc: TypeError) -> Invalid:
+    return Invalid([{"loc": ["body", "params"], "msg": f"bad parameters for {method}: {exc}", "type": "value_error"}])
 
 
 def start(session: Session, project: Project, method: str | None, params: dict | None, now: datetime) -> Consolidation:
@@ -238,12 +378,18 @@ def execute(make_session, consolidation_id: int, now: Callable[[], datetime]) ->
             run.error = f"{type(exc).__name__}: {exc}"
             session.commit()
             return
-        run.results = {str(k): v for k, v in results.items()}
+        run.results = _stored(results)
+        del results
         run.worker_skills = skills
         run.status = "done"
         run.finished_at = now()
         _store_worker_skills(session, project.id, skills)
         session.commit()
+
+
+def _stored(results: dict[int, dict]) -> dict[str, dict]:
+    """The results as stored on the run (JSON keys are strings)."""
+    return {str(k): v for k, v in results.items()}
 
 
 def _store_worker_skills(session: Session, project_id: int, skills: dict) -> None:
@@ -263,9 +409,10 @@ def run_now(session: Session, project: Project, method: str | None = None, param
 
     now = now or utcnow()
     method, results, skills = compute(session, project, method, params)
+    stored = _stored(results)
+    del results  # the int-keyed dict goes before the flush serialises the stored one
     run = Consolidation(project_id=project.id, method=method, params=dict(params or {}), status="done",
-                        results={str(k): v for k, v in results.items()}, worker_skills=skills, created_at=now,
-                        finished_at=now)
+                        results=stored, worker_skills=skills, created_at=now, finished_at=now)
     session.add(run)
     _store_worker_skills(session, project.id, skills)
     session.flush()

@@ -14,6 +14,7 @@ from datetime import datetime, timedelta
 from typing import Any, Callable
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 from matplotlib.figure import Figure  # noqa: E402
@@ -95,37 +96,60 @@ def gold_answers(session: Session, project_id: int) -> dict[int, dict]:
     return {int(t): a for t, a in rows}
 
 
+# What the statistics and plots read of each answer, by answer type (the rest is never kept).
+QUALITY_FIELDS: dict[str, Callable[[dict], Any]] = {
+    "binary": lambda a: a.get("closer", a.get("label", 0)),
+    "set": lambda a: a.get("interactions", []),
+    "multilabel": lambda a: a.get("visual_actions", []),
+    "ranking": lambda a: a.get("order", []),
+    "angle": lambda a: a.get("angle_deg"),
+}
+
+
+def votes_for(session: Session, project: Project) -> Votes:
+    """The project's counted votes with the one field of each answer that the console reads
+    (`Votes["value"]`, by answer type: `QUALITY_FIELDS`)."""
+    field = QUALITY_FIELDS.get(get_kind(project.kind).answer_type)
+    return counted_votes(session, project.id, {"value": field} if field else {})
+
+
+def _values(votes: Votes) -> list:
+    value = votes.columns.get("value", [None] * len(votes))
+    return value.tolist() if isinstance(value, np.ndarray) else value
+
+
 def _answer_units(kind: str, votes: Votes, payloads: dict[int, dict]) -> tuple[list, list, str]:
     """(units, values, level) for agreement: one nominal or interval value per vote and unit."""
     units: list = []
     values: list = []
     answer_type = get_kind(kind).answer_type
+    tasks, answers = votes.task_ids.tolist(), _values(votes)
     if answer_type == "binary":
-        for task, answer in zip(votes.task_ids, votes.answers):
+        for task, label in zip(tasks, answers):
             units.append(task)
-            values.append(int(answer.get("closer", answer.get("label", 0))))
+            values.append(int(label))
         return units, values, "nominal"
     if answer_type == "set":
         # Each candidate of a task is a yes/no question every worker of that task answered.
-        for task, answer in zip(votes.task_ids, votes.answers):
-            chosen = set(answer.get("interactions", []))
+        for task, interactions in zip(tasks, answers):
+            chosen = set(interactions)
             for cand in payloads.get(task, {}).get("candidates", []):
                 units.append((task, cand["ann_id"]))
                 values.append(int(cand["ann_id"] in chosen))
         return units, values, "nominal"
     if answer_type == "multilabel":
         offered: dict[int, set] = {}
-        for task, answer in zip(votes.task_ids, votes.answers):
-            offered.setdefault(task, set()).update(answer.get("visual_actions", []))
-        for task, answer in zip(votes.task_ids, votes.answers):
-            chosen = set(answer.get("visual_actions", []))
+        for task, actions in zip(tasks, answers):
+            offered.setdefault(task, set()).update(actions)
+        for task, actions in zip(tasks, answers):
+            chosen = set(actions)
             for action in sorted(offered[task]):
                 units.append((task, action))
                 values.append(int(action in chosen))
         return units, values, "nominal"
     if answer_type == "ranking":
-        for task, answer in zip(votes.task_ids, votes.answers):
-            for position, item in enumerate(answer.get("order", [])):
+        for task, order in zip(tasks, answers):
+            for position, item in enumerate(order):
                 units.append((task, item))
                 values.append(position)
         return units, values, "interval"
@@ -134,8 +158,8 @@ def _answer_units(kind: str, votes: Votes, payloads: dict[int, dict]) -> tuple[l
 
 def agreement(session: Session, project: Project, votes: Votes | None = None) -> dict[str, Any]:
     """Fleiss' kappa and Krippendorff's alpha of the counted votes, with what the units are."""
-    votes = votes if votes is not None else counted_votes(session, project.id)
-    out: dict[str, Any] = {"n_votes": len(votes.task_ids), "n_tasks": len(set(votes.task_ids)),
+    votes = votes if votes is not None else votes_for(session, project)
+    out: dict[str, Any] = {"n_votes": len(votes), "n_tasks": len(np.unique(votes.task_ids)),
                            "fleiss_kappa": None, "krippendorff_alpha": None, "level": None, "note": ""}
     answer_type = get_kind(project.kind).answer_type
     if answer_type == "angle":
@@ -169,9 +193,9 @@ def agreement(session: Session, project: Project, votes: Votes | None = None) ->
 def angle_spreads(votes: Votes) -> list[float]:
     """Circular std (degrees) of each task's angles, tasks with two or more answers."""
     by_task: dict[int, list[float]] = {}
-    for task, answer in zip(votes.task_ids, votes.answers):
-        if "angle_deg" in answer:
-            by_task.setdefault(task, []).append(float(answer["angle_deg"]))
+    for task, angle in zip(votes.task_ids.tolist(), _values(votes)):
+        if angle is not None:
+            by_task.setdefault(task, []).append(float(angle))
     return [cons.circular_std(a) for a in by_task.values() if len(a) >= 2]
 
 
@@ -273,11 +297,12 @@ def _svg(fig: Figure) -> str:
 
 
 def kofn_curve(session: Session, project: Project, votes: Votes | None = None) -> list[dict]:
-    votes = votes if votes is not None else counted_votes(session, project.id)
+    votes = votes if votes is not None else votes_for(session, project)
     gold = gold_answers(session, project.id)
     field = "interactions" if get_kind(project.kind).answer_type == "set" else "visual_actions"
     truth = {t: a.get(field, []) for t, a in gold.items()}
-    pairs = [(t, a.get(field, [])) for t, a in zip(votes.task_ids, votes.answers) if t in truth]
+    # The votes' values are this field (QUALITY_FIELDS of the set and multilabel answer types).
+    pairs = [(t, chosen) for t, chosen in zip(votes.task_ids.tolist(), _values(votes)) if t in truth]
     if not pairs:
         return []
     return cons.set_kofn_precision_recall([t for t, _ in pairs], [s for _, s in pairs], truth)
@@ -307,7 +332,7 @@ def _plot_kofn(session, project, votes) -> Figure:
 def _plot_votes(session, project, votes) -> Figure:
     fig = _figure()
     ax = _axes(fig, "Votes used per task", "counted answers", "tasks")
-    counts = Counter(votes.task_ids)
+    counts = Counter(votes.task_ids.tolist())
     if not counts:
         _empty(ax, "no answers yet")
         return fig
@@ -364,7 +389,7 @@ def _plot_spread(session, project, votes) -> Figure:
 
 
 def action_frequencies(votes: Votes) -> list[tuple[int, int]]:
-    counts = Counter(a for answer in votes.answers for a in answer.get("visual_actions", []))
+    counts = Counter(a for actions in _values(votes) for a in actions)  # multilabel: the visual actions
     return sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))
 
 
@@ -404,4 +429,4 @@ def plot_svg(session: Session, project: Project, name: str) -> str | None:
     """The SVG text of one of the project's plots, or None when the project has no such plot."""
     if name not in {p.name for p in available_plots(project)}:
         return None
-    return _svg(PLOTTERS[name](session, project, counted_votes(session, project.id)))
+    return _svg(PLOTTERS[name](session, project, votes_for(session, project)))

@@ -4,29 +4,35 @@ Invariant: for every task, `active leases + counted answers <= required_answers`
 most one assignment per task. PostgreSQL: candidate task rows are locked with FOR UPDATE SKIP LOCKED and
 the slot count is re-read after the lock (a fresh READ COMMITTED snapshot); SQLite: every write
 transaction is BEGIN IMMEDIATE (see app/db.py), so the whole lease runs alone.
+
+`lease_in` and `answer_in` do their work inside a transaction someone else opened and commits (the
+worker routes' group commit in app/dispatch.py runs many of them per transaction); `lease_next` and
+`submit_answer` are the same work in a Session's own transaction, for the pages and scripts.
 """
 from __future__ import annotations
 
+import json
 import random
+import re
 import time
 from dataclasses import dataclass
-from datetime import datetime, timedelta
+from datetime import datetime, timedelta, timezone
 from typing import Any
 
 from pydantic import ValidationError
-from sqlalchemy import and_, bindparam, exists, func, or_, select, update
-from sqlalchemy.dialects.postgresql import insert as pg_insert
-from sqlalchemy.dialects.sqlite import insert as sqlite_insert
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy import Connection, select
 from sqlalchemy.orm import Session
 
 from annotation_tasks import AnswerInvalid, get_kind
-from app.models import Answer, Assignment, Project, Task, Worker
+from app.models import Assignment, Project, Task, Worker
 from app.security import hash_token, new_assignment_id, new_submit_token, receipt_for, token_matches
 from app.services.errors import Conflict, Forbidden, Invalid, NotFound
 
 COUNTED = ("submitted", "approved")
-CANDIDATES_PER_ROUND = 8
+# One candidate a round: on PostgreSQL every row the query returns stays locked until the batch commits,
+# and seven spare locked tasks per lease made other batches' answers wait for them.
+CANDIDATES_PER_ROUND = 1
+MAX_SKIPPED = 64
 MAX_LEASE_ROUNDS = 200
 
 
@@ -37,9 +43,13 @@ class Lease:
     expires_at: datetime
     task_id: int
     kind: str
-    payload: dict[str, Any]
+    payload_json: str  # the stored JSON text, passed through to the response without a parse
     project_id: int
     external_id: str | None = None
+
+    @property
+    def payload(self) -> dict[str, Any]:
+        return json.loads(self.payload_json)
 
 
 @dataclass
@@ -49,188 +59,283 @@ class SubmitResult:
     task_complete: bool
     duplicate: bool = False
     project_id: int | None = None
+    build_id: int | None = None
 
 
-# The two hot paths (lease, answer) run as SQLAlchemy Core statements on the session's connection: the
-# ORM's identity map and unit of work cost more than the SQL itself at hundreds of requests per second.
-TASKS, ASSIGNMENTS, PROJECTS = Task.__table__, Assignment.__table__, Project.__table__
-WORKERS, ANSWERS = Worker.__table__, Answer.__table__
-_t, _a, _w, _p = TASKS.c, ASSIGNMENTS.c, WORKERS.c, PROJECTS.c
-
-# Statements built once: building and cache-keying a statement costs as much as running it.
-_PROJECT_FOR_LEASE = select(_p.kind, _p.lease_seconds, _p.status, _p.config).where(_p.id == bindparam("pid"))
-_PROJECT_FOR_ANSWER = select(_p.kind, _p.adaptive).where(_p.id == bindparam("pid"))
-_WORKER = select(_w.id, _w.blocked, _w.flagged).where(_w.source == bindparam("source"),
-                                                       _w.external_id == bindparam("external_id"))
-_HELD_LEASE = (
-    select(_a.id, _a.task_id, _a.expires_at, _t.payload, _t.external_id).join(TASKS, _t.id == _a.task_id)
-    .where(_a.project_id == bindparam("pid"), _a.worker_id == bindparam("wid"), _a.status == "leased",
-           _a.expires_at > bindparam("now", type_=_a.expires_at.type))
-    .order_by(_a.leased_at).limit(1)
-)
-_NEW_TOKEN = update(ASSIGNMENTS).where(_a.id == bindparam("aid")).values(submit_token_hash=bindparam("token_hash"))
-_ASSIGNMENT_FOR_ANSWER = (
-    select(_a.id, _a.status, _a.submit_token_hash, _a.task_id, _a.worker_id, _a.project_id, _a.leased_at,
-           _a.expires_at, _w.blocked, _w.flagged)
-    .join(WORKERS, _w.id == _a.worker_id).where(_a.id == bindparam("aid"))
-)
-_TASK_FOR_ANSWER = select(_t.id, _t.payload, _t.status, _t.required_answers, _t.answers_count,
-                          _t.is_gold).where(_t.id == bindparam("tid"))
-_MARK_SUBMITTED = update(ASSIGNMENTS).where(_a.id == bindparam("aid")).values(
-    status="submitted", submitted_at=bindparam("now", type_=_a.submitted_at.type))
-_COUNT_ANSWER = update(TASKS).where(_t.id == bindparam("tid")).values(
-    answers_count=bindparam("count"), status=bindparam("new_status"), required_answers=bindparam("required"))
+class RetryLater(Exception):
+    """Every free slot is locked by other transactions in flight: lease again once they commit."""
 
 
-def _candidates(orders_key: str, with_skip: bool):
-    """The lease's candidate query for one ordering; built once per ordering (and skip variant)."""
-    key = (orders_key, with_skip)
-    stmt = _CANDIDATE_QUERIES.get(key)
-    if stmt is None:
-        now = bindparam("now", type_=_a.expires_at.type)
-        active = (select(func.count()).select_from(ASSIGNMENTS)
-                  .where(_a.task_id == _t.id, _a.status == "leased", _a.expires_at > now)
-                  .correlate(TASKS).scalar_subquery())
-        mine = exists().where(_a.task_id == _t.id, _a.worker_id == bindparam("wid"))
-        orders = {"gold_first": [_t.is_gold.desc()], "gold_last": [_t.is_gold.asc()], "plain": []}[orders_key]
-        stmt = (select(_t.id, _t.required_answers, _t.payload, _t.external_id)
-                .where(_t.project_id == bindparam("pid"), _t.status == "open", ~mine,
-                       _t.answers_count + active < _t.required_answers)
-                .order_by(*orders, _t.answers_count.desc(), _t.id)
-                .limit(CANDIDATES_PER_ROUND))
-        if with_skip:
-            stmt = stmt.where(_t.id.not_in(bindparam("skip", expanding=True)))
-        _CANDIDATE_QUERIES[key] = stmt
-    return stmt
+# ------------------------------------------------------------------------ the hot path's SQL -------
+# The two hot paths run as fixed SQL on the DBAPI cursor of the transaction's connection: at thousands
+# of requests per second SQLAlchemy's per-statement machinery (about 0.1 ms) costs more than SQLite's
+# own work, and the ORM far more. The text is written once for both databases; `WorkerTx` adapts
+# parameter style, row locks, JSON and datetimes to what SQLAlchemy's column types store.
+_SQL = {
+    "project_and_worker": (
+        "SELECT p.kind, p.lease_seconds, p.status, p.config, w.id, w.blocked FROM projects p "
+        "LEFT JOIN workers w ON w.source = :source AND w.external_id = :eid WHERE p.id = :pid"),
+    "worker": "SELECT id, blocked, flagged FROM workers WHERE source = :source AND external_id = :eid",
+    "insert_worker": (
+        "INSERT INTO workers (source, external_id, blocked, flagged, skill, created_at) "
+        "VALUES (:source, :eid, :no, :no, {json:skill}, :now) ON CONFLICT (source, external_id) DO NOTHING"),
+    "held_lease": (
+        "SELECT a.id, a.task_id, a.expires_at, CAST(t.payload AS TEXT), t.external_id "
+        "FROM assignments a JOIN tasks t ON t.id = a.task_id "
+        "WHERE a.project_id = :pid AND a.worker_id = :wid AND a.status = 'leased' AND a.expires_at > :now "
+        "ORDER BY a.leased_at LIMIT 1"),
+    "new_token": "UPDATE assignments SET submit_token_hash = :token_hash WHERE id = :aid",
+    "used_slots": (
+        "SELECT count(*) FROM assignments WHERE task_id = :tid AND (status IN ('submitted', 'approved') "
+        "OR (status = 'leased' AND expires_at > :now)){exclude}"),
+    "insert_assignment": (
+        "INSERT INTO assignments (id, project_id, task_id, worker_id, status, submit_token_hash, leased_at, "
+        "expires_at) VALUES (:aid, :pid, :tid, :wid, 'leased', :token_hash, :now, :expires) "
+        "ON CONFLICT (task_id, worker_id) DO NOTHING"),
+    # PostgreSQL: the slot count read again after the task row is locked, in the insert itself.
+    "insert_assignment_if_room": (
+        "INSERT INTO assignments (id, project_id, task_id, worker_id, status, submit_token_hash, leased_at, "
+        "expires_at) SELECT :aid, :pid, :tid, :wid, 'leased', :token_hash, :now, :expires "
+        "WHERE (SELECT count(*) FROM assignments WHERE task_id = :tid AND (status IN ('submitted', 'approved') "
+        "OR (status = 'leased' AND expires_at > :now))) < :required "
+        "ON CONFLICT (task_id, worker_id) DO NOTHING"),
+    # PostgreSQL: SKIP LOCKED, and the caller retries after its batch commits: a batch never waits for a
+    # row lock while it holds others, so two processes' batches cannot deadlock on each other's tasks.
+    "answer_context": (
+        "SELECT a.id, a.status, a.submit_token_hash, a.task_id, a.worker_id, a.project_id, a.leased_at, "
+        "a.expires_at, w.blocked, w.flagged, t.payload, t.status, t.required_answers, t.answers_count, "
+        "t.is_gold, p.kind, p.adaptive, p.build_id FROM assignments a JOIN workers w ON w.id = a.worker_id "
+        "JOIN tasks t ON t.id = a.task_id JOIN projects p ON p.id = a.project_id "
+        "WHERE a.id = :aid{lock:OF a, t SKIP LOCKED}"),
+    "assignment_exists": "SELECT 1 FROM assignments WHERE id = :aid",
+    "stored_answer": (
+        "SELECT an.client_submission_id, t.status FROM answers an JOIN tasks t ON t.id = an.task_id "
+        "WHERE an.assignment_id = :aid"),
+    "expire": "UPDATE assignments SET status = 'expired' WHERE id = :aid",
+    "insert_answer": (
+        "INSERT INTO answers (assignment_id, project_id, task_id, worker_id, answer, client_submission_id, "
+        "started_at, submitted_at, active_ms, flagged_fast) VALUES (:aid, :pid, :tid, :wid, {json:answer}, "
+        ":csid, :started, :now, :active_ms, :flagged_fast)"),
+    "mark_submitted": "UPDATE assignments SET status = 'submitted', submitted_at = :now WHERE id = :aid",
+    "flag_worker": "UPDATE workers SET flagged = :yes, flag_reason = :reason WHERE id = :wid",
+    "count_answer": (
+        "UPDATE tasks SET answers_count = :count, status = :status, required_answers = :required WHERE id = :tid"),
+    # PostgreSQL only (SQLite has no writes in WITH): insert_answer, mark_submitted and count_answer at once.
+    "record_answer": (
+        "WITH stored AS (INSERT INTO answers (assignment_id, project_id, task_id, worker_id, answer, "
+        "client_submission_id, started_at, submitted_at, active_ms, flagged_fast) VALUES (:aid, :pid, :tid, :wid, "
+        "{json:answer}, :csid, :started, :now, :active_ms, :flagged_fast)), "
+        "submitted AS (UPDATE assignments SET status = 'submitted', submitted_at = :now WHERE id = :aid) "
+        "UPDATE tasks SET answers_count = :count, status = :status, required_answers = :required WHERE id = :tid"),
+}
 
 
-_CANDIDATE_QUERIES: dict = {}
+def _candidates_sql(orders_key: str, n_skip: int) -> str:
+    orders = {"gold_first": "t.is_gold DESC, ", "gold_last": "t.is_gold ASC, ", "plain": ""}[orders_key]
+    skip = (" AND t.id NOT IN (" + ", ".join(f":s{i}" for i in range(n_skip)) + ")") if n_skip else ""
+    return (
+        "SELECT t.id, t.required_answers, CAST(t.payload AS TEXT), t.external_id FROM tasks t "
+        "WHERE t.project_id = :pid AND t.status = 'open' "
+        "AND NOT EXISTS (SELECT 1 FROM assignments m WHERE m.task_id = t.id AND m.worker_id = :wid) "
+        "AND t.answers_count + (SELECT count(*) FROM assignments l WHERE l.task_id = t.id "
+        "AND l.status = 'leased' AND l.expires_at > :now) < t.required_answers"
+        f"{skip} ORDER BY {orders}t.answers_count DESC, t.id LIMIT {CANDIDATES_PER_ROUND}{{skip_locked}}")
 
 
-def _candidate_params(project_id: int, worker_id: int, now: datetime, skip: set[int]) -> dict:
-    params = {"pid": project_id, "wid": worker_id, "now": now}
-    if skip:
-        params["skip"] = sorted(skip)
-    return params
+class _Dialect:
+    """The SQL above as one database wants it, and its values as SQLAlchemy's column types store them."""
+
+    def __init__(self, postgres: bool):
+        self.postgres = postgres
+        self._cache: dict[tuple[str, str], str] = {}
+        self._param = re.compile(r":(\w+)")
+        self._json = re.compile(r"\{json:(\w+)\}")
+        self._lock = re.compile(r"\{lock:([^}]*)\}")
+
+    def sql(self, template: str, exclude: str = "") -> str:
+        key = (template, exclude)
+        text = self._cache.get(key)
+        if text is None:
+            text = template.replace("{exclude}", exclude)
+            text = text.replace("{skip_locked}", " FOR UPDATE SKIP LOCKED" if self.postgres else "")
+            text = self._lock.sub((lambda m: f" FOR UPDATE {m.group(1)}".rstrip()) if self.postgres else "", text)
+            text = self._json.sub(r"CAST(:\1 AS JSONB)" if self.postgres else r":\1", text)
+            if self.postgres:
+                text = self._param.sub(r"%(\1)s", text)
+            self._cache[key] = text
+        return text
+
+    def when(self, value: datetime):
+        """A UTC column value: naive UTC; on SQLite the text SQLAlchemy's DateTime writes and compares."""
+        naive = value.astimezone(timezone.utc).replace(tzinfo=None)
+        return naive if self.postgres else naive.isoformat(sep=" ", timespec="microseconds")
+
+    def read_when(self, value) -> datetime:
+        if isinstance(value, str):
+            value = datetime.fromisoformat(value)
+        return value.replace(tzinfo=timezone.utc)
+
+    def read_json(self, value):
+        """JSON column → Python: psycopg decodes JSONB itself, SQLite gives the text."""
+        return json.loads(value) if isinstance(value, str) else value
 
 
-def _is_postgres(session: Session) -> bool:
-    return session.get_bind().dialect.name == "postgresql"
+_DIALECTS = {False: _Dialect(False), True: _Dialect(True)}
 
 
-def _for_update(stmt, session: Session, skip_locked: bool = False):
-    if _is_postgres(session):
-        return stmt.with_for_update(skip_locked=skip_locked)
-    return stmt
+class WorkerTx:
+    """An open transaction for lease and answer work: the DBAPI cursor for the hot path, a Session for
+    the rare paths that need the ORM (adaptive redundancy, gold checks, a build's next stage)."""
+
+    def __init__(self, connection: Connection, session: Session | None = None):
+        self.connection = connection
+        self.postgres = connection.dialect.name == "postgresql"
+        self.dialect = _DIALECTS[self.postgres]
+        self.cursor = connection.connection.driver_connection.cursor()
+        self._session = session
+        self._owns_session = session is None
+
+    def run(self, name: str, params: dict, exclude: str = ""):
+        self.cursor.execute(self.dialect.sql(_SQL[name], exclude), params)
+        return self.cursor
+
+    def first(self, name: str, params: dict):
+        return self.run(name, params).fetchone()
+
+    def session(self) -> Session:
+        """An ORM session on this transaction. Call `settle()` when done with it."""
+        if self._session is None:
+            # Its commit releases a savepoint; it never commits the transaction itself.
+            self._session = Session(bind=self.connection, join_transaction_mode="create_savepoint",
+                                    expire_on_commit=False)
+        else:
+            # The raw statements since its last use are not in its identity map.
+            self._session.flush()
+            self._session.expire_all()
+        return self._session
+
+    def settle(self) -> None:
+        """Write the ORM's changes into the transaction (an own session: release its savepoint, so that
+        closing it later cannot roll back what ran after it)."""
+        if self._session is None:
+            return
+        if self._owns_session:
+            self._session.commit()
+        else:
+            self._session.flush()
+
+    def close(self) -> None:
+        if self._owns_session and self._session is not None:
+            self._session.close()
 
 
-def _worker_row(session: Session, source: str, external_id: str, now: datetime):
-    """(id, blocked, flagged) of a worker, created on first sight."""
+# ------------------------------------------------------------------------ leasing ------------------
+def _new_worker(tx: WorkerTx, source: str, external_id: str, now: datetime):
+    """(id, blocked, flagged) of a worker seen for the first time, created."""
+    params = {"source": source, "eid": external_id}
+    tx.run("insert_worker", {**params, "no": False, "skill": "{}", "now": tx.dialect.when(now)})
+    return tx.first("worker", params)
+
+
+def used_slots(tx: WorkerTx, task_id: int, now: datetime, exclude_assignment: str | None = None) -> int:
+    """Active leases plus counted answers of a task, read fresh."""
+    params = {"tid": task_id, "now": tx.dialect.when(now)}
+    exclude = ""
+    if exclude_assignment is not None:
+        params["exclude"] = exclude_assignment
+        exclude = " AND id <> :exclude"
+    return tx.run("used_slots", params, exclude).fetchone()[0]
+
+
+def lease_in(tx: WorkerTx, project_id: int, source: str, external_id: str, now: datetime,
+             rng: random.Random | None = None) -> Lease | None:
+    """Lease the next task of a project to a worker in `tx`, or None when nothing is left for them.
+
+    Raises RetryLater when every free slot is locked by transactions in flight (PostgreSQL only)."""
     if not external_id or len(external_id) > 200:
         raise Invalid("worker_id must be 1 to 200 characters")
-    conn = session.connection()
-    params = {"source": source, "external_id": external_id}
-    found = conn.execute(_WORKER, params).first()
-    if found is not None:  # the common case: one indexed read, no write
-        return found
-    insert = pg_insert if _is_postgres(session) else sqlite_insert
-    conn.execute(
-        insert(WORKERS)
-        .values(source=source, external_id=external_id, blocked=False, flagged=False, skill={}, created_at=now)
-        .on_conflict_do_nothing(index_elements=["source", "external_id"])
-    )
-    return conn.execute(_WORKER, params).one()
-
-
-def used_slots(session: Session, task_id: int, now: datetime, exclude_assignment: str | None = None) -> int:
-    """Active leases plus counted answers of a task, read fresh (never from the identity map)."""
-    a = ASSIGNMENTS.c
-    cond = [a.task_id == task_id, or_(a.status.in_(COUNTED), and_(a.status == "leased", a.expires_at > now))]
-    if exclude_assignment is not None:
-        cond.append(a.id != exclude_assignment)
-    return session.connection().execute(select(func.count()).select_from(ASSIGNMENTS).where(*cond)).scalar() or 0
-
-
-def lease_next(session: Session, project_id: int, source: str, external_id: str, now: datetime,
-               rng: random.Random | None = None) -> Lease | None:
-    """Lease the next task of a project to a worker, or None when nothing is left for them."""
-    conn = session.connection()
-    project = conn.execute(_PROJECT_FOR_LEASE, {"pid": project_id}).first()
-    if project is None:
+    found = tx.first("project_and_worker", {"pid": project_id, "source": source, "eid": external_id})
+    if found is None:
         raise NotFound(f"project {project_id} not found")
-    worker = _worker_row(session, source, external_id, now)
-    if worker.blocked:
-        session.commit()
+    kind, lease_seconds, project_status, config, worker_id, blocked = found
+    if worker_id is None:
+        worker_id, blocked, _ = _new_worker(tx, source, external_id, now)
+    if blocked:
         raise Forbidden(f"worker {external_id!r} is blocked from this service")
-    if project.status != "active":
-        session.commit()
+    if project_status != "active":
         return None
+    when = tx.dialect.when
+    now_db = when(now)
 
     # A worker who reloads the page resumes the lease they hold instead of taking a second slot.
-    held = conn.execute(_HELD_LEASE, {"pid": project_id, "wid": worker.id, "now": now}).first()
+    held = tx.first("held_lease", {"pid": project_id, "wid": worker_id, "now": now_db})
     if held is not None:
+        assignment_id, task_id, expires_at, payload_json, task_external_id = held
         token = new_submit_token()
-        conn.execute(_NEW_TOKEN, {"aid": held.id, "token_hash": hash_token(token)})
-        session.commit()
-        return Lease(held.id, token, held.expires_at, held.task_id, project.kind, held.payload, project_id,
-                     held.external_id)
+        tx.run("new_token", {"aid": assignment_id, "token_hash": hash_token(token)})
+        return Lease(assignment_id, token, tx.dialect.read_when(expires_at), task_id, kind, payload_json,
+                     project_id, task_external_id)
 
-    gold_rate = float((project.config or {}).get("gold_rate", 0) or 0)
+    gold_rate = float((tx.dialect.read_json(config) or {}).get("gold_rate", 0) or 0)
     prefer_gold = gold_rate > 0 and (rng or random).random() < gold_rate
     orders_key = "gold_first" if prefer_gold else "gold_last" if gold_rate > 0 else "plain"
     # On SQLite the whole lease runs alone (BEGIN IMMEDIATE): the candidate query is already exact. On
     # PostgreSQL the locked rows are counted again with a fresh snapshot.
-    recount = _is_postgres(session)
-
-    skip: set[int] = set()
-    for attempt in range(MAX_LEASE_ROUNDS):
-        rows = conn.execute(_for_update(_candidates(orders_key, bool(skip)), session, skip_locked=True),
-                            _candidate_params(project_id, worker.id, now, skip)).all()
-        for task_id, required, payload, task_external_id in rows:
-            if recount and used_slots(session, task_id, now) >= required:
-                skip.add(task_id)
-                continue
+    recount = tx.postgres
+    expires_at = now + timedelta(seconds=lease_seconds)
+    skip: list[int] = []
+    while True:
+        params = {"pid": project_id, "wid": worker_id, "now": now_db, **{f"s{i}": s for i, s in enumerate(skip)}}
+        template = _candidates_sql(orders_key, len(skip))
+        tx.cursor.execute(tx.dialect.sql(template), params)
+        rows = tx.cursor.fetchall()
+        for task_id, required, payload_json, task_external_id in rows:
             token = new_submit_token()
             assignment_id = new_assignment_id()
-            expires_at = now + timedelta(seconds=project.lease_seconds)
-            try:
-                # An expired or returned assignment of this worker on this task never comes back.
-                conn.execute(ASSIGNMENTS.insert().values(
-                    id=assignment_id, project_id=project_id, task_id=task_id, worker_id=worker.id, status="leased",
-                    submit_token_hash=hash_token(token), leased_at=now, expires_at=expires_at))
-            except IntegrityError:
-                # The same worker leased this task from another request at the same moment.
-                session.rollback()
-                return lease_next(session, project_id, source, external_id, now, rng)
-            session.commit()
-            return Lease(assignment_id, token, expires_at, task_id, project.kind, payload, project_id,
+            tx.run("insert_assignment_if_room" if recount else "insert_assignment",
+                   {"aid": assignment_id, "pid": project_id, "tid": task_id, "wid": worker_id,
+                    "token_hash": hash_token(token), "now": now_db, "expires": when(expires_at), "required": required})
+            if tx.cursor.rowcount == 0:
+                if recount and used_slots(tx, task_id, now) >= required:
+                    skip.append(task_id)  # its last slot went to a transaction that committed meanwhile
+                    continue
+                # The same worker leased this task from another process at the same moment (PostgreSQL
+                # waited for that transaction): start over, which finds and resumes that lease.
+                return lease_in(tx, project_id, source, external_id, now, rng)
+            return Lease(assignment_id, token, expires_at, task_id, kind, payload_json, project_id,
                          task_external_id)
-        if len(rows) == CANDIDATES_PER_ROUND:
+        if len(rows) == CANDIDATES_PER_ROUND and len(skip) < MAX_SKIPPED:
             continue  # every candidate of this round was full; look further
+        if not tx.postgres:
+            return None
         # Nothing unlocked is left. Tasks locked by other leases in flight may still have a slot once those
         # commit: only answer "nothing left" when no eligible task exists at all.
-        session.commit()
-        if session.connection().execute(_candidates(orders_key, bool(skip)).limit(1),
-                                        _candidate_params(project_id, worker.id, now, skip)).first() is None:
-            session.commit()
+        tx.cursor.execute(tx.dialect.sql(template).replace(" FOR UPDATE SKIP LOCKED", ""), params)
+        if tx.cursor.fetchone() is None:
             return None
+        raise RetryLater()
+
+
+def lease_next(session: Session, project_id: int, source: str, external_id: str, now: datetime,
+               rng: random.Random | None = None) -> Lease | None:
+    """`lease_in` in the session's own transaction (committed, also when it raises a ServiceError)."""
+    for attempt in range(MAX_LEASE_ROUNDS):
+        tx = WorkerTx(session.connection(), session)
+        try:
+            leased = lease_in(tx, project_id, source, external_id, now, rng)
+        except RetryLater:
+            session.commit()
+            time.sleep(min(0.002 * (attempt + 1), 0.05))
+            continue
+        except (NotFound, Forbidden, Invalid):
+            session.commit()
+            raise
         session.commit()
-        conn = session.connection()
-        time.sleep(min(0.002 * (attempt + 1), 0.05))
+        return leased
     raise Conflict("the service is busy: try again")
 
 
-def _load_assignment(session: Session, assignment_id: str, submit_token: str | None) -> Assignment:
-    if len(assignment_id) > 64:
-        raise NotFound("assignment not found")
-    assignment = session.get(Assignment, assignment_id)
-    if assignment is None:
-        raise NotFound(f"assignment {assignment_id} not found")
-    if not submit_token or not token_matches(submit_token, assignment.submit_token_hash):
-        raise Forbidden("submit_token does not belong to this assignment")
-    return assignment
-
-
+# ------------------------------------------------------------------------ answering ----------------
 def validate_answer(kind_name: str, payload: dict, answer: Any) -> dict:
     """The answer as stored: parsed by the kind's schema and checked against the payload."""
     kind = get_kind(kind_name)
@@ -247,65 +352,131 @@ def validate_answer(kind_name: str, payload: dict, answer: Any) -> dict:
     return parsed.model_dump(mode="json")
 
 
-def submit_answer(session: Session, assignment_id: str, submit_token: str, answer: Any,
-                  client_submission_id: str | None, active_ms: int | None, now: datetime,
-                  min_seconds_on_task: float = 0.0) -> SubmitResult:
+def answer_in(tx: WorkerTx, assignment_id: str, submit_token: str, answer: Any, client_submission_id: str | None,
+              active_ms: int | None, now: datetime, min_seconds_on_task: float = 0.0) -> SubmitResult:
+    """Store a worker's answer in `tx`. A ServiceError raised after a write means: keep that write."""
     if len(assignment_id) > 64:
         raise NotFound("assignment not found")
-    conn = session.connection()
-    a, t, w = ASSIGNMENTS.c, TASKS.c, WORKERS.c
-    row = conn.execute(_ASSIGNMENT_FOR_ANSWER, {"aid": assignment_id}).first()
+    # PostgreSQL: the assignment and its task are locked, so a second submission of it sees it answered.
+    row = tx.first("answer_context", {"aid": assignment_id})
     if row is None:
+        if tx.postgres and tx.first("assignment_exists", {"aid": assignment_id}) is not None:
+            raise RetryLater()  # another transaction holds it or its task
         raise NotFound(f"assignment {assignment_id} not found")
-    if not submit_token or not token_matches(submit_token, row.submit_token_hash):
+    (aid, status, token_hash, task_id, worker_id, project_id, leased_at, expires_at, blocked, flagged,
+     payload, task_status, required, answers_count, is_gold, kind, adaptive, build_id) = row
+    if not submit_token or not token_matches(submit_token, token_hash):
         raise Forbidden("submit_token does not belong to this assignment")
-    receipt = receipt_for(row.id, row.submit_token_hash)
-    if row.status in ("submitted", "approved", "rejected"):
-        stored = conn.execute(select(ANSWERS.c.client_submission_id, t.status).join(TASKS, t.id == ANSWERS.c.task_id)
-                              .where(ANSWERS.c.assignment_id == row.id)).first()
-        if stored is not None and client_submission_id and stored.client_submission_id == client_submission_id:
-            session.commit()
-            return SubmitResult("submitted", receipt, stored.status == "complete", duplicate=True,
-                                project_id=row.project_id)
+    receipt = receipt_for(aid, token_hash)
+    if status in ("submitted", "approved", "rejected"):
+        stored = tx.first("stored_answer", {"aid": aid})
+        if stored is not None and client_submission_id and stored[0] == client_submission_id:
+            return SubmitResult("submitted", receipt, stored[1] == "complete", duplicate=True, project_id=project_id)
         raise Conflict("this assignment was already answered")
-    if row.status == "returned":
+    if status == "returned":
         raise Conflict("this assignment was returned; lease a new task")
-    if row.blocked:
+    if blocked:
         raise Forbidden("this worker is blocked from this service")
 
-    task = conn.execute(_for_update(_TASK_FOR_ANSWER, session), {"tid": row.task_id}).one()
-    project = conn.execute(_PROJECT_FOR_ANSWER, {"pid": row.project_id}).one()
-    stored_answer = validate_answer(project.kind, task.payload, answer)
+    stored_answer = validate_answer(kind, tx.dialect.read_json(payload), answer)
 
-    if row.status == "expired" or row.expires_at <= now:
+    if status == "expired" or tx.dialect.read_when(expires_at) <= now:
         # A late answer keeps its slot only if nobody took the slot meanwhile.
-        if task.status != "open" or used_slots(session, task.id, now, exclude_assignment=row.id) \
-                + 1 > task.required_answers:
-            conn.execute(update(ASSIGNMENTS).where(a.id == row.id).values(status="expired"))
-            session.commit()
+        if task_status != "open" or used_slots(tx, task_id, now, exclude_assignment=aid) + 1 > required:
+            tx.run("expire", {"aid": aid})
             raise Conflict("the lease expired and its slot was given to another worker")
 
     flagged_fast = bool(min_seconds_on_task and active_ms is not None and active_ms < min_seconds_on_task * 1000)
-    conn.execute(ANSWERS.insert().values(
-        assignment_id=row.id, project_id=row.project_id, task_id=task.id, worker_id=row.worker_id,
-        answer=stored_answer, client_submission_id=client_submission_id, started_at=row.leased_at,
-        submitted_at=now, active_ms=active_ms, flagged_fast=flagged_fast))
-    conn.execute(_MARK_SUBMITTED, {"aid": row.id, "now": now})
-    if flagged_fast and not row.flagged:
-        conn.execute(update(WORKERS).where(w.id == row.worker_id).values(
-            flagged=True, flag_reason=f"answered in {active_ms} ms (minimum {min_seconds_on_task:g} s)"))
-    from app.services import gold, redundancy  # late import: both depend on consolidation
+    if flagged_fast and not flagged:
+        tx.run("flag_worker", {"wid": worker_id, "yes": True,
+                               "reason": f"answered in {active_ms} ms (minimum {min_seconds_on_task:g} s)"})
+    answers_count += 1
+    adaptive = bool(tx.dialect.read_json(adaptive))
+    params = {"aid": aid, "pid": project_id, "tid": task_id, "wid": worker_id, "answer": json.dumps(stored_answer),
+              "csid": client_submission_id, "started": leased_at, "now": tx.dialect.when(now),
+              "active_ms": active_ms, "flagged_fast": flagged_fast, "count": answers_count}
+    if tx.postgres and (answers_count < required or not adaptive):
+        # The task's next state is known before the write: the three writes as one statement (one round trip).
+        params["status"], params["required"] = _next_state(tx, project_id, task_id, answers_count, required, adaptive)
+        tx.run("record_answer", params)
+    else:
+        tx.run("insert_answer", params)
+        tx.run("mark_submitted", params)
+        # Adaptive redundancy asks the crowd model, which reads the answers, this one included.
+        params["status"], params["required"] = _next_state(tx, project_id, task_id, answers_count, required, adaptive)
+        tx.run("count_answer", params)
+    new_status = params["status"]
+    if is_gold:
+        from app.services import gold  # late import: it depends on consolidation
 
-    answers_count = task.answers_count + 1
-    status, required = redundancy.next_state(session, row.project_id, task.id, answers_count,
-                                             task.required_answers, bool(project.adaptive))
-    conn.execute(_COUNT_ANSWER, {"tid": task.id, "count": answers_count, "new_status": status,
-                                 "required": required})
-    if task.is_gold:
-        gold.enforce_gold_threshold(session, session.get(Project, row.project_id),
-                                    session.get(Worker, row.worker_id))
-    session.commit()
-    return SubmitResult("submitted", receipt, status == "complete", project_id=row.project_id)
+        session = tx.session()
+        gold.enforce_gold_threshold(session, session.get(Project, project_id), session.get(Worker, worker_id))
+        tx.settle()
+    return SubmitResult("submitted", receipt, new_status == "complete", project_id=project_id, build_id=build_id)
+
+
+def _next_state(tx: WorkerTx, project_id: int, task_id: int, answers_count: int, required: int,
+                adaptive: bool) -> tuple[str, int]:
+    if answers_count < required:
+        return "open", required  # the common case: no ORM
+    if not adaptive:
+        return "complete", required
+    from app.services import redundancy  # late import: it depends on consolidation
+
+    session = tx.session()
+    state = redundancy.next_state(session, project_id, task_id, answers_count, required, adaptive)
+    tx.settle()
+    return state
+
+
+def after_answer(tx: WorkerTx, result: SubmitResult, now: datetime) -> None:
+    """A build's next stage starts as soon as its current stage is done (in the answer's transaction)."""
+    if result.task_complete and not result.duplicate and result.build_id is not None:
+        from app.services import builds
+
+        builds.advance_for_project(tx.session(), result.project_id, now)
+        tx.settle()
+
+
+def submit_answer(session: Session, assignment_id: str, submit_token: str, answer: Any,
+                  client_submission_id: str | None, active_ms: int | None, now: datetime,
+                  min_seconds_on_task: float = 0.0) -> SubmitResult:
+    """`answer_in` (and `after_answer`) in the session's own transaction."""
+    for attempt in range(MAX_LEASE_ROUNDS):
+        tx = WorkerTx(session.connection(), session)
+        try:
+            result = answer_in(tx, assignment_id, submit_token, answer, client_submission_id, active_ms, now,
+                               min_seconds_on_task)
+            after_answer(tx, result, now)
+        except RetryLater:
+            session.commit()
+            time.sleep(min(0.002 * (attempt + 1), 0.05))
+            continue
+        except (Conflict, Forbidden):
+            session.commit()  # an expired assignment stays marked expired
+            raise
+        session.commit()
+        return result
+    raise Conflict("the service is busy: try again")
+
+
+def _is_postgres(session: Session) -> bool:
+    return session.get_bind().dialect.name == "postgresql"
+
+
+def _for_update(stmt, session: Session):
+    return stmt.with_for_update() if _is_postgres(session) else stmt
+
+
+def _load_assignment(session: Session, assignment_id: str, submit_token: str | None) -> Assignment:
+    if len(assignment_id) > 64:
+        raise NotFound("assignment not found")
+    assignment = session.get(Assignment, assignment_id)
+    if assignment is None:
+        raise NotFound(f"assignment {assignment_id} not found")
+    if not submit_token or not token_matches(submit_token, assignment.submit_token_hash):
+        raise Forbidden("submit_token does not belong to this assignment")
+    return assignment
 
 
 def return_assignment(session: Session, assignment_id: str, submit_token: str) -> None:

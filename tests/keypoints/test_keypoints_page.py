@@ -81,8 +81,10 @@ def test_clicking_every_part_stores_a_coco_answer(page, live_server):
     page.screenshot(path=str(SCREENSHOTS / "keypoints.png"), full_page=True)
     assert page.locator("#submit-button").is_enabled()
     page.click("#submit-button")
-    page.wait_for_function("() => document.getElementById('progress-count').textContent === '1'"
-                           " || !!document.getElementById('done')")
+    # Either the counter shows the stored answer or, with nothing left, the page has reloaded as the done
+    # page (which has no counter: a predicate reading it unguarded throws there).
+    page.wait_for_function("() => { const c = document.getElementById('progress-count');"
+                           " return (c !== null && c.textContent === '1') || !!document.getElementById('done'); }")
 
     res = live_server.admin.get(f"/api/v1/projects/{project_id}/answers", params={"format": "jsonl"})
     answers = [json.loads(line) for line in res.text.splitlines() if line.strip()]

@@ -130,8 +130,10 @@ def test_the_order_of_answers_does_not_matter(seed, order):
     workers = ["x", "y", "z", "x", "y", "z"]
     base = PartClicks().fit(tasks, workers, clicks)
     perm = PartClicks().fit([tasks[i] for i in order], [workers[i] for i in order], clicks[order])
-    np.testing.assert_allclose(base.risk_, perm.risk_, atol=1e-6)
-    np.testing.assert_allclose(base.keypoints_, perm.keypoints_, atol=1e-6)
+    # EM stops at a relative log-likelihood change of 1e-6: sums in another order may stop it one
+    # iteration earlier or later, a difference far below a thousandth of a pixel.
+    np.testing.assert_allclose(base.risk_, perm.risk_, atol=1e-5)
+    np.testing.assert_allclose(base.keypoints_, perm.keypoints_, atol=1e-3)
     assert np.all((base.risk_ >= 0) & (base.risk_ <= 1))
 
 

@@ -102,7 +102,7 @@ def test_deeply_nested_json_is_refused_without_recursion(make_service, depth):
     (b'{"worker_id": "\xed\xa0\x80"}', 400, "UTF-8"),  # an encoded surrogate is not UTF-8
     (b'{"worker_id": "\\ud800"}', 422, "surrogate"),
     (b'{"worker_id": "a\\u0000b"}', 422, "NUL"),
-    (b'{"worker_id": ' + b"9" * 5000 + b"}", 400, ""),  # beyond Python's int-parsing limit
+    (b'{"worker_id": ' + b"9" * 5000 + b"}", 422, "out of range"),  # beyond any integer type
     (b'{"worker_id": "w"', 422, ""),  # truncated
     (b"\x00\x01\x02", 422, ""),
 ])

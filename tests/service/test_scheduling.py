@@ -9,29 +9,7 @@ import pytest
 from sqlalchemy import func, select
 
 from app.models import Answer, Assignment, Task
-from support import depth_payload
-
-
-def make_project(svc, n_tasks=5, redundancy=3, **extra) -> int:
-    r = svc.admin.post("/api/v1/projects", json={"name": "depth", "kind": "pairwise_depth",
-                                                 "redundancy": redundancy, **extra})
-    assert r.status_code == 201, r.text
-    pid = r.json()["id"]
-    r = svc.admin.post(f"/api/v1/projects/{pid}/tasks",
-                       json={"tasks": [{"external_id": f"t{i}", "payload": depth_payload(i)} for i in range(n_tasks)]})
-    assert r.status_code == 201, r.text
-    return pid
-
-
-def lease(svc, pid, worker):
-    return svc.anon.post(f"/api/v1/projects/{pid}/assignments", json={"worker_id": worker})
-
-
-def answer(svc, lease_body, closer=1, csid=None, token=None):
-    body = {"submit_token": token or lease_body["submit_token"], "answer": {"closer": closer}}
-    if csid:
-        body["client_submission_id"] = csid
-    return svc.anon.post(f"/api/v1/assignments/{lease_body['assignment_id']}/answer", json=body)
+from support import answer, lease, make_project
 
 
 def test_many_threads_lease_and_answer_k_per_task_and_no_worker_twice(service):
@@ -216,3 +194,26 @@ def test_unknown_ids_are_404(service):
     assert r.status_code == 404
     assert service.admin.post("/api/v1/workers/999/block").status_code == 404
     assert service.admin.post("/api/v1/assignments/nope/approve").status_code == 404
+
+
+def test_online_consolidation_reports_each_tasks_own_vote_count(service):
+    """The last task is answered first (3 votes), then the first (2): first-seen and sorted task orders differ."""
+    pid = make_project(service, n_tasks=3, redundancy=3)
+    counts = {}
+
+    def answer_next(worker: str) -> None:
+        got = lease(service, pid, worker).json()
+        assert answer(service, got, closer=1).status_code == 200
+        counts[got["task"]["id"]] = counts.get(got["task"]["id"], 0) + 1
+
+    for _ in range(2):  # worker a hands back the first two tasks, so its answer goes to the third
+        got = lease(service, pid, "a").json()
+        r = service.anon.post(f"/api/v1/assignments/{got['assignment_id']}/return",
+                              json={"submit_token": got["submit_token"]})
+        assert r.status_code == 200, r.text
+    for worker in "abcde":
+        answer_next(worker)
+    assert sorted(counts.values()) == [2, 3] and max(counts, key=counts.get) > min(counts, key=counts.get)
+    run = service.admin.post(f"/api/v1/projects/{pid}/consolidations", json={"method": "online"}).json()
+    results = service.admin.get(f"/api/v1/projects/{pid}/consolidations/{run['id']}").json()["results"]
+    assert {int(t): rec["n_votes"] for t, rec in results.items()} == counts

@@ -1,0 +1,207 @@
+"""Group commit for the worker routes: leases and answers queue here, and one thread per process runs
+them many to a transaction, then wakes the event loop once per batch.
+
+Why: per request, a transaction of its own cost a commit (on PostgreSQL an fsync), a thread hop there
+and back, and, on SQLite, a turn on the write lock; under 64 annotators those, not the SQL, set the
+rate. A batch pays each once. Nothing is answered before its batch is committed.
+
+Failure rules: a ServiceError (404, 403, 409, 422) is an answer, and what its operation wrote before
+raising is kept (a blocked worker's first visit, an expired lease marked expired). Any other error
+rolls the whole batch back, and its operations run again one per transaction, so one bad request
+cannot lose the others' work; alone, the failing one rolls back and its error reaches its caller.
+"""
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from collections import deque
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from sqlalchemy import Engine
+
+from app.db import WalCheckpointer, is_sqlite
+from app.services.errors import Conflict, ServiceError
+from app.services.scheduling import RetryLater, WorkerTx
+
+POSTGRES_THREADS = 4
+MAX_RETRIES = 200  # RetryLater rounds of one lease, a few ms apart (about 2 s in all)
+
+
+@dataclass(eq=False)
+class _Call:
+    operation: Callable[..., Any]
+    args: tuple
+    loop: asyncio.AbstractEventLoop
+    future: asyncio.Future
+    retries: int = 0
+    outcome: Any = None
+    failed: bool = False
+    not_before: float = field(default=0.0)
+
+
+class WorkerDispatcher:
+    """`await dispatcher.call(operation, *args)` runs `operation(tx, *args)` in a shared transaction.
+
+    Threads start on demand, up to `threads` (SQLite has one writer at a time, so one; PostgreSQL
+    spends most of a statement on the round trip, so several, each with its own connection), and stop
+    after `idle_seconds` without work; a thread holds a database connection only while it runs a batch."""
+
+    def __init__(self, engine: Engine, *, max_batch: int = 64, threads: int | None = None,
+                 idle_seconds: float = 5.0):
+        self._engine = engine
+        self._max_batch = max_batch
+        self._max_threads = threads or (1 if is_sqlite(engine) else POSTGRES_THREADS)
+        self._idle_seconds = idle_seconds
+        self._queue: deque[_Call] = deque()
+        self._wake = threading.Condition()
+        self._threads: set[threading.Thread] = set()
+        self._idle = 0  # threads waiting for work
+        self._closing = False
+        self._checkpointer = WalCheckpointer(engine) if is_sqlite(engine) else None
+        self.batches = 0  # counters for benchmarks and tests
+        self.calls = 0
+        self.retries = 0
+
+    async def call(self, operation: Callable[..., Any], *args) -> Any:
+        loop = asyncio.get_running_loop()
+        item = _Call(operation, args, loop, loop.create_future())
+        with self._wake:
+            self._queue.append(item)
+            self._dispatch()
+        return await item.future
+
+    def _dispatch(self) -> None:
+        """Wake an idle thread for what is queued, or start one (the caller holds `_wake`)."""
+        if self._idle:
+            self._wake.notify()
+        elif len(self._threads) < self._max_threads:
+            thread = threading.Thread(target=self._serve, name="crowdset-dispatch", daemon=True)
+            self._threads.add(thread)
+            thread.start()
+
+    @property
+    def running(self) -> int:
+        return len(self._threads)
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Finish what is queued and stop the threads (at shutdown); a later call starts them again."""
+        with self._wake:
+            self._closing = True
+            self._wake.notify_all()
+            threads = list(self._threads)
+        for thread in threads:
+            thread.join(timeout)
+        with self._wake:
+            self._closing = False
+
+    # ------------------------------------------------------------------ the threads ----------------
+    def _serve(self) -> None:
+        me = threading.current_thread()
+        while True:
+            with self._wake:
+                while not self._queue:
+                    if self._closing:
+                        self._threads.discard(me)
+                        return
+                    self._idle += 1
+                    woken = self._wake.wait(self._idle_seconds)
+                    self._idle -= 1
+                    if not woken and not self._queue:
+                        self._threads.discard(me)
+                        return
+                batch = [self._queue.popleft() for _ in range(min(self._max_batch, len(self._queue)))]
+                if self._queue:
+                    self._dispatch()  # more than one batch waits: another thread takes the rest
+            wait = min(item.not_before for item in batch) - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            self._run_batch(batch)
+            retry = [item for item in batch if item.outcome is _RETRY]
+            if retry:
+                with self._wake:
+                    self._queue.extendleft(reversed(retry))
+            self._deliver([item for item in batch if item.outcome is not _RETRY])
+
+    def _run_batch(self, batch: list[_Call]) -> None:
+        try:
+            with self._engine.connect() as conn, self._checkpoints_elsewhere(conn):
+                with conn.begin():
+                    tx = WorkerTx(conn)
+                    try:
+                        for item in batch:
+                            self._run_one(tx, item, alone=len(batch) == 1)
+                    finally:
+                        tx.close()
+        except _Abort:
+            for item in batch:
+                self._run_batch([item])  # one per transaction: only the failing one fails
+        except Exception as exc:  # BEGIN or COMMIT failed: nothing of this batch was stored
+            if len(batch) > 1:
+                for item in batch:
+                    self._run_batch([item])
+                return
+            batch[0].outcome, batch[0].failed = exc, True
+        self.batches += 1
+        self.calls += len(batch)
+
+    @contextmanager
+    def _checkpoints_elsewhere(self, conn):
+        """SQLite: no WAL checkpoint inside this connection's commits; the checkpointer thread runs it."""
+        if self._checkpointer is None:
+            yield
+            return
+        raw = conn.connection.driver_connection
+        raw.execute("PRAGMA wal_autocheckpoint=0")
+        try:
+            yield
+        finally:
+            raw.execute("PRAGMA wal_autocheckpoint=1000")  # SQLite's default, for the pool's other users
+        self._checkpointer.request()
+
+    def _run_one(self, tx: WorkerTx, item: _Call, alone: bool) -> None:
+        try:
+            item.outcome, item.failed = item.operation(tx, *item.args), False
+        except ServiceError as exc:
+            item.outcome, item.failed = exc, True
+        except RetryLater:
+            self.retries += 1
+            item.retries += 1
+            if item.retries >= MAX_RETRIES:
+                item.outcome, item.failed = Conflict("the service is busy: try again"), True
+            else:
+                item.outcome, item.not_before = _RETRY, time.monotonic() + min(0.002 * item.retries, 0.02)
+        except Exception as exc:
+            if not alone:
+                raise _Abort() from exc
+            item.outcome, item.failed = exc, True
+            raise  # rolls back this one transaction
+
+    def _deliver(self, items: list[_Call]) -> None:
+        by_loop: dict[asyncio.AbstractEventLoop, list[_Call]] = {}
+        for item in items:
+            by_loop.setdefault(item.loop, []).append(item)
+        for loop, calls in by_loop.items():
+            try:
+                loop.call_soon_threadsafe(_resolve, calls)
+            except RuntimeError:
+                pass  # that loop has closed: nobody is waiting any more
+
+
+class _Abort(Exception):
+    """An operation failed unexpectedly inside a shared batch."""
+
+
+_RETRY = object()
+
+
+def _resolve(calls: list[_Call]) -> None:
+    for item in calls:
+        if item.future.done():
+            continue  # the request was cancelled (client went away); its work is committed anyway
+        if item.failed:
+            item.future.set_exception(item.outcome)
+        else:
+            item.future.set_result(item.outcome)

@@ -1,0 +1,32 @@
+"""What each expected error looks like over HTTP: one place for the app's handlers and the worker fast path."""
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import HTTPException
+from fastapi.exceptions import RequestValidationError
+from sqlalchemy.exc import DataError
+
+from app.services.errors import ServiceError
+
+OUT_OF_RANGE = "a value in the request is out of the range the database stores"
+
+
+def validation_detail(exc: RequestValidationError) -> list[dict]:
+    return [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")}
+            for e in exc.errors()]
+
+
+def render(exc: Exception) -> tuple[int, Any, dict[str, str]] | None:
+    """(status, detail, headers) of an error the client caused, or None for a bug (a 500)."""
+    if isinstance(exc, ServiceError):
+        return exc.status_code, exc.detail, {}
+    if isinstance(exc, RequestValidationError):
+        return 422, validation_detail(exc), {}
+    if isinstance(exc, HTTPException):
+        return exc.status_code, exc.detail, dict(exc.headers or {})
+    if isinstance(exc, (OverflowError, DataError)):
+        # A number (an id in the path, a cursor) beyond what the column stores: 64 bits on SQLite,
+        # 32 on PostgreSQL. Nothing can match it, and it is the client's value, not our bug.
+        return 422, OUT_OF_RANGE, {}
+    return None

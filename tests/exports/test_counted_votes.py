@@ -1,0 +1,211 @@
+"""Counted votes are read in keyset batches into compact columns, and say what one plain read says.
+
+The consolidation of an export reads every counted vote of a project (10^6 at the bench's scale),
+so `counted_votes` keeps a few bytes a vote (int64 task ids, int32 worker codes, the extracted label)
+and never the answers themselves; the models fit on worker codes that sort as the worker names do.
+"""
+from __future__ import annotations
+
+import tracemalloc
+from datetime import datetime, timedelta, timezone
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from sqlalchemy import create_engine, insert, select
+from sqlalchemy.orm import Session
+from sqlalchemy.pool import StaticPool
+
+import consolidation as cons
+from app.models import Answer, Assignment, Base, Project, Task, Worker
+from app.services import consolidate
+from app.services.errors import Invalid
+
+T0 = datetime(2026, 1, 5, 9, 0, 0, tzinfo=timezone.utc)
+STATUSES = ("submitted", "approved", "rejected", "leased", "expired")
+# Names whose string order is neither their row order nor their order of first answer ("w10" < "w9").
+NAMES = [("local", "w9"), ("local", "w10"), ("mturk", "A7"), ("local", "W1"), ("mturk", "a"), ("local", "w100"),
+         ("prolific", "5f"), ("local", "ä")]
+
+
+def _engine():
+    engine = create_engine("sqlite://", poolclass=StaticPool, connect_args={"check_same_thread": False})
+    Base.metadata.create_all(engine)
+    return engine
+
+
+def _seed(engine, workers: list[tuple[str, str, bool]], answers: list[tuple[int, int, int, str, dict]],
+          n_tasks: int) -> None:
+    """answers: (project, task, worker index, assignment status, answer) in answer-id order."""
+    with engine.begin() as conn:
+        for pid in (1, 2):
+            conn.execute(insert(Project).values(id=pid, name=f"p{pid}", kind="pairwise_depth", redundancy=3,
+                                                lease_seconds=900, adaptive=None, instructions="", config={},
+                                                status="active", created_at=T0))
+        conn.execute(insert(Worker), [dict(id=10 + 7 * i, source=s, external_id=e, blocked=b, flagged=False, skill={},
+                                           created_at=T0) for i, (s, e, b) in enumerate(workers)])
+        conn.execute(insert(Task), [dict(id=t, project_id=1 if t <= n_tasks else 2, external_id=f"t{t}",
+                                         status="open", required_answers=3, answers_count=0, is_gold=False,
+                                         created_at=T0, payload={}) for t in range(1, 2 * n_tasks + 1)])
+        for i, (pid, task, w, status, answer) in enumerate(answers):
+            task_id = task if pid == 1 else n_tasks + task
+            conn.execute(insert(Assignment).values(
+                id=f"{i:032x}", project_id=pid, task_id=task_id, worker_id=10 + 7 * w, status=status,
+                submit_token_hash=f"{i:064x}", leased_at=T0, expires_at=T0 + timedelta(hours=1), submitted_at=T0))
+            conn.execute(insert(Answer).values(
+                assignment_id=f"{i:032x}", project_id=pid, task_id=task_id, worker_id=10 + 7 * w, answer=answer,
+                started_at=T0, submitted_at=T0))
+
+
+def _plain_read(session: Session, project_id: int) -> tuple[list[int], list[str], list[dict]]:
+    """What a consolidation counts, as one unbatched query of whole rows (the reference)."""
+    rows = session.execute(
+        select(Answer.task_id, Worker.source, Worker.external_id, Answer.answer)
+        .join(Worker, Worker.id == Answer.worker_id)
+        .join(Assignment, Assignment.id == Answer.assignment_id)
+        .where(Answer.project_id == project_id, Assignment.status.in_(("submitted", "approved")),
+               Worker.blocked.is_(False))
+        .order_by(Answer.id)
+    ).all()
+    return [r[0] for r in rows], [f"{r[1]}:{r[2]}" for r in rows], [r[3] for r in rows]
+
+
+@st.composite
+def crowds(draw):
+    n_workers = draw(st.integers(1, len(NAMES)))
+    workers = [(*NAMES[i], draw(st.booleans()) and draw(st.booleans())) for i in range(n_workers)]
+    n_tasks = draw(st.integers(1, 6))
+    pairs = draw(st.lists(st.tuples(st.sampled_from((1, 2)), st.integers(1, n_tasks), st.integers(0, n_workers - 1)),
+                          unique=True, max_size=40))
+    answers = [(pid, task, w, draw(st.sampled_from(STATUSES)), {"closer": draw(st.integers(0, 1))})
+               for pid, task, w in pairs]
+    return workers, answers, n_tasks
+
+
+def _names(votes: consolidate.Votes) -> list[str]:
+    return [votes.worker_names[c] for c in votes.worker_codes.tolist()]
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(crowds(), st.integers(1, 45))
+def test_batched_reads_give_the_votes_of_one_plain_read_as_compact_columns(crowd, batch):
+    workers, answers, n_tasks = crowd
+    engine = _engine()
+    _seed(engine, workers, answers, n_tasks)
+    label = consolidate.LABEL_OF["pairwise_depth"]
+    with Session(engine) as session:
+        for pid in (1, 2):
+            tasks, names, raw = _plain_read(session, pid)
+            votes = consolidate.counted_votes(session, pid, {"label": label}, batch=batch)
+            assert votes.task_ids.dtype == np.int64 and votes.worker_codes.dtype == np.int32
+            assert votes.task_ids.tolist() == tasks
+            assert _names(votes) == names
+            assert list(votes.worker_names) == sorted(set(names))  # codes sort as the names do
+            assert set(votes.columns) == {"label"}  # what was asked for, not the answers
+            if tasks:
+                assert isinstance(votes["label"], np.ndarray) and votes["label"].dtype == np.int64
+            assert list(votes["label"]) == [label(a) for a in raw]
+            whole = consolidate.counted_votes(session, pid, batch=batch)
+            assert whole.answers == raw and whole.task_ids.tolist() == tasks and _names(whole) == names
+    engine.dispose()
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(crowds(), st.sampled_from(["online", "mv", "ds", "ds1"]))
+def test_models_fitted_on_worker_codes_give_the_results_of_a_fit_on_worker_names(crowd, method):
+    workers, answers, n_tasks = crowd
+    engine = _engine()
+    _seed(engine, workers, answers, n_tasks)
+    with Session(engine) as session:
+        tasks, names, raw = _plain_read(session, 1)
+        _, results, skills = consolidate.compute(session, session.get(Project, 1), method, None)
+    engine.dispose()
+    if not tasks:
+        assert results == {} and skills == {}
+        return
+    labels = [int(a["closer"]) for a in raw]
+    factory = {"online": cons.OnlineBinary, "mv": cons.MajorityVote, "ds": cons.DawidSkene,
+               "ds1": cons.OneCoinDawidSkene}[method]
+    model = factory().fit(tasks, names, labels)
+    assert list(results) == [int(t) for t in np.asarray(model.tasks_).tolist()]
+    assert [r["label"] for r in results.values()] == np.asarray(model.labels_).tolist()
+    if method == "online":
+        assert [r["prob"] for r in results.values()] == model.prob_.tolist()
+        expected = {str(w): {"tpr": float(a), "tnr": float(b)}
+                    for w, a, b in zip(np.asarray(model.workers_).tolist(), model.tpr_, model.tnr_)}
+    else:
+        expected = {str(w): (None if np.isnan(s) else float(s))
+                    for w, s in zip(np.asarray(model.workers_).tolist(), np.asarray(model.skills_, float).tolist())}
+    assert list(skills.items()) == list(expected.items())  # same workers, same order, same numbers
+
+
+def test_columns_fall_back_to_lists_when_values_are_not_one_plain_scalar_type():
+    col = consolidate._Column()
+    col.add([1, 2])
+    col.add([3])
+    assert col.finish().tolist() == [1, 2, 3]
+    col = consolidate._Column()
+    col.add([1, 2])
+    col.add([True])  # ints then bools: np.asarray of the whole list would make objects, so a list
+    out = col.finish()
+    assert out == [1, 2, True] and [type(v) for v in out] == [int, int, bool]
+    col = consolidate._Column()
+    col.add([2 ** 70])
+    assert col.finish() == [2 ** 70]
+    col = consolidate._Column()
+    col.add([[1], []])
+    assert col.finish() == [[1], []]
+
+
+def test_reading_many_votes_holds_a_few_bytes_a_vote_not_the_answers():
+    """A regression to keeping every answer dict (or a Python list per column) fails this: the
+    answers alone are ~250 B a vote; the columns are 20 B a vote (task, worker code, label)."""
+    n_votes, n_workers = 20_000, 50
+    n_tasks = n_votes // 5
+    engine = _engine()
+    with engine.begin() as conn:
+        conn.execute(insert(Project).values(id=1, name="p", kind="pairwise_depth", redundancy=5, lease_seconds=900,
+                                            adaptive=None, instructions="", config={}, status="active", created_at=T0))
+        conn.execute(insert(Worker), [dict(id=w + 1, source="local", external_id=f"w{w}", blocked=False,
+                                           flagged=False, skill={}, created_at=T0) for w in range(n_workers)])
+        conn.execute(insert(Task), [dict(id=t + 1, project_id=1, external_id=f"t{t}", status="open",
+                                         required_answers=5, answers_count=0, is_gold=False, created_at=T0,
+                                         payload={}) for t in range(n_tasks)])
+        # Vote i: task i mod n_tasks, by one of 5 different workers per task.
+        votes = [(i, i % n_tasks + 1, (i // n_tasks * 11) % n_workers + 1) for i in range(n_votes)]
+        conn.execute(insert(Assignment), [dict(
+            id=f"{i:032x}", project_id=1, task_id=t, worker_id=w, status="submitted", submit_token_hash=f"{i:064x}",
+            leased_at=T0, expires_at=T0, submitted_at=T0) for i, t, w in votes])
+        conn.execute(insert(Answer), [dict(
+            assignment_id=f"{i:032x}", project_id=1, task_id=t, worker_id=w, answer={"closer": i % 2, "note": "x" * 40},
+            started_at=T0, submitted_at=T0) for i, t, w in votes])
+        del votes
+    label = consolidate.LABEL_OF["pairwise_depth"]
+    with Session(engine) as session:
+        consolidate.counted_votes(session, 1, {"label": label}, batch=500)  # warm: compiled statements, caches
+        tracemalloc.start()
+        try:
+            before = tracemalloc.get_traced_memory()[0]
+            votes = consolidate.counted_votes(session, 1, {"label": label}, batch=500)
+            held, peak = tracemalloc.get_traced_memory()
+        finally:
+            tracemalloc.stop()
+    engine.dispose()
+    assert len(votes) == n_votes
+    assert (held - before) / n_votes < 40, f"{(held - before) / n_votes:.0f} B a vote held after the read"
+    # At the peak: the columns twice (chunks and their concatenation) and one batch of rows.
+    assert peak - before < 60 * n_votes + 2 * 2**20, f"peak {(peak - before) / 2**20:.1f} MB"
+    assert votes.task_ids.nbytes + votes.worker_codes.nbytes + votes["label"].nbytes == 20 * n_votes
+
+
+def test_a_kind_without_a_single_label_is_refused_only_once_there_is_a_vote_to_label():
+    # As before the batched reads: a label method on such a kind gives empty results without votes.
+    refuse = consolidate._label_of("orientation")
+    engine = _engine()
+    _seed(engine, [("local", "w1", False)], [(1, 1, 0, "submitted", {"angle_deg": 10.0})], 2)
+    with Session(engine) as session:
+        assert len(consolidate.counted_votes(session, 2, {"label": refuse})) == 0
+        with pytest.raises(Invalid, match="no single-label answer"):
+            consolidate.counted_votes(session, 1, {"label": refuse})
+    engine.dispose()

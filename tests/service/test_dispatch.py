@@ -1,0 +1,206 @@
+"""Group commit of the worker routes (app/dispatch.py): many requests per transaction, none lost to another's
+failure, and the fast path answering exactly as the FastAPI routes do."""
+from __future__ import annotations
+
+import asyncio
+from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+import sqlalchemy as sa
+from sqlalchemy import select
+
+from app.db import make_engine
+from app.dispatch import WorkerDispatcher
+from app.migrate import upgrade_to_head
+from app.models import Answer
+from app.routers import assignments
+from app.services.errors import Conflict
+from app.services.scheduling import RetryLater
+from support import answer, lease, make_project
+
+
+@pytest.fixture
+def notes_engine(database_url):
+    engine = make_engine(database_url)
+    with engine.begin() as conn:
+        conn.exec_driver_sql("CREATE TABLE notes (id INTEGER PRIMARY KEY, text VARCHAR(20) NOT NULL)")
+    yield engine
+    engine.dispose()
+
+
+def _insert(tx, note_id: int, text: str | None):
+    tx.connection.execute(sa.text("INSERT INTO notes (id, text) VALUES (:id, :text)"), {"id": note_id, "text": text})
+    return note_id
+
+
+def _insert_then_conflict(tx, note_id: int):
+    _insert(tx, note_id, "kept")
+    raise Conflict("refused, but what was written stays")
+
+
+def _insert_then_crash(tx, note_id: int):
+    _insert(tx, note_id, "lost")
+    raise RuntimeError("a bug in one operation")
+
+
+async def _gather(dispatcher, calls):
+    return await asyncio.gather(*(dispatcher.call(op, *args) for op, *args in calls), return_exceptions=True)
+
+
+def _notes(engine) -> dict[int, str]:
+    with engine.connect() as conn:
+        return dict(conn.execute(sa.text("SELECT id, text FROM notes")).all())
+
+
+def test_one_failing_operation_loses_nothing_of_the_others(notes_engine):
+    dispatcher = WorkerDispatcher(notes_engine, max_batch=64)
+    calls = [(_insert, i, f"n{i}") for i in range(30)]
+    calls.insert(10, (_insert_then_crash, 100))
+    calls.insert(20, (_insert_then_conflict, 200))
+    calls.insert(25, (_insert, 300, None))  # NOT NULL violated: a database error
+    results = asyncio.run(_gather(dispatcher, calls))
+    dispatcher.close()
+
+    assert isinstance(results[10], RuntimeError)
+    assert isinstance(results[20], Conflict)
+    assert isinstance(results[25], sa.exc.IntegrityError)
+    assert [r for r in results if isinstance(r, int)] == list(range(30))
+    assert _notes(notes_engine) == {**{i: f"n{i}" for i in range(30)}, 200: "kept"}
+
+
+@pytest.mark.parametrize("threads", [1, 4])
+def test_concurrent_calls_share_transactions(notes_engine, threads):
+    dispatcher = WorkerDispatcher(notes_engine, max_batch=16, threads=threads)
+    results = asyncio.run(_gather(dispatcher, [(_insert, i, "x") for i in range(200)]))
+    dispatcher.close()
+    assert results == list(range(200))
+    assert len(_notes(notes_engine)) == 200
+    assert dispatcher.calls == 200
+    if threads == 1:
+        assert dispatcher.batches <= 200 // 16 + 2  # 16 to a commit (the first may go alone), not 1
+    else:
+        assert dispatcher.batches < 200 // 2
+
+
+def test_retry_later_runs_again_after_the_batch_commits(notes_engine):
+    attempts = Counter()
+
+    def busy_twice(tx, note_id):
+        attempts[note_id] += 1
+        if attempts[note_id] <= 2:
+            raise RetryLater()
+        return _insert(tx, note_id, "third time")
+
+    dispatcher = WorkerDispatcher(notes_engine)
+    assert asyncio.run(_gather(dispatcher, [(busy_twice, 1), (_insert, 2, "y")])) == [1, 2]
+    dispatcher.close()
+    assert attempts[1] == 3 and _notes(notes_engine) == {1: "third time", 2: "y"}
+
+
+def test_the_thread_stops_when_idle_and_starts_again(notes_engine):
+    dispatcher = WorkerDispatcher(notes_engine, idle_seconds=0.05)
+    assert asyncio.run(_gather(dispatcher, [(_insert, 1, "a")])) == [1]
+    dispatcher.close()
+    assert dispatcher.running == 0
+    assert asyncio.run(_gather(dispatcher, [(_insert, 2, "b")])) == [2]
+    dispatcher.close()
+    assert _notes(notes_engine) == {1: "a", 2: "b"}
+
+
+def test_pages_and_api_lease_together_without_over_assigning(service):
+    """The session path (annotator pages, scripts) and the group-committed API path on one project."""
+    from app.services import scheduling
+
+    pid = make_project(service, n_tasks=30, redundancy=3)
+
+    def by_api(w: int) -> int:
+        done = 0
+        while (r := lease(service, pid, f"api{w}")).status_code == 201:
+            assert answer(service, r.json(), csid=r.json()["assignment_id"]).status_code == 200
+            done += 1
+        assert r.status_code == 204, r.text
+        return done
+
+    def by_session(w: int) -> int:
+        done = 0
+        while True:
+            with service.app.state.sessionmaker() as session:
+                got = scheduling.lease_next(session, pid, "local", f"page{w}", service.clock())
+            if got is None:
+                return done
+            with service.app.state.sessionmaker() as session:
+                scheduling.submit_answer(session, got.assignment_id, got.submit_token, {"closer": 0}, None, None,
+                                         service.clock())
+            done += 1
+
+    with ThreadPoolExecutor(12) as pool:
+        totals = list(pool.map(lambda w: (by_api if w % 2 else by_session)(w), range(12)))
+    assert sum(totals) == 90
+    with service.app.state.sessionmaker() as session:
+        pairs = session.execute(select(Answer.task_id, Answer.worker_id)).all()
+    assert len(pairs) == len(set(pairs)) == 90
+    assert set(Counter(t for t, _ in pairs).values()) == {3}
+
+
+def _exchange(svc, pid: int) -> list[tuple[int, object]]:
+    """The same requests, good and bad, in order: (status, body) of each."""
+    out = []
+
+    def post(path, **kw):
+        r = svc.anon.post(path, **kw)
+        out.append((r.status_code, r.json() if r.content else None))
+        return r
+
+    first = post(f"/api/v1/projects/{pid}/assignments", json={"worker_id": "same"}).json()
+    post(f"/api/v1/projects/{pid}/assignments", json={"worker_id": ""})
+    post(f"/api/v1/projects/{pid}/assignments", json={"worker_id": "w", "extra": 1})
+    post(f"/api/v1/projects/{pid}/assignments", content=b"[", headers={"content-type": "application/json"})
+    post("/api/v1/projects/999999/assignments", json={"worker_id": "w"})
+    aid = first["assignment_id"]
+    post(f"/api/v1/assignments/{aid}/answer", json={"submit_token": "wrong", "answer": {"closer": 1}})
+    post(f"/api/v1/assignments/{aid}/answer", json={"submit_token": first["submit_token"], "answer": {"closer": 7}})
+    post(f"/api/v1/assignments/{aid}/answer", json={"submit_token": first["submit_token"], "answer": {"closer": 1},
+                                                    "client_submission_id": "c1"})
+    post(f"/api/v1/assignments/{aid}/answer", json={"submit_token": first["submit_token"], "answer": {"closer": 1},
+                                                    "client_submission_id": "c1"})
+    post(f"/api/v1/assignments/{aid}/answer", json={"submit_token": first["submit_token"], "answer": {"closer": 0}})
+    post("/api/v1/assignments/nope/answer", json={"submit_token": "t", "answer": {}})
+    for _ in range(3):
+        post(f"/api/v1/projects/{pid}/assignments", json={"worker_id": "same"})
+    return out
+
+
+def _scrub(exchange):
+    """Tokens, ids, receipts and times differ run to run; statuses and messages must not."""
+    def clean(body):
+        if isinstance(body, dict):
+            return {k: clean(v) for k, v in body.items()
+                    if k not in ("assignment_id", "submit_token", "expires_at", "receipt")}
+        if isinstance(body, list):
+            return [clean(v) for v in body]
+        return body
+    return [(status, clean(body)) for status, body in exchange]
+
+
+def _run_exchange(tmp_path, name: str):
+    from conftest import _service
+
+    (tmp_path / name).mkdir()
+    url = f"sqlite:///{tmp_path / name / 'crowdset.db'}"
+    upgrade_to_head(url)
+    gen = _service(url, tmp_path / name)
+    svc = next(gen)
+    try:
+        return _exchange(svc, make_project(svc, n_tasks=3, redundancy=1))
+    finally:
+        gen.close()
+
+
+def test_fast_path_answers_exactly_as_the_fastapi_routes(tmp_path, monkeypatch):
+    fast_exchange = _run_exchange(tmp_path, "fast")
+    monkeypatch.setattr(assignments, "_FAST_ROUTES", ())  # every request through FastAPI's routing
+    routed_exchange = _run_exchange(tmp_path, "routed")
+
+    assert [s for s, _ in fast_exchange] == [201, 422, 422, 422, 404, 403, 422, 200, 200, 409, 404, 201, 201, 201]
+    assert _scrub(fast_exchange) == _scrub(routed_exchange)
