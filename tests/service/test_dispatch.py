@@ -44,8 +44,14 @@ def _insert_then_crash(tx, note_id: int):
     raise RuntimeError("a bug in one operation")
 
 
-async def _gather(dispatcher, calls):
-    return await asyncio.gather(*(dispatcher.call(op, *args) for op, *args in calls), return_exceptions=True)
+def _gather(dispatcher, calls):
+    """The calls at once from one event loop (in a thread of its own: the session's browser tests leave
+    Playwright's loop running in this one)."""
+    async def gather():
+        return await asyncio.gather(*(dispatcher.call(op, *args) for op, *args in calls), return_exceptions=True)
+
+    with ThreadPoolExecutor(1) as pool:
+        return pool.submit(asyncio.run, gather()).result()
 
 
 def _notes(engine) -> dict[int, str]:
@@ -59,7 +65,7 @@ def test_one_failing_operation_loses_nothing_of_the_others(notes_engine):
     calls.insert(10, (_insert_then_crash, 100))
     calls.insert(20, (_insert_then_conflict, 200))
     calls.insert(25, (_insert, 300, None))  # NOT NULL violated: a database error
-    results = asyncio.run(_gather(dispatcher, calls))
+    results = _gather(dispatcher, calls)
     dispatcher.close()
 
     assert isinstance(results[10], RuntimeError)
@@ -72,7 +78,7 @@ def test_one_failing_operation_loses_nothing_of_the_others(notes_engine):
 @pytest.mark.parametrize("threads", [1, 4])
 def test_concurrent_calls_share_transactions(notes_engine, threads):
     dispatcher = WorkerDispatcher(notes_engine, max_batch=16, threads=threads)
-    results = asyncio.run(_gather(dispatcher, [(_insert, i, "x") for i in range(200)]))
+    results = _gather(dispatcher, [(_insert, i, "x") for i in range(200)])
     dispatcher.close()
     assert results == list(range(200))
     assert len(_notes(notes_engine)) == 200
@@ -93,17 +99,17 @@ def test_retry_later_runs_again_after_the_batch_commits(notes_engine):
         return _insert(tx, note_id, "third time")
 
     dispatcher = WorkerDispatcher(notes_engine)
-    assert asyncio.run(_gather(dispatcher, [(busy_twice, 1), (_insert, 2, "y")])) == [1, 2]
+    assert _gather(dispatcher, [(busy_twice, 1), (_insert, 2, "y")]) == [1, 2]
     dispatcher.close()
     assert attempts[1] == 3 and _notes(notes_engine) == {1: "third time", 2: "y"}
 
 
 def test_the_thread_stops_when_idle_and_starts_again(notes_engine):
     dispatcher = WorkerDispatcher(notes_engine, idle_seconds=0.05)
-    assert asyncio.run(_gather(dispatcher, [(_insert, 1, "a")])) == [1]
+    assert _gather(dispatcher, [(_insert, 1, "a")]) == [1]
     dispatcher.close()
     assert dispatcher.running == 0
-    assert asyncio.run(_gather(dispatcher, [(_insert, 2, "b")])) == [2]
+    assert _gather(dispatcher, [(_insert, 2, "b")]) == [2]
     dispatcher.close()
     assert _notes(notes_engine) == {1: "a", 2: "b"}
 
