@@ -10,7 +10,6 @@ from pydantic_core import to_json
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from app import http_errors
-
 from app.deps import AdminDep, SessionDep
 from app.schemas import AnswerIn, AnswerOut, BlockIn, LeaseOut, LeaseRequest, ReturnIn, StatusOut, WorkerOut
 from app.services import projects as project_svc
