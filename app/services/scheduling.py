@@ -75,6 +75,14 @@ _SQL = {
     "project_and_worker": (
         "SELECT p.kind, p.lease_seconds, p.status, p.config, w.id, w.blocked FROM projects p "
         "LEFT JOIN workers w ON w.source = :source AND w.external_id = :eid WHERE p.id = :pid"),
+    # PostgreSQL: the same and the lease the worker holds, in one round trip (SQLite has no LATERAL).
+    "project_worker_held": (
+        "SELECT p.kind, p.lease_seconds, p.status, p.config, w.id, w.blocked, "
+        "h.id, h.task_id, h.expires_at, CAST(ht.payload AS TEXT), ht.external_id FROM projects p "
+        "LEFT JOIN workers w ON w.source = :source AND w.external_id = :eid "
+        "LEFT JOIN LATERAL (SELECT a.id, a.task_id, a.expires_at FROM assignments a WHERE a.project_id = p.id "
+        "AND a.worker_id = w.id AND a.status = 'leased' AND a.expires_at > :now ORDER BY a.leased_at LIMIT 1) h "
+        "ON TRUE LEFT JOIN tasks ht ON ht.id = h.task_id WHERE p.id = :pid"),
     "worker": "SELECT id, blocked, flagged FROM workers WHERE source = :source AND external_id = :eid",
     "insert_worker": (
         "INSERT INTO workers (source, external_id, blocked, flagged, skill, created_at) "
@@ -254,21 +262,25 @@ def lease_in(tx: WorkerTx, project_id: int, source: str, external_id: str, now: 
     Raises RetryLater when every free slot is locked by transactions in flight (PostgreSQL only)."""
     if not external_id or len(external_id) > 200:
         raise Invalid("worker_id must be 1 to 200 characters")
-    found = tx.first("project_and_worker", {"pid": project_id, "source": source, "eid": external_id})
+    when = tx.dialect.when
+    now_db = when(now)
+    params = {"pid": project_id, "source": source, "eid": external_id, "now": now_db}
+    found = tx.first("project_worker_held" if tx.postgres else "project_and_worker", params)
     if found is None:
         raise NotFound(f"project {project_id} not found")
-    kind, lease_seconds, project_status, config, worker_id, blocked = found
+    kind, lease_seconds, project_status, config, worker_id, blocked = found[:6]
     if worker_id is None:
         worker_id, blocked, _ = _new_worker(tx, source, external_id, now)
     if blocked:
         raise Forbidden(f"worker {external_id!r} is blocked from this service")
     if project_status != "active":
         return None
-    when = tx.dialect.when
-    now_db = when(now)
 
     # A worker who reloads the page resumes the lease they hold instead of taking a second slot.
-    held = tx.first("held_lease", {"pid": project_id, "wid": worker_id, "now": now_db})
+    if tx.postgres:
+        held = found[6:] if found[6] is not None else None
+    else:
+        held = tx.first("held_lease", {"pid": project_id, "wid": worker_id, "now": now_db})
     if held is not None:
         assignment_id, task_id, expires_at, payload_json, task_external_id = held
         token = new_submit_token()
