@@ -132,14 +132,11 @@ class WorkerDispatcher:
                     tx = WorkerTx(conn)
                     try:
                         for item in batch:
-                            self._run_one(tx, item, alone=len(batch) == 1)
+                            self._run_one(tx, item)
                     finally:
                         tx.close()
-        except _Abort:
-            for item in batch:
-                self._run_batch([item])  # one per transaction: only the failing one fails
-        except Exception as exc:  # BEGIN or COMMIT failed: nothing of this batch was stored
-            if len(batch) > 1:
+        except Exception as exc:  # an operation failed inside the batch, or BEGIN / COMMIT failed
+            if len(batch) > 1:  # nothing of it was stored: one per transaction, only the failing one fails
                 for item in batch:
                     self._run_batch([item])
                 return
@@ -161,7 +158,7 @@ class WorkerDispatcher:
             raw.execute("PRAGMA wal_autocheckpoint=1000")  # SQLite's default, for the pool's other users
         self._checkpointer.request()
 
-    def _run_one(self, tx: WorkerTx, item: _Call, alone: bool) -> None:
+    def _run_one(self, tx: WorkerTx, item: _Call) -> None:
         try:
             item.outcome, item.failed = item.operation(tx, *item.args), False
         except ServiceError as exc:
@@ -174,10 +171,8 @@ class WorkerDispatcher:
             else:
                 item.outcome, item.not_before = _RETRY, time.monotonic() + min(0.002 * item.retries, 0.02)
         except Exception as exc:
-            if not alone:
-                raise _Abort() from exc
             item.outcome, item.failed = exc, True
-            raise  # rolls back this one transaction
+            raise  # rolls the transaction back (a shared one is then run again one per transaction)
 
     def _deliver(self, items: list[_Call]) -> None:
         by_loop: dict[asyncio.AbstractEventLoop, list[_Call]] = {}
@@ -188,10 +183,6 @@ class WorkerDispatcher:
                 loop.call_soon_threadsafe(_resolve, calls)
             except RuntimeError:
                 pass  # that loop has closed: nobody is waiting any more
-
-
-class _Abort(Exception):
-    """An operation failed unexpectedly inside a shared batch."""
 
 
 _RETRY = object()

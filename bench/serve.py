@@ -365,11 +365,8 @@ def profile(args) -> None:
     from app.settings import Settings
 
     with tempfile.TemporaryDirectory(prefix="crowdset-bench-") as tmp:
-        if args.postgres_url:
-            context = fresh_database("postgres", Path(tmp), args.postgres_url, "profile")
-        else:
-            context = fresh_database("sqlite", Path(tmp), None, "profile")
-        with context as url:
+        backend = "postgres" if args.postgres_url else "sqlite"
+        with fresh_database(backend, Path(tmp), args.postgres_url, "profile") as url:
             migrate_and_token(url)
             app = create_app(Settings(database_url=url, media_root=Path(tmp) / "media",
                                       exports_root=Path(tmp) / "exports"))

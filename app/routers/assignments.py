@@ -52,18 +52,11 @@ async def _lease(state, project_id: int, raw: bytes, client_ip: str | None) -> t
 async def _answer(state, assignment_id: str, raw: bytes, client_ip: str | None) -> tuple[int, bytes]:
     body = _parse(raw, AnswerIn)
     state.rate_limiter.check(client_ip, assignment_id)
-    result = await state.dispatcher.call(_store_answer, assignment_id, body, state.clock,
+    result = await state.dispatcher.call(scheduling.answer_and_advance, assignment_id, body.submit_token,
+                                         body.answer, body.client_submission_id, body.active_ms, state.clock(),
                                          state.settings.min_seconds_on_task)
     return 200, to_json({"status": "submitted", "receipt": result.receipt, "task_complete": result.task_complete,
                          "duplicate": result.duplicate})
-
-
-def _store_answer(tx, assignment_id: str, body: AnswerIn, clock, min_seconds_on_task: float):
-    now = clock()
-    result = scheduling.answer_in(tx, assignment_id, body.submit_token, body.answer, body.client_submission_id,
-                                  body.active_ms, now, min_seconds_on_task=min_seconds_on_task)
-    scheduling.after_answer(tx, result, now)
-    return result
 
 
 def _client_ip(scope) -> str | None:

@@ -11,6 +11,7 @@ worker routes' group commit in app/dispatch.py runs many of them per transaction
 """
 from __future__ import annotations
 
+import functools
 import json
 import random
 import re
@@ -26,7 +27,7 @@ from sqlalchemy.orm import Session
 from annotation_tasks import AnswerInvalid, get_kind
 from app.models import Assignment, Project, Task, Worker
 from app.security import hash_token, new_assignment_id, new_submit_token, receipt_for, token_matches
-from app.services.errors import Conflict, Forbidden, Invalid, NotFound
+from app.services.errors import Conflict, Forbidden, Invalid, NotFound, ServiceError
 
 COUNTED = ("submitted", "approved")
 # One candidate a round: on PostgreSQL every row the query returns stays locked until the batch commits,
@@ -138,6 +139,7 @@ _SQL = {
 }
 
 
+@functools.lru_cache(maxsize=None)  # the text of a lease's query, built once per ordering and skip count
 def _candidates_sql(orders_key: str, n_skip: int) -> str:
     orders = {"gold_first": "t.is_gold DESC, ", "gold_last": "t.is_gold ASC, ", "plain": ""}[orders_key]
     skip = (" AND t.id NOT IN (" + ", ".join(f":s{i}" for i in range(n_skip)) + ")") if n_skip else ""
@@ -328,23 +330,29 @@ def lease_in(tx: WorkerTx, project_id: int, source: str, external_id: str, now: 
         raise RetryLater()
 
 
-def lease_next(session: Session, project_id: int, source: str, external_id: str, now: datetime,
-               rng: random.Random | None = None) -> Lease | None:
-    """`lease_in` in the session's own transaction (committed, also when it raises a ServiceError)."""
+def in_session(session: Session, operation, *args):
+    """`operation(tx, *args)` in the session's own transaction, with the dispatcher's rules: committed
+    also when it raises a ServiceError (what it wrote before is kept), run again a few ms later while it
+    raises RetryLater."""
     for attempt in range(MAX_LEASE_ROUNDS):
-        tx = WorkerTx(session.connection(), session)
         try:
-            leased = lease_in(tx, project_id, source, external_id, now, rng)
+            result = operation(WorkerTx(session.connection(), session), *args)
         except RetryLater:
             session.commit()
             time.sleep(min(0.002 * (attempt + 1), 0.05))
             continue
-        except (NotFound, Forbidden, Invalid):
+        except ServiceError:
             session.commit()
             raise
         session.commit()
-        return leased
+        return result
     raise Conflict("the service is busy: try again")
+
+
+def lease_next(session: Session, project_id: int, source: str, external_id: str, now: datetime,
+               rng: random.Random | None = None) -> Lease | None:
+    """`lease_in` in the session's own transaction (for the pages and scripts)."""
+    return in_session(session, lease_in, project_id, source, external_id, now, rng)
 
 
 # ------------------------------------------------------------------------ answering ----------------
@@ -450,26 +458,22 @@ def after_answer(tx: WorkerTx, result: SubmitResult, now: datetime) -> None:
         tx.settle()
 
 
+def answer_and_advance(tx: WorkerTx, assignment_id: str, submit_token: str, answer: Any,
+                       client_submission_id: str | None, active_ms: int | None, now: datetime,
+                       min_seconds_on_task: float = 0.0) -> SubmitResult:
+    """`answer_in`, then `after_answer`: what an answer does, in `tx`."""
+    result = answer_in(tx, assignment_id, submit_token, answer, client_submission_id, active_ms, now,
+                       min_seconds_on_task)
+    after_answer(tx, result, now)
+    return result
+
+
 def submit_answer(session: Session, assignment_id: str, submit_token: str, answer: Any,
                   client_submission_id: str | None, active_ms: int | None, now: datetime,
                   min_seconds_on_task: float = 0.0) -> SubmitResult:
-    """`answer_in` (and `after_answer`) in the session's own transaction."""
-    for attempt in range(MAX_LEASE_ROUNDS):
-        tx = WorkerTx(session.connection(), session)
-        try:
-            result = answer_in(tx, assignment_id, submit_token, answer, client_submission_id, active_ms, now,
-                               min_seconds_on_task)
-            after_answer(tx, result, now)
-        except RetryLater:
-            session.commit()
-            time.sleep(min(0.002 * (attempt + 1), 0.05))
-            continue
-        except (Conflict, Forbidden):
-            session.commit()  # an expired assignment stays marked expired
-            raise
-        session.commit()
-        return result
-    raise Conflict("the service is busy: try again")
+    """`answer_and_advance` in the session's own transaction (for scripts and tests)."""
+    return in_session(session, answer_and_advance, assignment_id, submit_token, answer, client_submission_id,
+                      active_ms, now, min_seconds_on_task)
 
 
 def _is_postgres(session: Session) -> bool:
