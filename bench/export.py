@@ -12,8 +12,10 @@ Writers (exports/, synthetic records):
 - zip(votes): `zip_export` of the votes export (what `GET /exports/{id}/file` serves);
 Service (app/services/exporting.py, SQLite with the votes inserted in bulk, seeded in a separate
 process): `start` + `execute` of an `lsp_relative` export (consolidation, dataset, votes, manifest);
-"again" exports the same database a second time, when the first export's consolidation is stored,
-so that row is the export alone (the consolidation fits on all votes in memory).
+and of a `cocoa` export of a COCO-a build (interactions stage: 5 votes per subject; actions stage: 3
+votes for each subject alone and 3 for its one consolidated pair; the export consolidates both
+stages and writes cocoa.json and interactions.json). "again" exports the same database a second
+time, when the first export's consolidations are stored, so that row is the export alone.
 
     .venv/bin/python bench/export.py                      # 10^5 and 10^6 votes, writers and service
     .venv/bin/python bench/export.py --sizes 1e5 --no-service
@@ -47,7 +49,9 @@ PAIRS_PER_IMAGE = 10
 N_JOINTS = 14
 T0 = datetime(2026, 1, 5, 9, 0, 0, tzinfo=timezone.utc)
 WRITER_STEPS = ("votes", "cocoa", "lsp_relative", "zip_votes")
-SERVICE_STEPS = ("service_lsp_relative", "service_lsp_relative_again")
+SERVICE_STEPS = ("service_lsp_relative", "service_lsp_relative_again", "service_cocoa", "service_cocoa_again")
+# The service steps' seeded project: its seeding, the project exported and the format.
+SERVICE_DATASET = {"service_lsp_relative": "depth", "service_cocoa": "cocoa"}
 
 
 # ------------------------------------------------------------------------- synthetic input ---------
@@ -184,7 +188,7 @@ def child(step: str, n: int, out: Path, db: str | None) -> dict:
                       growth_mb=traced / 2**20, growth_how="tracemalloc peak",
                       files={"export.zip": (out / "export.zip").stat().st_size}, counts={})
         return result
-    elif step in ("service_lsp_relative", "service_lsp_relative_again"):
+    elif step in SERVICE_STEPS:
         return service_child(n, out, db, result)
     else:
         raise SystemExit(f"unknown step {step!r}")
@@ -250,6 +254,93 @@ def seed_database(db: str, n_votes: int) -> dict:
     return {"seed_seconds": time.perf_counter() - t, "tasks": n_tasks}
 
 
+VOTES_PER_SUBJECT = 11  # 5 interaction votes + 3 action votes for the subject alone + 3 for its one pair
+
+
+def seed_cocoa_database(db: str, n_votes: int) -> dict:
+    """A COCO-a build (interactions, then actions) with n_votes submitted answers in all, in bulk with Core:
+    per subject 5 interaction votes (4 click the same candidate: 3-of-5 keeps it), then 3 action votes
+    for the subject alone and 3 for the subject with that object."""
+    from sqlalchemy import insert
+
+    from annotation_tasks import vvn
+    from app.db import make_engine
+    from app.migrate import upgrade_to_head
+    from app.models import Answer, Assignment, Build, Project, Task, Worker
+
+    upgrade_to_head(db)
+    engine = make_engine(db)
+    n_subjects = max(1, n_votes // VOTES_PER_SUBJECT)
+    n_workers = 2000
+    t = time.perf_counter()
+    rng = random.Random(0)
+    alone_actions = sorted(vvn.allowed_action_ids(False))
+    pair_actions = sorted(vvn.allowed_action_ids(True))
+    adverbs = {c: sorted(vvn.adverb_ids(c)) for c in ("emotion", "location", "distance")}
+
+    def image(s: int) -> dict:
+        return {"url": f"images/{s // 4:012d}.jpg", "width": 640, "height": 480, "coco_image_id": s // 4 + 1}
+
+    def region(ann_id: int, category: str | None = None) -> dict:
+        box = {"ann_id": ann_id, "bbox": [10.0 + ann_id % 300, 20.0, 80.0, 160.0]}
+        return {**box, "category": category} if category else box
+
+    def action_answer(with_object: bool) -> dict:
+        pool = pair_actions if with_object else alone_actions
+        chosen = rng.sample(pool[:12], rng.randint(1, 3))  # a small vocabulary: agreement happens
+        kinds = ("location", "distance") if with_object else ("emotion",)
+        return {"visual_actions": chosen, "adverbs": [rng.choice(adverbs[k][:3]) for k in kinds]}
+
+    with engine.begin() as conn:
+        conn.execute(insert(Build).values(
+            id=1, recipe="coco_a", source="bench", params={}, status="running", created_at=T0,
+            state={"stage_index": 1, "stages": [{"name": "interactions", "project_id": 1},
+                                                {"name": "actions", "project_id": 2}]}))
+        for pid, kind, redundancy in ((1, "coco_a_interactions", 5), (2, "coco_a_actions", 3)):
+            conn.execute(insert(Project).values(id=pid, name=f"bench {kind}", kind=kind, redundancy=redundancy,
+                                                lease_seconds=900, adaptive=None, instructions="", config={},
+                                                status="active", created_at=T0, build_id=1))
+        conn.execute(insert(Worker), [dict(id=w + 1, source="local", external_id=f"w{w}", blocked=False,
+                                           flagged=False, skill={}, created_at=T0) for w in range(n_workers)])
+    vote = 0
+    for start in range(0, n_subjects, 10_000):
+        tasks, assignments, answers = [], [], []
+
+        def answered(task_id: int, project_id: int, n: int, answer_of) -> None:
+            nonlocal vote
+            for k in range(n):
+                aid, at = f"{vote:032x}", T0 + timedelta(seconds=vote)
+                worker = (task_id * 7 + k) % n_workers + 1  # n different workers per task
+                assignments.append(dict(id=aid, project_id=project_id, task_id=task_id, worker_id=worker,
+                                        status="submitted", submit_token_hash=f"{vote:064x}", leased_at=at,
+                                        expires_at=at + timedelta(hours=1), submitted_at=at + timedelta(seconds=3)))
+                answers.append(dict(assignment_id=aid, project_id=project_id, task_id=task_id, worker_id=worker,
+                                    answer=answer_of(k), client_submission_id=None, started_at=at,
+                                    submitted_at=at + timedelta(seconds=3), active_ms=2500, flagged_fast=False))
+                vote += 1
+
+        for s in range(start, min(n_subjects, start + 10_000)):
+            subject = 10 * s + 1
+            candidates = [region(subject + c, "person" if c == 1 else "cup") for c in (1, 2, 3)]
+            base = dict(status="complete", is_gold=False, created_at=T0)
+            tasks.append(dict(id=3 * s + 1, project_id=1, external_id=f"s{subject}", required_answers=5,
+                              answers_count=5, payload={"image": image(s), "subject": region(subject),
+                                                        "candidates": candidates}, **base))
+            answered(3 * s + 1, 1, 5, lambda k: {"occluded": False,
+                                                 "interactions": [subject + (1 if k < 4 else 2)]})
+            for offset, obj in ((2, None), (3, candidates[0])):
+                payload = {"image": image(s), "subject": region(subject), **({"object": obj} if obj else {})}
+                tasks.append(dict(id=3 * s + offset, project_id=2, external_id=f"s{subject}-{obj and obj['ann_id']}",
+                                  required_answers=3, answers_count=3, payload=payload, **base))
+                answered(3 * s + offset, 2, 3, lambda k, with_object=obj is not None: action_answer(with_object))
+        with engine.begin() as conn:
+            conn.execute(insert(Task), tasks)
+            conn.execute(insert(Assignment), assignments)
+            conn.execute(insert(Answer), answers)
+    engine.dispose()
+    return {"seed_seconds": time.perf_counter() - t, "tasks": 3 * n_subjects, "votes": vote}
+
+
 def service_child(n: int, out: Path, db: str, result: dict) -> dict:
     from app.clock import utcnow
     from app.db import make_engine, make_sessionmaker
@@ -260,8 +351,11 @@ def service_child(n: int, out: Path, db: str, result: dict) -> dict:
     make_session = make_sessionmaker(engine)
     before = _rss_mb()
     t = time.perf_counter()
+    # lsp_relative: the pairwise_depth project; cocoa: the build's actions stage (project 2), whose export
+    # also consolidates and writes the interactions stage.
+    project_id, fmt = (2, "cocoa") if result["step"].startswith("service_cocoa") else (1, "lsp_relative")
     with make_session() as session:
-        export = exporting.start(session, session.get(Project, 1), "lsp_relative", None, utcnow())
+        export = exporting.start(session, session.get(Project, project_id), fmt, None, utcnow())
         export_id = export.id
     exporting.execute(make_session, export_id, out)
     elapsed = time.perf_counter() - t
@@ -293,7 +387,7 @@ def _mb(n_bytes: float) -> str:
     return f"{n_bytes / 2**20:.1f}"
 
 
-def report(results: list[dict], seeds: dict[int, dict]) -> None:
+def report(results: list[dict], seeds: dict[tuple[str, int], dict]) -> None:
     print(f"\nmachine: {machine_description()}; one subprocess per row; times exclude generating the input")
     rows = []
     for r in results:
@@ -304,8 +398,9 @@ def report(results: list[dict], seeds: dict[int, dict]) -> None:
                      files])
     print("\n" + table(["step", "votes", "seconds", "votes/s", "peak RSS MB", "growth MB", "files (MB)"], rows))
     print("\ngrowth: ru_maxrss minus the RSS just before the step (zip: tracemalloc peak of the zip alone)")
-    for n, seed in sorted(seeds.items()):
-        print(f"service database at {n:,} votes: {seed['tasks']:,} tasks, seeded in bulk in "
+    for (dataset, n), seed in sorted(seeds.items()):
+        what = "a COCO-a build (interactions, actions)" if dataset == "cocoa" else "a pairwise_depth project"
+        print(f"service database at {n:,} votes: {what}, {seed['tasks']:,} tasks, seeded in bulk in "
               f"{seed['seed_seconds']:.0f} s (not counted)")
     by_step: dict[str, list[dict]] = {}
     for r in results:
@@ -349,10 +444,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--n", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--out", help=argparse.SUPPRESS)
     parser.add_argument("--db", help=argparse.SUPPRESS)
-    parser.add_argument("--seed-db", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--seed-db", choices=["depth", "cocoa"], help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.seed_db:
-        print(json.dumps(seed_database(args.db, args.n)))
+        seed = seed_cocoa_database if args.seed_db == "cocoa" else seed_database
+        print(json.dumps({**seed(args.db, args.n), "dataset": args.seed_db}))
         return 0
     if args.child:
         print(json.dumps(child(args.child, args.n, Path(args.out), args.db)))
@@ -373,22 +469,24 @@ def main(argv: list[str] | None = None) -> int:
             for n in sizes:
                 db = None
                 if step.startswith("service_"):
-                    path = tmp / f"service-{n}.db"
+                    dataset = SERVICE_DATASET[step.removesuffix("_again")]
+                    name = f"seed-{n}" if dataset == "depth" else f"seed-{dataset}-{n}"
+                    path = tmp / f"service-{name}.db"
                     db = f"sqlite:///{path}"
-                    if n not in seeds:
-                        seed_copy = keep / f"seed-{n}.db" if keep is not None else None
+                    if (dataset, n) not in seeds:  # else "again": the database its first step exported
+                        seed_copy = keep / f"{name}.db" if keep is not None else None
                         if seed_copy is not None and seed_copy.exists():
                             shutil.copyfile(seed_copy, path)
-                            seeds[n] = json.loads(seed_copy.with_suffix(".json").read_text())
+                            seeds[(dataset, n)] = json.loads(seed_copy.with_suffix(".json").read_text())
                         else:
-                            proc = subprocess.run([sys.executable, __file__, "--seed-db", "--db", db, "--n", str(n)],
-                                                  cwd=ROOT, capture_output=True, text=True)
+                            proc = subprocess.run([sys.executable, __file__, "--seed-db", dataset, "--db", db,
+                                                   "--n", str(n)], cwd=ROOT, capture_output=True, text=True)
                             if proc.returncode != 0:
                                 raise RuntimeError(f"seeding {n} votes failed:\n{proc.stderr[-3000:]}")
-                            seeds[n] = json.loads(proc.stdout.strip().splitlines()[-1])
+                            seeds[(dataset, n)] = json.loads(proc.stdout.strip().splitlines()[-1])
                             if seed_copy is not None:
                                 shutil.copyfile(path, seed_copy)
-                                seed_copy.with_suffix(".json").write_text(json.dumps(seeds[n]))
+                                seed_copy.with_suffix(".json").write_text(json.dumps(seeds[(dataset, n)]))
                 results.append(run_child(step, n, tmp, db))
                 if keep is not None:
                     kept = keep / f"{step}-{n}"

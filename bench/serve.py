@@ -14,6 +14,7 @@ over uvicorn's `--workers`), or one `crowdset serve --workers N` (`--mode worker
 
     .venv/bin/python bench/serve.py                         # SQLite, 1 and 2 processes, 64 clients, 15 s
     ./scripts/with-postgres.sh .venv/bin/python bench/serve.py   # SQLite and PostgreSQL
+    .venv/bin/python bench/serve.py --rounds 3 --duration 8  # 3 interleaved rounds; verdict on the medians
     .venv/bin/python bench/serve.py --postgres-url postgresql+psycopg://...
     .venv/bin/python bench/serve.py --tiny                  # a few seconds, a smoke test
     .venv/bin/python bench/serve.py --profile               # where the time of one lease+answer goes
@@ -25,6 +26,7 @@ import asyncio
 import json
 import os
 import random
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -290,39 +292,55 @@ def run_crowdset(args, backend: str, processes: int, tmp: Path) -> dict:
             "errors": dict(rec.errors), "ran_out": rec.ran_out, "upload_s": upload_s, **cpu}
 
 
-def report(args, results: list[dict], ceilings: dict[int, dict]) -> None:
+def verdict(ratio: float, worst_p99: float) -> str:
+    return "ok" if ratio >= TARGET_RATIO and worst_p99 < TARGET_P99_MS else "MISSED"
+
+
+def report(args, results: list[dict], ceilings: dict[tuple[int, int], dict]) -> None:
     ms = lambda v: f"{v:.0f}" if v >= 10 else f"{v:.1f}"  # noqa: E731
     print(f"\nmachine: {machine_description()}; {args.clients} clients in one asyncio process; "
           f"{args.duration:g} s window after {args.warmup:g} s warm-up; {args.tasks} tasks, "
-          f"redundancy {args.redundancy}; server processes: {args.mode}")
+          f"redundancy {args.redundancy}; server processes: {args.mode}; {args.rounds} round(s)")
     print("\nCeiling (trivial FastAPI JSON POST, same uvicorn options):\n")
     per_request = lambda cpu, rate: f"{cpu / rate * 1000:.2f}" if rate else "-"  # noqa: E731
-    print(table(["processes", "req/s", "p50 ms", "p95 ms", "p99 ms", "client CPU", "server CPU",
+    print(table(["round", "processes", "req/s", "p50 ms", "p95 ms", "p99 ms", "client CPU", "server CPU",
                  "server CPU ms/req", "machine CPU"],
-                [[p, f"{c['rps']:.0f}", ms(c["p50"]), ms(c["p95"]), ms(c["p99"]), f"{c['client_cpu']:.2f}",
+                [[r + 1, p, f"{c['rps']:.0f}", ms(c["p50"]), ms(c["p95"]), ms(c["p99"]), f"{c['client_cpu']:.2f}",
                   f"{c['server_cpu']:.2f}", per_request(c["server_cpu"], c["rps"]),
                   f"{c['machine_cpu']:.2f}/{c['cores']}"]
-                 for p, c in sorted(ceilings.items())]))
-    print("\nLease → answer (pairs/s; latency of each request; CPU in cores):\n")
+                 for (r, p), c in sorted(ceilings.items())]))
+    print("\nLease → answer (pairs/s; latency of each request; CPU in cores; ratio to the same round's ceiling):\n")
     rows = []
     for r in results:
-        ceiling = ceilings[r["processes"]]["rps"]
-        ratio = r["pairs_per_s"] / ceiling if ceiling else float("nan")
-        worst_p99 = max(r["lease"][2], r["answer"][2])
-        verdict = "ok" if ratio >= TARGET_RATIO and worst_p99 < TARGET_P99_MS else "MISSED"
-        rows.append([r["backend"], r["processes"], f"{r['pairs_per_s']:.0f}", f"{2 * r['pairs_per_s']:.0f}",
-                     f"{ratio:.2f}", "/".join(ms(v) for v in r["lease"]), "/".join(ms(v) for v in r["answer"]),
-                     f"{r['client_cpu']:.2f}", f"{r['server_cpu']:.2f}",
+        ceiling = ceilings[(r["round"], r["processes"])]["rps"]
+        r["ratio"] = r["pairs_per_s"] / ceiling if ceiling else float("nan")
+        r["worst_p99"] = max(r["lease"][2], r["answer"][2])
+        rows.append([r["round"] + 1, r["backend"], r["processes"], f"{r['pairs_per_s']:.0f}",
+                     f"{2 * r['pairs_per_s']:.0f}", f"{r['ratio']:.2f}", "/".join(ms(v) for v in r["lease"]),
+                     "/".join(ms(v) for v in r["answer"]), f"{r['client_cpu']:.2f}", f"{r['server_cpu']:.2f}",
                      per_request(r["server_cpu"], 2 * r["pairs_per_s"]), f"{r['machine_cpu']:.2f}/{r['cores']}",
-                     sum(r["errors"].values()) + r["ran_out"], verdict])
-    print(table(["db", "processes", "pairs/s", "req/s", "pairs/ceiling", "lease p50/p95/p99 ms",
+                     sum(r["errors"].values()) + r["ran_out"], verdict(r["ratio"], r["worst_p99"])])
+    print(table(["round", "db", "processes", "pairs/s", "req/s", "pairs/ceiling", "lease p50/p95/p99 ms",
                  "answer p50/p95/p99 ms", "client CPU", "server CPU", "server CPU ms/req", "machine CPU", "errors",
                  "target"], rows))
+    if args.rounds > 1:
+        print(f"\nMedians over {args.rounds} rounds (min–max):\n")
+        summary = []
+        for key in dict.fromkeys((r["backend"], r["processes"]) for r in results):
+            group = [r for r in results if (r["backend"], r["processes"]) == key]
+            spread = lambda name, fmt: (f"{fmt(statistics.median(g[name] for g in group))} "  # noqa: E731
+                                        f"({fmt(min(g[name] for g in group))}–{fmt(max(g[name] for g in group))})")
+            ratio = statistics.median(g["ratio"] for g in group)
+            worst = statistics.median(g["worst_p99"] for g in group)
+            summary.append([*key, spread("pairs_per_s", lambda v: f"{v:.0f}"), spread("ratio", lambda v: f"{v:.2f}"),
+                            spread("worst_p99", ms), verdict(ratio, worst)])
+        print(table(["db", "processes", "pairs/s", "pairs/ceiling", "worst p99 ms", "target (medians)"], summary))
     print(f"\ntarget: pairs/s >= {TARGET_RATIO:.0%} of the ceiling's req/s at the same process count, "
           f"p99 < {TARGET_P99_MS:.0f} ms (lease and answer)")
     for r in results:
         if r["errors"] or r["ran_out"]:
-            print(f"{r['backend']} × {r['processes']}: errors {r['errors']}, workers out of tasks {r['ran_out']}")
+            print(f"round {r['round'] + 1}, {r['backend']} × {r['processes']}: errors {r['errors']}, "
+                  f"workers out of tasks {r['ran_out']}")
     if any(r["ran_out"] for r in results):
         print("some annotators ran out of tasks: raise --tasks")
 
@@ -437,6 +455,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warmup", type=float, default=3.0)
     parser.add_argument("--tasks", type=int, default=20_000)
     parser.add_argument("--redundancy", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="repeat the ceiling and every configuration, interleaved; the verdict is on the medians")
     parser.add_argument("--processes", help="server process counts (default 1,2; --tiny: 1)")
     parser.add_argument("--mode", choices=["ports", "workers"], default="ports")
     parser.add_argument("--backends", default=None, help="sqlite,postgres (default: sqlite, and postgres "
@@ -449,6 +469,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.tiny:
         args.clients, args.duration, args.warmup, args.tasks = min(args.clients, 8), 1.0, 0.3, 3_000
+        args.rounds = min(args.rounds, 2)
         args.profile_pairs = 50
     if args.profile:
         profile(args)
@@ -460,13 +481,16 @@ def main(argv: list[str] | None = None) -> int:
     processes = [int(p) for p in (args.processes or ("1" if args.tiny else "1,2")).split(",")]
     results, ceilings = [], {}
     with tempfile.TemporaryDirectory(prefix="crowdset-bench-") as tmp:
-        for n in processes:
-            ceilings[n] = run_ceiling(args, n, Path(tmp))
-            print(f"ceiling × {n}: {ceilings[n]['rps']:.0f} req/s", flush=True)
-            for backend in backends:
-                results.append(run_crowdset(args, backend, n, Path(tmp)))
-                print(f"{backend} × {n}: {results[-1]['pairs_per_s']:.0f} pairs/s "
-                      f"(tasks uploaded in {results[-1]['upload_s']:.1f} s)", flush=True)
+        # Rounds interleave the ceiling and every configuration, so that a change in the machine's load
+        # shows as a spread across rounds instead of biasing one configuration.
+        for round_no in range(args.rounds):
+            for n in processes:
+                ceilings[(round_no, n)] = run_ceiling(args, n, Path(tmp))
+                print(f"round {round_no + 1}: ceiling × {n}: {ceilings[(round_no, n)]['rps']:.0f} req/s", flush=True)
+                for backend in backends:
+                    results.append({**run_crowdset(args, backend, n, Path(tmp)), "round": round_no})
+                    print(f"round {round_no + 1}: {backend} × {n}: {results[-1]['pairs_per_s']:.0f} pairs/s "
+                          f"(tasks uploaded in {results[-1]['upload_s']:.1f} s)", flush=True)
     report(args, results, ceilings)
     return 0
 

@@ -77,10 +77,11 @@ class SetKofN:
         if flat_items:
             item_ids, item_code = encode_ids(flat_items, "items")
             n_items = len(item_ids)
-            pair_counts = np.bincount(pair_task * n_items + item_code, minlength=n_tasks * n_items)
-            nz = np.flatnonzero(pair_counts)
+            # The (task, item) pairs that occur, counted sparsely: item ids are often global (COCO
+            # annotation ids), so a dense tasks × items table would grow with the square of the data.
+            pairs, pair_counts = np.unique(pair_task.astype(np.int64) * n_items + item_code, return_counts=True)
             items_list = item_ids.tolist()
-            for code, c in zip(nz.tolist(), pair_counts[nz].tolist()):
+            for code, c in zip(pairs.tolist(), pair_counts.tolist()):
                 counts[code // n_items][items_list[code % n_items]] = c
         levels = [
             {a: tuple(_sorted(i for i, c in cnt.items() if c >= a)) for a in range(1, n + 1)}

@@ -15,42 +15,60 @@ def run_tiny(*argv: str) -> str:
     return proc.stdout
 
 
-def table_rows(stdout: str, first_header: str) -> list[list[str]]:
-    """The body rows of the Markdown table whose first column is `first_header`."""
+def cells(line: str) -> list[str]:
+    return [cell.strip() for cell in line.strip().strip("|").split("|")]
+
+
+def table_rows(stdout: str, *first_headers: str) -> list[list[str]]:
+    """The body rows of the Markdown table whose first columns are `first_headers`."""
     lines = stdout.splitlines()
-    start = next(i for i, line in enumerate(lines) if line.startswith(f"| {first_header} "))
+    start = next(i for i, line in enumerate(lines)
+                 if line.startswith("|") and cells(line)[:len(first_headers)] == list(first_headers))
     rows = []
     for line in lines[start + 2:]:
         if not line.startswith("|"):
             break
-        rows.append([cell.strip() for cell in line.strip("|").split("|")])
+        rows.append(cells(line))
     return rows
 
 
-@pytest.mark.slow  # starts four server processes: ~15 s, more on a busy machine
+@pytest.mark.slow  # starts eight server processes: ~30 s, more on a busy machine
 def test_serve_tiny_prints_ceiling_and_lease_answer_tables_with_answers_served():
     # Two server processes: the path that splits clients over two ports is the one that can break.
-    out = run_tiny("bench/serve.py", "--processes", "2")
-    ceiling = table_rows(out, "processes")
-    assert [row[0] for row in ceiling] == ["2"]
-    assert float(ceiling[0][1]) > 0, "the trivial endpoint served nothing"
-    pairs = table_rows(out, "db")
+    # Two rounds: the per-round ratios and the medians table.
+    out = run_tiny("bench/serve.py", "--processes", "2", "--rounds", "2")
+    ceiling = table_rows(out, "round", "processes")
+    assert [row[:2] for row in ceiling] == [["1", "2"], ["2", "2"]]
+    assert all(float(row[2]) > 0 for row in ceiling), "the trivial endpoint served nothing"
+    pairs = table_rows(out, "round", "db")
     # PostgreSQL joins when the suite runs with the throw-away cluster (make test).
     backends = ["sqlite"] + (["postgres"] if os.environ.get("CROWDSET_TEST_POSTGRES_URL") else [])
-    assert [(row[0], row[1]) for row in pairs] == [(b, "2") for b in backends]
-    assert float(pairs[0][2]) > 0, "no lease → answer pair completed in the window"
-    assert pairs[0][11] == "0", f"requests failed: {out}"
+    assert [tuple(row[:3]) for row in pairs] == [(r, b, "2") for r in "12" for b in backends]
+    for row in pairs:
+        assert float(row[3]) > 0, "no lease → answer pair completed in the window"
+        assert row[12] == "0", f"requests failed: {out}"
+        # The ratio is to the same round's ceiling.
+        ceiling_rps = float(ceiling[int(row[0]) - 1][2])
+        assert abs(float(row[5]) - float(row[3]) / ceiling_rps) < 0.01
+    medians = table_rows(out, "db", "processes")
+    assert [tuple(row[:2]) for row in medians] == [(b, "2") for b in backends]
+    for row, backend in zip(medians, backends):
+        ratios = sorted(float(r[5]) for r in pairs if r[1] == backend)
+        assert float(row[3].split()[0]) == pytest.approx(sum(ratios) / 2, abs=0.011)
 
 
-@pytest.mark.slow  # ten subprocesses: ~15 s
+@pytest.mark.slow  # eighteen subprocesses: ~25 s
 def test_export_tiny_prints_every_step_at_both_sizes_with_files_written():
     out = run_tiny("bench/export.py")
     rows = table_rows(out, "step")
     steps = {row[0] for row in rows}
     assert steps == {"votes", "cocoa", "lsp_relative", "zip(votes)", "service: lsp_relative",
-                     "service: lsp_relative again"}
+                     "service: lsp_relative again", "service: cocoa", "service: cocoa again"}
     assert len(rows) == 2 * len(steps)
     by_step = {(row[0], row[1]): row for row in rows}
     assert "votes.jsonl" in by_step[("votes", "3,000")][6]
     assert "cocoa.json" in by_step[("cocoa", "3,000")][6]
     assert "lsp_relative.json" in by_step[("service: lsp_relative", "3,000")][6]
+    # The COCO-a build's export: both stages' files.
+    assert "cocoa.json" in by_step[("service: cocoa", "3,000")][6]
+    assert "interactions.json" in by_step[("service: cocoa", "3,000")][6]

@@ -69,3 +69,36 @@ def test_set_precision_recall_counts_missed_true_items():
     assert by_k[1]["precision"] == pytest.approx(2 / 3)
     assert by_k[1]["recall"] == pytest.approx(2 / 3)  # 8 was never clicked
     assert by_k[3]["precision"] == 1.0 and by_k[3]["recall"] == pytest.approx(1 / 3)
+
+
+@given(st.lists(st.tuples(st.integers(0, 5), st.lists(st.sampled_from([3, 1, "cup", 10**12, 7]), max_size=4)),
+                min_size=1, max_size=30))
+def test_set_kofn_counts_are_each_tasks_votes_per_item(votes):
+    from collections import Counter
+
+    tasks = [t for t, _ in votes]
+    model = SetKofN(k=2).fit(tasks, list(range(len(votes))), [s for _, s in votes])
+    expected: dict = {}
+    for t, s in votes:
+        expected.setdefault(t, Counter()).update(set(s))
+    assert {t: dict(c) for t, c in zip(model.tasks_.tolist(), model.counts_)} == \
+        {t: dict(c) for t, c in expected.items()}
+
+
+def test_set_kofn_memory_grows_with_the_votes_not_tasks_times_items():
+    """COCO-a's candidates are global annotation ids: 6,000 subjects with 3 objects each of their own.
+    A dense tasks × items count would be 6,000 × 18,000 × 8 B = 864 MB (×100 at 10^6 votes)."""
+    import tracemalloc
+
+    n = 6_000
+    tasks = np.repeat(np.arange(n), 5)
+    clicks = [[3 * (i // 5) + (i % 5) % 2] for i in range(5 * n)]
+    tracemalloc.start()
+    try:
+        model = SetKofN(k=3).fit(tasks, np.arange(5 * n) % 50, clicks)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 100 * 2**20, f"{peak / 2**20:.0f} MB traced for 30,000 votes"
+    assert model.labels_[7] == (3 * 7,)  # its first object, clicked by 3 of its 5 workers
+    assert model.counts_[7] == {3 * 7: 3, 3 * 7 + 1: 2}
