@@ -1,7 +1,9 @@
 """k-of-n vote thresholds: binary flags and set membership (COCO-a interactions and actions)."""
 from __future__ import annotations
 
-from typing import Any, Iterable, Sequence
+import operator
+from collections.abc import Sequence as SequenceABC
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -58,6 +60,10 @@ class SetKofN:
     sorted tuple kept at agreement level ``a = 1 .. n_j`` and ``labels_[j] = levels_[j][k]``
     (empty when the task has fewer than ``k`` answers). ``skills_`` is each worker's mean Jaccard
     similarity with the kept set (1 when both are empty).
+
+    The fit keeps only the (task, item) pairs that occur and their counts, as arrays;
+    ``counts_``, ``levels_`` and ``labels_`` are sequences that build a task's dict or tuple when
+    it is read, so a fit holds a few bytes per pair, not a dict and tuples per task.
     """
 
     def __init__(self, k: int = 3):
@@ -67,41 +73,88 @@ class SetKofN:
         _check_k(self.k)
         task_ids, t = encode_ids(tasks, "tasks")
         worker_ids, w = encode_ids(workers, "workers")
-        answers = [_as_set(s, i) for i, s in enumerate(selections)]
+        answers = [_as_collection(s, i) for i, s in enumerate(selections)]
         _same_length(t, w, answers)
-        n_tasks = len(task_ids)
+        n_tasks, n_answers = len(task_ids), len(answers)
         n_votes = np.bincount(t, minlength=n_tasks)
-        pair_task = np.fromiter((t[i] for i, s in enumerate(answers) for _ in s), np.intp)
         flat_items = [item for s in answers for item in s]
-        counts: list[dict[Any, int]] = [{} for _ in range(n_tasks)]
+        answer_of = np.repeat(np.arange(n_answers, dtype=np.int64), np.fromiter(map(len, answers), np.int64, n_answers))
+        del answers
         if flat_items:
             item_ids, item_code = encode_ids(flat_items, "items")
-            n_items = len(item_ids)
-            # The (task, item) pairs that occur, counted sparsely: item ids are often global (COCO
-            # annotation ids), so a dense tasks × items table would grow with the square of the data.
-            pairs, pair_counts = np.unique(pair_task.astype(np.int64) * n_items + item_code, return_counts=True)
-            items_list = item_ids.tolist()
-            for code, c in zip(pairs.tolist(), pair_counts.tolist()):
-                counts[code // n_items][items_list[code % n_items]] = c
-        levels = [
-            {a: tuple(_sorted(i for i, c in cnt.items() if c >= a)) for a in range(1, n + 1)}
-            for cnt, n in zip(counts, n_votes.tolist())
-        ]
+        else:
+            item_ids, item_code = np.empty(0, dtype=object), np.empty(0, dtype=np.int64)
+        del flat_items
+        n_items = max(1, len(item_ids))
+        # Keys, not a tasks × items table: item ids are often global (COCO annotation ids), and a
+        # dense table would grow with the square of the data.
+        answer_item = np.unique(answer_of * n_items + item_code)  # an id repeated in one answer counts once
+        answer_of, item_code = answer_item // n_items, answer_item % n_items
+        pairs, pair_of, pair_count = np.unique(t[answer_of].astype(np.int64) * n_items + item_code,
+                                               return_inverse=True, return_counts=True)
+        pair_task = pairs // n_items
         self.tasks_ = task_ids
         self.workers_ = worker_ids
         self.n_votes_ = n_votes
-        self.counts_ = counts
-        self.levels_ = levels
-        self.labels_ = [lv.get(self.k, ()) for lv in levels]
-        kept = [set(x) for x in self.labels_]
-        jaccard = np.array([_jaccard(s, kept[ti]) for s, ti in zip(answers, t.tolist())])
+        self._items = item_ids
+        self._pair_item = pairs % n_items
+        self._pair_count = pair_count
+        self._offsets = np.searchsorted(pair_task, np.arange(n_tasks + 1))
+        self.counts_ = _PerTask(n_tasks, self._counts)
+        self.levels_ = _PerTask(n_tasks, self._levels)
+        self.labels_ = _PerTask(n_tasks, lambda j: self._kept(j, self.k))
+        # Each answer's Jaccard similarity with its task's kept set: |A ∩ K| / (|A| + |K| − |A ∩ K|).
+        kept = (pair_count >= self.k) & (n_votes[pair_task] >= self.k)
+        inter = np.bincount(answer_of, kept[pair_of.reshape(-1)], n_answers)
+        union = np.bincount(answer_of, minlength=n_answers) + np.bincount(pair_task, kept, n_tasks)[t] - inter
+        jaccard = np.divide(inter, union, out=np.ones(n_answers), where=union > 0)
         self.skills_ = np.bincount(w, jaccard, len(worker_ids)) / np.bincount(w, minlength=len(worker_ids))
         return self
+
+    def _counts(self, j: int) -> dict[Any, int]:
+        lo, hi = self._offsets[j], self._offsets[j + 1]
+        return dict(zip(self._items[self._pair_item[lo:hi]].tolist(), self._pair_count[lo:hi].tolist()))
+
+    def _levels(self, j: int) -> dict[int, tuple]:
+        counts = self._counts(j)
+        return {a: tuple(_sorted(i for i, c in counts.items() if c >= a)) for a in range(1, int(self.n_votes_[j]) + 1)}
+
+    def _kept(self, j: int, k: int) -> tuple:
+        if self.n_votes_[j] < k:
+            return ()
+        return tuple(_sorted(i for i, c in self._counts(j).items() if c >= k))
 
     def labels_at(self, k: int) -> list[tuple]:
         """The kept sets at another agreement level, without refitting."""
         _check_k(k)
-        return [lv.get(k, ()) for lv in self.levels_]
+        return [self._kept(j, k) for j in range(len(self.tasks_))]
+
+
+class _PerTask(SequenceABC):
+    """A read-only sequence whose item `j` is built from the fitted arrays when it is read."""
+
+    def __init__(self, n: int, make: Callable[[int], Any]):
+        self._n = n
+        self._make = make
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, j):
+        if isinstance(j, slice):
+            return [self._make(i) for i in range(*j.indices(self._n))]
+        j = operator.index(j)
+        if j < 0:
+            j += self._n
+        if not 0 <= j < self._n:
+            raise IndexError("task index out of range")
+        return self._make(j)
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, SequenceABC) and list(self) == list(other)
+
+    def __repr__(self) -> str:
+        return f"<{self._n} per-task values>"
 
 
 class MultiLabelAgreement(SetKofN):
@@ -129,10 +182,10 @@ def _flags(flags) -> np.ndarray:
     raise ValueError("flags must be booleans or 0/1")
 
 
-def _as_set(selection, index: int) -> list:
+def _as_collection(selection, index: int) -> Sequence:
     if isinstance(selection, (str, bytes)) or not isinstance(selection, Iterable):
         raise ValueError(f"selection {index} must be a collection of item ids, got {selection!r}")
-    return list(dict.fromkeys(selection))
+    return selection if isinstance(selection, (list, tuple)) else list(selection)
 
 
 def _same_length(t, w, y) -> None:
@@ -148,9 +201,3 @@ def _sorted(items):
         return sorted(items)
     except TypeError:
         return items
-
-
-def _jaccard(a, b: set) -> float:
-    a = set(a)
-    union = a | b
-    return 1.0 if not union else len(a & b) / len(union)

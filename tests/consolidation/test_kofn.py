@@ -71,18 +71,48 @@ def test_set_precision_recall_counts_missed_true_items():
     assert by_k[3]["precision"] == 1.0 and by_k[3]["recall"] == pytest.approx(1 / 3)
 
 
-@given(st.lists(st.tuples(st.integers(0, 5), st.lists(st.sampled_from([3, 1, "cup", 10**12, 7]), max_size=4)),
-                min_size=1, max_size=30))
-def test_set_kofn_counts_are_each_tasks_votes_per_item(votes):
-    from collections import Counter
+def _reference_set_kofn(tasks, workers, selections, k):
+    """SetKofN in plain Python, one dict per task: what the model's arrays must reproduce."""
+    order = sorted(set(tasks))
+    counts = {t: {} for t in order}
+    n_votes = {t: 0 for t in order}
+    for t, s in zip(tasks, selections):
+        n_votes[t] += 1
+        for item in dict.fromkeys(s):
+            counts[t][item] = counts[t].get(item, 0) + 1
+    levels = {t: {a: tuple(sorted(i for i, c in counts[t].items() if c >= a)) for a in range(1, n_votes[t] + 1)}
+              for t in order}
+    labels = {t: levels[t].get(k, ()) for t in order}
+    jaccard: dict = {}
+    for t, w, s in zip(tasks, workers, selections):
+        a, kept = set(s), set(labels[t])
+        jaccard.setdefault(w, []).append(1.0 if not a | kept else len(a & kept) / len(a | kept))
+    return order, counts, levels, labels, {w: sum(v) / len(v) for w, v in jaccard.items()}
 
-    tasks = [t for t, _ in votes]
-    model = SetKofN(k=2).fit(tasks, list(range(len(votes))), [s for _, s in votes])
-    expected: dict = {}
-    for t, s in votes:
-        expected.setdefault(t, Counter()).update(set(s))
-    assert {t: dict(c) for t, c in zip(model.tasks_.tolist(), model.counts_)} == \
-        {t: dict(c) for t, c in expected.items()}
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 5), st.sampled_from("abc"),
+                          st.lists(st.sampled_from([3, 1, 7, 10**12, 40]), max_size=4)), min_size=1, max_size=30),
+       st.integers(1, 4))
+def test_set_kofn_matches_a_plain_per_task_count(votes, k):
+    tasks, workers, selections = [v[0] for v in votes], [v[1] for v in votes], [v[2] for v in votes]
+    model = SetKofN(k=k).fit(tasks, workers, selections)
+    order, counts, levels, labels, skills = _reference_set_kofn(tasks, workers, selections, k)
+    assert model.tasks_.tolist() == order
+    assert [dict(sorted(c.items())) for c in model.counts_] == [dict(sorted(counts[t].items())) for t in order]
+    assert list(model.levels_) == [levels[t] for t in order]
+    assert model.labels_ == [labels[t] for t in order]
+    assert model.labels_at(k) == [labels[t] for t in order]
+    assert model.skills_.tolist() == pytest.approx([skills[w] for w in model.workers_.tolist()], abs=1e-12)
+    assert model.labels_[-1] == labels[order[-1]] and model.levels_[1:] == [levels[t] for t in order[1:]]
+    with pytest.raises(IndexError):
+        model.labels_[len(order)]
+
+
+def test_set_kofn_keeps_unorderable_ids_in_one_order():
+    model = SetKofN(k=1).fit([0, 0, 1], ["a", "b", "a"], [["cup", 3], [3], ["cup"]])
+    assert model.counts_[0] == {"cup": 1, 3: 2}
+    assert set(model.labels_[0]) == {"cup", 3} and model.labels_[1] == ("cup",)
 
 
 def test_set_kofn_memory_grows_with_the_votes_not_tasks_times_items():
