@@ -156,12 +156,24 @@ class Consolidation(Base):
     method: Mapped[str] = mapped_column(String(50))
     params: Mapped[dict[str, Any]] = mapped_column(default=dict)
     status: Mapped[str] = mapped_column(String(20), default="pending")
-    # {"<task_id>": {"label": ..., "confidence": ..., ...}}
-    results: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    # The per-task results are rows of `consolidation_results` (app/services/results.py).
     worker_skills: Mapped[dict[str, Any]] = mapped_column(default=dict)
     error: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[datetime]
     finished_at: Mapped[datetime | None]
+
+
+class ConsolidationResult(Base):
+    """One task's result of a consolidation run: `{"label": ..., "confidence": ..., ...}`, plus
+    `override` (and `override_note`, `override_by`) once an author corrected it. Read and written
+    through app/services/results.py only (which keeps `overridden` in step with the record)."""
+
+    __tablename__ = "consolidation_results"
+    __table_args__ = {"sqlite_with_rowid": False}  # rows are small and read by primary-key ranges
+    consolidation_id: Mapped[int] = mapped_column(ForeignKey("consolidations.id"), primary_key=True)
+    task_id: Mapped[int] = mapped_column(ForeignKey("tasks.id"), primary_key=True)
+    result: Mapped[dict[str, Any]]
+    overridden: Mapped[bool] = mapped_column(Boolean, default=False)
 
 
 class Export(Base):

@@ -34,16 +34,35 @@ def vote_matrix(votes: Votes, dtype=np.float64) -> sparse.csr_matrix:
     np.add(cols, votes.y, out=cols, casting="same_kind")
     t = votes.t
     if n_votes and not _is_sorted(t):
-        # scipy's COO -> CSR conversion is a counting sort by row (no comparison sort).
+        # scipy's COO -> CSR conversion is a counting sort by row (no comparison sort). Codes
+        # that are int32 already (OnlineMulticlass keeps its codes so) are read without a copy.
         matrix = sparse.csr_matrix(
             (np.ones(n_votes, dtype), (t.astype(index, copy=False), cols)), shape=(n_tasks, n_cols)
         )
     else:
         indptr = np.zeros(n_tasks + 1, dtype=index)
-        np.cumsum(np.bincount(t, minlength=n_tasks), out=indptr[1:])
+        np.cumsum(bincount(t, minlength=n_tasks), out=indptr[1:])
         matrix = sparse.csr_matrix((np.ones(n_votes, dtype), cols, indptr), shape=(n_tasks, n_cols))
+    del cols  # the matrix has its own indices now (the COO -> CSR path), or shares them
     matrix.sum_duplicates()
     return matrix
+
+
+def bincount(codes: np.ndarray, minlength: int = 0, chunk: int = 1 << 18) -> np.ndarray:
+    """`np.bincount(codes, minlength)`, the same counts and dtype, without its intp copy of codes
+    of a narrower type (int32): counted in chunks, so the temporaries do not grow with the votes."""
+    codes = np.asarray(codes)
+    if codes.dtype == np.intp or len(codes) <= chunk or codes.dtype.kind not in "iu":
+        return np.bincount(codes, minlength=minlength)
+    out = np.bincount(codes[:chunk], minlength=minlength)
+    for start in range(chunk, len(codes), chunk):
+        part = np.bincount(codes[start : start + chunk], minlength=len(out))
+        if len(part) > len(out):
+            part[: len(out)] += out
+            out = part
+        else:
+            out += part
+    return out
 
 
 def _is_sorted(values: np.ndarray, chunk: int = 1 << 20) -> bool:

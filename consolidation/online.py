@@ -6,7 +6,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from consolidation._encoding import Votes, _as_1d, encode_ids
-from consolidation.dawid_skene import TaskVoteMatrix, normalise_log
+from consolidation.dawid_skene import TaskVoteMatrix, bincount, normalise_log
 
 
 class OnlineMulticlass:
@@ -84,9 +84,11 @@ class OnlineMulticlass:
                 if c in self._class_index:
                     raise ValueError(f"classes must not repeat, {c!r} does")
                 self._class_index[c] = len(self._class_index)
-        self._t = np.empty(0, np.intp)
-        self._w = np.empty(0, np.intp)
-        self._y = np.empty(0, np.intp)
+        # The votes as codes, int32 while they fit (`_code_dtype`): the model keeps them for
+        # `partial_fit`, and the vote matrix reads them without a copy.
+        self._t = np.empty(0, np.int32)
+        self._w = np.empty(0, np.int32)
+        self._y = np.empty(0, np.int32)
         self._proba: np.ndarray | None = None
 
     def _codes(self, values, index: dict, name: str, grow: bool = True) -> np.ndarray:
@@ -95,7 +97,7 @@ class OnlineMulticlass:
         first = np.full(len(uniques), len(codes))
         np.minimum.at(first, codes, np.arange(len(codes)))
         unique_values = uniques.tolist()
-        mapped = np.empty(len(uniques), np.intp)
+        mapped = np.empty(len(uniques), _code_dtype(len(index) + len(uniques)))
         for u in np.argsort(first, kind="stable").tolist():
             v = unique_values[u]
             code = index.get(v)
@@ -116,9 +118,12 @@ class OnlineMulticlass:
         y_new = self._codes(labels, self._class_index, "labels", grow=self.classes is None)
         t_new = self._codes(tasks, self._task_index, "tasks")
         w_new = self._codes(workers, self._worker_index, "workers")
-        self._t = np.concatenate([self._t, t_new])
-        self._w = np.concatenate([self._w, w_new])
-        self._y = np.concatenate([self._y, y_new])
+        if len(self._t):
+            self._t, self._w, self._y = (_append(old, new) for old, new in
+                                         ((self._t, t_new), (self._w, w_new), (self._y, y_new)))
+        else:  # the first votes: the new codes are the model's (no copy of them)
+            self._t, self._w, self._y = t_new, w_new, y_new
+        del t_new, w_new, y_new  # not held through the EM
         if len(self._t) == 0:
             raise ValueError("no votes: tasks, workers and labels are empty")
         self._em(n_iter)
@@ -160,6 +165,7 @@ class OnlineMulticlass:
             if previous is not None and abs(loss - previous) < self.tol:
                 break
             previous = loss
+        del matrix, by_vote  # the vote matrix (12 B a vote) is not held while the results are made
         self._proba = proba
         self.soft_counts_ = soft
         self.tasks_ = votes.tasks
@@ -169,7 +175,7 @@ class OnlineMulticlass:
         self.label_index_ = proba.argmax(axis=1)
         self.labels_ = votes.classes[self.label_index_]
         self.risk_ = 1.0 - proba.max(axis=1)
-        self.n_votes_ = np.bincount(votes.t, minlength=n_tasks)
+        self.n_votes_ = bincount(votes.t, minlength=n_tasks)
         self.finished_ = self.is_finished(self.n_votes_, self.risk_)
         obs = np.exp(self.log_obs_)
         self.skills_ = np.diagonal(obs, axis1=1, axis2=2) @ np.exp(self.log_prior_)
@@ -317,14 +323,15 @@ class OnlineBinary(OnlineMulticlass):
     def _codes(self, values, index, name, grow=True):
         if index is self._class_index:
             arr = _as_1d(values, name)
+            dtype = _code_dtype(2)
             if arr.dtype.kind == "b":
-                return arr.astype(np.intp)
-            if arr.dtype.kind in "iu" and ((arr == 0) | (arr == 1)).all():
-                return arr.astype(np.intp)
+                return arr.astype(dtype)
+            if arr.dtype.kind in "iu" and _all_binary(arr):
+                return arr.astype(dtype)
             bad = [v for v in arr.tolist() if v not in (0, 1) or isinstance(v, str)]
             if bad:
                 raise ValueError(f"binary votes must be 0/1 or booleans, got {bad[0]!r}")
-            return np.asarray(arr.tolist(), dtype=np.intp)
+            return np.asarray(arr.tolist(), dtype=dtype)
         return super()._codes(values, index, name, grow)
 
     def _em(self, n_iter):
@@ -339,6 +346,28 @@ class OnlineBinary(OnlineMulticlass):
         votes = [int(bool(v)) if isinstance(v, (bool, np.bool_)) else v for v in votes]
         proba, risk = super().task_posterior(worker_ids, votes)
         return float(proba[1]), risk
+
+
+def _code_dtype(n: int):
+    """int32 for codes below `n` when they fit (half the bytes a vote of intp), else intp."""
+    return np.int32 if n < np.iinfo(np.int32).max else np.intp
+
+
+def _append(old: np.ndarray, new: np.ndarray) -> np.ndarray:
+    """`old` then `new`, in a dtype that holds both (int32 while the codes fit)."""
+    dtype = np.promote_types(old.dtype, new.dtype)
+    if dtype != np.intp and len(old) + len(new) >= np.iinfo(np.int32).max:
+        dtype = np.intp
+    return np.concatenate([old, new]).astype(dtype, copy=False)
+
+
+def _all_binary(arr: np.ndarray, chunk: int = 1 << 20) -> bool:
+    """Every value 0 or 1? In chunks, so that no boolean temporary grows with the votes."""
+    for start in range(0, len(arr), chunk):
+        part = arr[start : start + chunk]
+        if not ((part == 0) | (part == 1)).all():
+            return False
+    return True
 
 
 def _by_vote(log_obs: np.ndarray) -> np.ndarray:

@@ -25,6 +25,7 @@ from app.deps import ClockDep, SessionDep
 from app.models import Answer, Assignment, Build, Consolidation, Export, GoldAnswer, Project, Task, Worker
 from app.services import consolidate, exporting, quality
 from app.services import projects as project_svc
+from app.services import results as results_store
 from app.templating import templates
 
 router = APIRouter(prefix="/admin", include_in_schema=False)
@@ -135,10 +136,12 @@ def project_page(project_id: int, request: Request, console: ConsoleDep, session
     card = _project_card(session, project, clock())
     runs = list(session.scalars(select(Consolidation).where(Consolidation.project_id == project_id)
                                 .order_by(Consolidation.id.desc()).limit(20)))
+    result_counts = results_store.counts(session, [r.id for r in runs])
     exports_ = list(session.scalars(select(Export).where(Export.project_id == project_id)
                                     .order_by(Export.id.desc())))
     formats = sorted({exporting.FORMAT_OF_KIND.get(project.kind), "votes"} - {None})
-    return _page(request, console, "project.html", tab="overview", card=card, project=project, runs=runs, exports=exports_,
+    return _page(request, console, "project.html", tab="overview", card=card, project=project, runs=runs,
+                 result_counts=result_counts, exports=exports_,
                  methods=sorted(consolidate.methods_for(project.kind)),
                  default_method=get_kind(project.kind).default_method, formats=formats,
                  kind_title=get_kind(project.kind).title)
@@ -280,6 +283,7 @@ def quality_page(project_id: int, request: Request, console: ConsoleDep, session
         else []
     run = quality.latest_consolidation(session, project_id)
     return _page(request, console, "quality.html", tab="quality", project=project, stats=stats, kofn=kofn, run=run,
+                 run_results=results_store.count(session, run.id) if run else 0,
                  plots=quality.available_plots(project))
 
 
@@ -380,7 +384,7 @@ def results_page(project_id: int, request: Request, console: ConsoleDep, session
                  page: int = Query(1, ge=1)) -> HTMLResponse:
     project = project_svc.get_project(session, project_id)
     run = quality.latest_consolidation(session, project_id)
-    results = run.results if run else {}
+    results = results_store.as_dict(session, run.id) if run else {}
     answers = _task_answers(session, project_id)
     tasks = list(session.scalars(select(Task).where(Task.project_id == project_id).order_by(Task.id)))
     rows = []
@@ -415,7 +419,7 @@ def task_page(project_id: int, task_id: int, request: Request, console: ConsoleD
     if task is None or task.project_id != project_id:
         raise HTTPException(404, f"task {task_id} not found in project {project_id}")
     run = quality.latest_consolidation(session, project_id)
-    result = (run.results.get(str(task_id)) if run else None)
+    result = results_store.get(session, run.id, task_id) if run else None
     answers = _task_answers(session, project_id, [task_id]).get(task_id, [])
     for a in answers:
         a["summary"] = summarize_answer(project.kind, a["answer"].answer, task.payload)
@@ -437,12 +441,10 @@ def task_page(project_id: int, task_id: int, request: Request, console: ConsoleD
 def override(project_id: int, task_id: int, console: PostDep, session: SessionDep,
              action: Annotated[str, Form()] = "save", result: Annotated[str, Form(max_length=100_000)] = "",
              note: Annotated[str, Form(max_length=2000)] = "") -> Response:
-    """An author correction, stored as the API stores it: `results[task]["override"]` of the last run."""
+    """An author correction, stored as the API stores it: `override` in the last run's result of the task."""
     run = quality.latest_consolidation(session, project_id)
-    if run is None or str(task_id) not in run.results:
+    if run is None or results_store.get(session, run.id, task_id) is None:
         raise HTTPException(409, "this task has no consolidated result to correct: run a consolidation first")
-    key = str(task_id)
-    record = {k: v for k, v in run.results[key].items() if k not in ("override", "override_note", "override_by")}
     if action == "save":
         try:
             value = json.loads(result)
@@ -450,13 +452,12 @@ def override(project_id: int, task_id: int, console: PostDep, session: SessionDe
             raise HTTPException(422, f"the corrected result is not valid JSON: {exc}") from None
         if not isinstance(value, dict) or not value:
             raise HTTPException(422, "the corrected result must be a non-empty JSON object, e.g. {\"label\": 1}")
-        record["override"] = value
-        record["override_by"] = console.admin_name
-        if note.strip():
-            record["override_note"] = note.strip()
-    elif action != "clear":
+        results_store.set_override(session, run.id, task_id, value, note=note.strip() or None,
+                                   by=console.admin_name, fresh=True)
+    elif action == "clear":
+        results_store.clear_override(session, run.id, task_id)
+    else:
         raise HTTPException(422, "action must be save or clear")
-    run.results = {**run.results, key: record}
     session.commit()
     return _back(f"/admin/projects/{project_id}/tasks/{task_id}")
 

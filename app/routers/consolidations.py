@@ -7,12 +7,14 @@ from fastapi import APIRouter, BackgroundTasks, Request
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, Field
 from sqlalchemy import select
+from sqlalchemy.orm import Session
 
 from app.deps import AdminDep, ClockDep, ReadSessionDep, SessionDep
 from app.models import Consolidation, Export
 from app.schemas import Body
 from app.services import consolidate, exporting
 from app.services import projects as project_svc
+from app.services import results as results_store
 from app.services.errors import NotFound
 
 router = APIRouter(prefix="/api/v1", tags=["admin: results"])
@@ -34,9 +36,11 @@ class ConsolidationOut(BaseModel):
     worker_skills: dict[str, Any] | None = None
 
 
-def consolidation_out(run: Consolidation, full: bool) -> ConsolidationOut:
+def consolidation_out(session: Session, run: Consolidation, full: bool) -> ConsolidationOut:
+    """The run; in `full` with its per-task results (`{"<task_id>": record}`, in task-id order)."""
     return ConsolidationOut(id=run.id, project_id=run.project_id, method=run.method, params=run.params,
-                            status=run.status, error=run.error, results=run.results if full else None,
+                            status=run.status, error=run.error,
+                            results=results_store.as_dict(session, run.id) if full else None,
                             worker_skills=run.worker_skills if full else None)
 
 
@@ -47,14 +51,14 @@ def create_consolidation(project_id: int, body: ConsolidationIn, request: Reques
     project = project_svc.get_project(session, project_id)
     run = consolidate.start(session, project, body.method, body.params, clock())
     background.add_task(consolidate.execute, request.app.state.sessionmaker, run.id, clock)
-    return consolidation_out(run, full=False)
+    return consolidation_out(session, run, full=False)
 
 
 @router.get("/projects/{project_id}/consolidations/{consolidation_id}", response_model=ConsolidationOut,
             response_model_exclude_none=True)
 def get_consolidation(project_id: int, consolidation_id: int, session: ReadSessionDep,
                       _: AdminDep) -> ConsolidationOut:
-    return consolidation_out(consolidate.get(session, project_id, consolidation_id), full=True)
+    return consolidation_out(session, consolidate.get(session, project_id, consolidation_id), full=True)
 
 
 class OverrideIn(Body):
@@ -68,14 +72,11 @@ def override_result(project_id: int, consolidation_id: int, task_id: int, body: 
                     _: AdminDep) -> ConsolidationOut:
     """An author correction of one consolidated result; exports apply it and list it in the manifest."""
     run = consolidate.get(session, project_id, consolidation_id)
-    key = str(task_id)
-    if key not in run.results:
+    if results_store.set_override(session, run.id, task_id, body.result, note=body.note) is None:
         raise NotFound(f"task {task_id} has no result in consolidation {consolidation_id}")
-    results = dict(run.results)
-    results[key] = {**results[key], "override": body.result, **({"override_note": body.note} if body.note else {})}
-    run.results = results
+    out = consolidation_out(session, run, full=True)  # read in this transaction: none stays open after
     session.commit()
-    return consolidation_out(run, full=True)
+    return out
 
 
 class ExportIn(Body):

@@ -20,6 +20,7 @@ from exports.errors import read_json
 from annotation_tasks import coco_a_actions, get_kind
 from app.models import Build, Project, Task
 from app.services import consolidate, projects
+from app.services import results as results_store
 from app.services.errors import Invalid, NotFound
 
 
@@ -318,9 +319,8 @@ def _next_payloads(session: Session, recipe: Recipe, index: int, project: Projec
     if recipe.name == "coco-a" and index == 0:
         tasks = consolidate.task_payloads(session, project.id)
         records = []
-        for task_id in sorted(tasks):
-            result = run.results.get(str(task_id))
-            if result is None:
+        for task_id, result in results_store.iterate(session, run.id):  # in task-id order
+            if task_id not in tasks:
                 continue
             records.append({"payload": tasks[task_id].payload, "object_ids": result["object_ids"],
                             "occluded": result["occluded"]})

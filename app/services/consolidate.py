@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterator, Mapping
 
 import numpy as np
 from sqlalchemy import select
@@ -16,6 +16,7 @@ from sqlalchemy.orm import Session
 import consolidation as cons
 from annotation_tasks import get_kind
 from app.models import Answer, Assignment, Consolidation, Project, Task, Worker
+from app.services import results as results_store
 from app.services.errors import Invalid, NotFound
 
 
@@ -179,13 +180,42 @@ def _reads(columns_of: Callable[[str], dict[str, Callable[[dict], Any]]]):
 _LABEL = _reads(lambda kind: {"label": _label_of(kind)})
 
 
-def _label_results(model, extra: Callable[[int], dict] | None = None) -> dict[int, dict]:
-    out = {}
-    for i, task in enumerate(np.asarray(model.tasks_).tolist()):
+@dataclass(frozen=True, eq=False)
+class Results:
+    """A fit's per-task results, made one task at a time from the model's arrays (never one dict of
+    them all): `tasks` are the task ids in the model's order, `record(i)` is the result of `tasks[i]`."""
+
+    tasks: np.ndarray
+    record: Callable[[int], dict]
+
+    def __len__(self) -> int:
+        return len(self.tasks)
+
+    def items(self, *, by_task: bool = False) -> Iterator[tuple[int, dict]]:
+        """`(task_id, record)` in the model's order, or in task-id order (`by_task`)."""
+        order = np.argsort(self.tasks, kind="stable").tolist() if by_task else range(len(self.tasks))
+        tasks = self.tasks
+        for i in order:
+            yield int(tasks[i]), self.record(i)
+
+    def as_dict(self) -> dict[int, dict]:
+        return dict(self.items())
+
+
+NO_RESULTS = Results(np.empty(0, np.int64), lambda i: {})
+
+
+def _tasks_of(model) -> np.ndarray:
+    return np.asarray(model.tasks_)
+
+
+def _label_results(model, extra: Callable[[int], dict] | None = None) -> Results:
+    proba = getattr(model, "proba_", None)
+
+    def record(i: int) -> dict:
         label = model.labels_[i]
         label = label.item() if hasattr(label, "item") else label
         rec: dict[str, Any] = {"label": label}
-        proba = getattr(model, "proba_", None)
         if proba is not None:
             row = np.asarray(proba[i], dtype=float)
             rec["confidence"] = float(row.max()) if row.ndim else float(max(row, 1 - row))
@@ -193,8 +223,9 @@ def _label_results(model, extra: Callable[[int], dict] | None = None) -> dict[in
                 rec["prob"] = float(row[1])
         if extra:
             rec.update(extra(i))
-        out[int(task)] = rec
-    return out
+        return rec
+
+    return Results(_tasks_of(model), record)
 
 
 def _skills(model, votes: Votes) -> dict[str, Any]:
@@ -207,7 +238,7 @@ def _skills(model, votes: Votes) -> dict[str, Any]:
 
 
 @_LABEL
-def _binary_online(kind: str, votes: Votes, params: dict) -> tuple[dict, dict]:
+def _binary_online(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
     model = cons.OnlineBinary(**params).fit(votes.task_ids, votes.worker_codes, votes["label"])
 
     def extra(i: int) -> dict:
@@ -223,49 +254,55 @@ def _binary_online(kind: str, votes: Votes, params: dict) -> tuple[dict, dict]:
 
 def _label_model(factory):
     @_LABEL
-    def run(kind: str, votes: Votes, params: dict) -> tuple[dict, dict]:
+    def run(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
         model = factory(**params).fit(votes.task_ids, votes.worker_codes, votes["label"])
-        results = _label_results(model)
-        for rec in results.values():
+        labels = _label_results(model)
+
+        def record(i: int) -> dict:
+            rec = labels.record(i)
             if rec.get("prob") is not None:
                 lab = rec["label"]
                 rec["risk"] = rec["prob"] * (1 - lab) + (1 - rec["prob"]) * lab if lab in (0, 1) else None
-        return results, _skills(model, votes)
+            return rec
+
+        return Results(labels.tasks, record), _skills(model, votes)
     return run
 
 
 @_reads(lambda kind: {"interactions": lambda a: a.get("interactions", []),
                       "occluded": lambda a: bool(a.get("occluded"))})
-def _interactions_kofn(kind: str, votes: Votes, params: dict) -> tuple[dict, dict]:
+def _interactions_kofn(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
     k = int(params.get("k", 3))
     objects = cons.SetKofN(k=k).fit(votes.task_ids, votes.worker_codes, votes["interactions"])
     flags = cons.KofN(k=k).fit(votes.task_ids, votes.worker_codes, votes["occluded"])
-    results = {}
-    for i, task in enumerate(np.asarray(objects.tasks_).tolist()):
-        n = int(objects.n_votes_[i])
-        results[int(task)] = {
+
+    def record(i: int) -> dict:
+        return {
             "object_ids": [int(x) for x in objects.labels_[i]],
             "votes": {str(key): int(c) for key, c in sorted(objects.counts_[i].items())},
             "levels": {str(a): [int(x) for x in ids] for a, ids in objects.levels_[i].items()},
             "occluded": bool(flags.labels_[i]),
             "occluded_votes": int(flags.n_positive_[i]),
-            "n_votes": n,
+            "n_votes": int(objects.n_votes_[i]),
             "k": k,
         }
-    return results, _skills(objects, votes)
+
+    return Results(_tasks_of(objects), record), _skills(objects, votes)
 
 
 @_reads(lambda kind: {"visual_actions": lambda a: a.get("visual_actions", []),
                       "adverbs": lambda a: a.get("adverbs", [])})
-def _actions_agreement(kind: str, votes: Votes, params: dict) -> tuple[dict, dict]:
+def _actions_agreement(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
     k = int(params.get("k", 2))
     actions = cons.MultiLabelAgreement(k=k).fit(votes.task_ids, votes.worker_codes, votes["visual_actions"])
     adverbs = cons.MultiLabelAgreement(k=k).fit(votes.task_ids, votes.worker_codes, votes["adverbs"])
     adverb_index = {t: i for i, t in enumerate(np.asarray(adverbs.tasks_).tolist())}
-    results = {}
-    for i, task in enumerate(np.asarray(actions.tasks_).tolist()):
-        j = adverb_index[task]
-        results[int(task)] = {
+    tasks = _tasks_of(actions)
+    task_list = tasks.tolist()  # as the adverbs' index keys them (COCO-a projects are small)
+
+    def record(i: int) -> dict:
+        j = adverb_index[task_list[i]]
+        return {
             "n_votes": int(actions.n_votes_[i]),
             "action_votes": {str(key): int(c) for key, c in sorted(actions.counts_[i].items())},
             "adverb_votes": {str(key): int(c) for key, c in sorted(adverbs.counts_[j].items())},
@@ -274,40 +311,41 @@ def _actions_agreement(kind: str, votes: Votes, params: dict) -> tuple[dict, dic
             "adverbs": [int(x) for x in adverbs.labels_[j]],
             "k": k,
         }
-    return results, _skills(actions, votes)
+
+    return Results(tasks, record), _skills(actions, votes)
 
 
 @_reads(lambda kind: {"angle_deg": lambda a: float(a["angle_deg"])})
-def _circular(kind: str, votes: Votes, params: dict) -> tuple[dict, dict]:
+def _circular(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
     model = cons.CircularMean(**params).fit(votes.task_ids, votes.worker_codes, votes["angle_deg"])
-    results = {int(t): {"angle_avg": float(model.labels_[i]), "angle_dev": float(model.std_[i]),
-                        "n_votes": int(model.n_votes_[i])}
-               for i, t in enumerate(np.asarray(model.tasks_).tolist())}
-    return results, _skills(model, votes)
+    return Results(_tasks_of(model), lambda i: {"angle_avg": float(model.labels_[i]),
+                                                "angle_dev": float(model.std_[i]),
+                                                "n_votes": int(model.n_votes_[i])}), _skills(model, votes)
 
 
 def _ranking(factory):
     @_reads(lambda kind: {"order": lambda a: a["order"]})
-    def run(kind: str, votes: Votes, params: dict) -> tuple[dict, dict]:
+    def run(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
         model = factory(**params).fit(votes.task_ids, votes.worker_codes, votes["order"])
-        results = {int(t): {"consensus_order": [str(x) for x in model.labels_[i]],
-                            "position_agreement": [float(x) for x in model.position_agreement_[i]],
-                            "n_workers": int(model.n_workers_[i])}
-                   for i, t in enumerate(np.asarray(model.tasks_).tolist())}
-        return results, _skills(model, votes)
+        return Results(_tasks_of(model), lambda i: {
+            "consensus_order": [str(x) for x in model.labels_[i]],
+            "position_agreement": [float(x) for x in model.position_agreement_[i]],
+            "n_workers": int(model.n_workers_[i])}), _skills(model, votes)
     return run
 
 
 @_reads(lambda kind: {"keypoints": lambda a: np.asarray(a["keypoints"], dtype=float)})
-def _part_clicks(kind: str, votes: Votes, params: dict) -> tuple[dict, dict]:
+def _part_clicks(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
     from consolidation.part_clicks import part_clicks_results
 
     answers = [{"keypoints": clicks} for clicks in votes["keypoints"]]
     results, model = part_clicks_results(votes.task_ids, votes.worker_codes, answers, **params)
-    return {int(t): r for t, r in results.items()}, _skills(model, votes)
+    tasks = list(results)
+    return Results(np.array([int(t) for t in tasks], dtype=np.int64), lambda i: results[tasks[i]]), \
+        _skills(model, votes)
 
 
-METHODS: dict[str, dict[str, Callable[[str, Votes, dict], tuple[dict, dict]]]] = {
+METHODS: dict[str, dict[str, Callable[[str, Votes, dict], tuple[Results, dict]]]] = {
     "binary": {"online": _binary_online, "mv": _label_model(cons.MajorityVote), "ds": _label_model(cons.DawidSkene),
                "ds1": _label_model(cons.OneCoinDawidSkene)},
     "set": {"kofn": _interactions_kofn},
@@ -323,7 +361,15 @@ def methods_for(kind_name: str) -> dict[str, Callable]:
 
 
 def compute(session: Session, project: Project, method: str | None, params: dict | None) -> tuple[str, dict, dict]:
-    """(method, per-task results, per-worker skills) of a project's counted votes; no writes."""
+    """(method, per-task results `{task_id: record}` in the model's task order, per-worker skills) of
+    a project's counted votes; no writes. Builds every record: runs store theirs with `fit_results`."""
+    method, results, skills = fit_results(session, project, method, params)
+    return method, results.as_dict(), skills
+
+
+def fit_results(session: Session, project: Project, method: str | None,
+                params: dict | None) -> tuple[str, Results, dict]:
+    """(method, per-task `Results` made one at a time from the fitted model, per-worker skills)."""
     available = methods_for(project.kind)
     method = method or get_kind(project.kind).default_method
     if method not in available:
@@ -335,7 +381,7 @@ def compute(session: Session, project: Project, method: str | None, params: dict
     except TypeError as exc:
         raise _bad_params(method, exc) from None
     if not len(votes):
-        return method, {}, {}
+        return method, NO_RESULTS, {}
     params = dict(params or {})
     if method == "part_clicks" and project.adaptive:
         # "finished" in the results must mean what stopped the leasing: the project's own policy.
@@ -358,7 +404,7 @@ def start(session: Session, project: Project, method: str | None, params: dict |
     if method not in methods_for(project.kind):
         compute(session, project, method, params)  # raises the 422 with the choices
     run = Consolidation(project_id=project.id, method=method, params=dict(params or {}), status="pending",
-                        results={}, worker_skills={}, created_at=now)
+                        worker_skills={}, created_at=now)
     session.add(run)
     session.commit()
     return run
@@ -372,24 +418,21 @@ def execute(make_session, consolidation_id: int, now: Callable[[], datetime]) ->
         run.status = "running"
         session.commit()
         try:
-            _, results, skills = compute(session, project, run.method, run.params)
+            _, results, skills = fit_results(session, project, run.method, run.params)
+            results_store.write(session, run.id, results.items(by_task=True))
+            del results
         except Exception as exc:  # stored on the run so that the admin sees why it failed
+            session.rollback()  # no half-written results
+            run = session.get(Consolidation, consolidation_id)
             run.status = "failed"
             run.error = f"{type(exc).__name__}: {exc}"
             session.commit()
             return
-        run.results = _stored(results)
-        del results
         run.worker_skills = skills
         run.status = "done"
         run.finished_at = now()
         _store_worker_skills(session, project.id, skills)
         session.commit()
-
-
-def _stored(results: dict[int, dict]) -> dict[str, dict]:
-    """The results as stored on the run (JSON keys are strings)."""
-    return {str(k): v for k, v in results.items()}
 
 
 def _store_worker_skills(session: Session, project_id: int, skills: dict) -> None:
@@ -408,12 +451,13 @@ def run_now(session: Session, project: Project, method: str | None = None, param
     from app.clock import utcnow
 
     now = now or utcnow()
-    method, results, skills = compute(session, project, method, params)
-    stored = _stored(results)
-    del results  # the int-keyed dict goes before the flush serialises the stored one
+    method, results, skills = fit_results(session, project, method, params)
     run = Consolidation(project_id=project.id, method=method, params=dict(params or {}), status="done",
-                        results=stored, worker_skills=skills, created_at=now, finished_at=now)
+                        worker_skills=skills, created_at=now, finished_at=now)
     session.add(run)
+    session.flush()
+    # Made and inserted a batch at a time, in task-id order (app/services/results.py).
+    results_store.write(session, run.id, results.items(by_task=True))
     _store_worker_skills(session, project.id, skills)
     session.flush()
     return run

@@ -22,6 +22,7 @@ from consolidation import kendall_tau, position_accuracy
 from app.db import read_only_bind
 from app.models import Answer, Build, Consolidation, Export, Project, Task
 from app.services import consolidate, projects
+from app.services import results as results_store
 from app.services.errors import Conflict, Invalid, NotFound
 
 FORMAT_OF_KIND = {"coco_a_actions": "cocoa", "coco_a_interactions": "cocoa", "pairwise_depth": "lsp_relative",
@@ -61,7 +62,7 @@ class _Progress:
         self.session.commit()
 
 
-def _task_rows(reader: Session, project_id: int, batch: int = TASK_BATCH) -> Iterator[tuple[int, dict]]:
+def _task_batches(reader: Session, project_id: int, batch: int = TASK_BATCH) -> Iterator[list[tuple[int, dict]]]:
     """(id, payload) of a project's tasks in id order, in keyset batches of plain rows (no ORM
     objects, so nothing accumulates in the identity map)."""
     last = 0
@@ -72,9 +73,25 @@ def _task_rows(reader: Session, project_id: int, batch: int = TASK_BATCH) -> Ite
         ).all()
         if not rows:
             return
+        yield rows
+        last = rows[-1][0]
+
+
+def _task_rows(reader: Session, project_id: int, batch: int | None = None) -> Iterator[tuple[int, dict]]:
+    for rows in _task_batches(reader, project_id, batch or TASK_BATCH):
         for task_id, payload in rows:
             yield task_id, payload
-        last = rows[-1][0]
+
+
+def _tasks_with_results(reader: Session, project_id: int, run: Consolidation,
+                        batch: int | None = None) -> Iterator[tuple[int, dict, dict | None]]:
+    """(id, payload, the run's stored record or None) of a project's tasks in id order: each keyset
+    batch of tasks is joined with the run's results of the same task-id range (one primary-key range
+    query a batch), so only one batch of results is held, never the run's whole results."""
+    for rows in _task_batches(reader, project_id, batch or TASK_BATCH):
+        found = results_store.between(reader, run.id, rows[0][0], rows[-1][0])
+        for task_id, payload in rows:
+            yield task_id, payload, found.get(task_id)
 
 
 def _count_tasks(reader: Session, project_ids: list[int]) -> int:
@@ -104,15 +121,7 @@ def _consolidation_for(session: Session, project: Project, consolidation_id: int
     return run
 
 
-def _overrides(run: Consolidation) -> dict[str, Any]:
-    return {task: rec["override"] for task, rec in run.results.items() if isinstance(rec, dict) and "override" in rec}
-
-
-def _result(run: Consolidation, task_id: int) -> dict | None:
-    rec = run.results.get(str(task_id))
-    if rec is None:
-        return None
-    return {**rec, **rec["override"]} if "override" in rec else rec
+_result = results_store.effective  # a stored record as the exports use it (the override's fields replace the method's)
 
 
 @dataclass
@@ -129,6 +138,10 @@ class _Job:
 
     def tasks(self, project_id: int) -> Iterator[tuple[int, dict]]:
         return self.progress.counted(_task_rows(self.reader, project_id))
+
+    def tasks_with_results(self, project_id: int, run: Consolidation) -> Iterator[tuple[int, dict, dict | None]]:
+        """(id, payload, stored record or None) in id order: `_tasks_with_results`, counted."""
+        return self.progress.counted(_tasks_with_results(self.reader, project_id, run))
 
 
 def _plan_cocoa(session: Session, project: Project, run: Consolidation) -> dict:
@@ -158,8 +171,8 @@ def _write_cocoa(job: _Job, plan: dict) -> tuple[dict, list[int]]:
     actions_id, run = plan["actions"]
 
     def records() -> Iterator[dict]:
-        for task_id, payload in job.tasks(actions_id):
-            result = _result(run, task_id)
+        for task_id, payload, stored in job.tasks_with_results(actions_id, run):
+            result = _result(stored)
             obj = payload.get("object")
             yield {
                 "image_id": int(payload["image"].get("coco_image_id") or 0),
@@ -173,8 +186,8 @@ def _write_cocoa(job: _Job, plan: dict) -> tuple[dict, list[int]]:
         if plan["interactions"] is None:
             return
         stage1_id, stage1 = plan["interactions"]
-        for task_id, payload in job.tasks(stage1_id):
-            result = _result(stage1, task_id)
+        for task_id, payload, stored in job.tasks_with_results(stage1_id, stage1):
+            result = _result(stored)
             if result is None:
                 continue
             yield {
@@ -209,9 +222,9 @@ def _write_lsp_relative(job: _Job, plan: dict):
         joint_names = first[1]["keypoint_names"] if first is not None else joint_names
 
     def task_records() -> Iterator[dict]:
-        for task_id, payload in job.tasks(job.project.id):
+        for task_id, payload, stored in job.tasks_with_results(job.project.id, run):
             im_file = _lsp_im_file(payload, build)
-            result = _result(run, task_id)
+            result = _result(stored)
             ann = None
             if result is not None:
                 kp0, kp1 = payload["pair"]
@@ -256,8 +269,8 @@ def _write_co_lsp(job: _Job, plan: dict):
     meta_poses = build.state["meta"]["poses"] if build else []
 
     def annotations() -> Iterator[dict]:
-        for n, (task_id, payload) in enumerate(job.tasks(job.project.id), start=1):
-            result = _result(run, task_id)
+        for n, (task_id, payload, stored) in enumerate(job.tasks_with_results(job.project.id, run), start=1):
+            result = _result(stored)
             if result is None:
                 continue
             pose = meta_poses[payload["pose_index"]] if "pose_index" in payload and meta_poses else None
@@ -293,8 +306,8 @@ def _write_cmdp(job: _Job, plan: dict):
     accuracies: list[float] = []
 
     def reorder() -> Iterator[dict]:
-        for task_id, payload in job.tasks(job.project.id):
-            result = _result(run, task_id)
+        for task_id, payload, stored in job.tasks_with_results(job.project.id, run):
+            result = _result(stored)
             if result is None:
                 continue
             sid = payload["subject_id"]
@@ -355,11 +368,11 @@ def _write_coco_keypoints(job: _Job, plan: dict):
                                              "height": image["height"]})
     del image_of_url
     persons, stopping = [], []
-    for task_id, payload in job.tasks(project.id):
-        result = _result(run, task_id)
+    for task_id, payload, stored in job.tasks_with_results(project.id, run):
+        result = _result(stored)
         if result is None:
             continue
-        override = run.results[str(task_id)].get("override") or {}
+        override = stored.get("override") or {}
         risk = result.get("risk")
         if "keypoints" in override and "risk" not in override:
             risk = None  # the crowd's risk says nothing about the author's points
@@ -480,7 +493,7 @@ def _write(session: Session, reader: Session, project: Project, export: Export, 
                progress=progress)
     counts, project_ids = WRITERS[export.format](job, plan)
     counts.update(exports.write_votes(progress.counted(_votes_for(reader, project_ids, kind_of)), out))
-    corrections = _overrides(run)
+    corrections = results_store.overrides(reader, run.id)
     if corrections:
         counts["author_corrections"] = len(corrections)
     params = {**run.params, "consolidation_id": run.id}

@@ -25,6 +25,7 @@ import consolidation as cons  # noqa: E402
 from annotation_tasks import get_kind  # noqa: E402
 from app.models import Answer, Assignment, Consolidation, GoldAnswer, Project, Task  # noqa: E402
 from app.services import projects as project_svc  # noqa: E402
+from app.services import results as results_store  # noqa: E402
 from app.services.consolidate import Votes, counted_votes  # noqa: E402
 
 PACE_WINDOW = timedelta(hours=1)
@@ -347,7 +348,8 @@ def _plot_risk(session, project, votes) -> Figure:
     fig = _figure()
     ax = _axes(fig, "Risk of the consolidated label", "risk", "tasks")
     run = latest_consolidation(session, project.id)
-    risks = [float(r["risk"]) for r in (run.results.values() if run else []) if r.get("risk") is not None]
+    risks = [float(r["risk"]) for _, r in (results_store.iterate(session, run.id) if run else [])
+             if r.get("risk") is not None]
     if not risks:
         _empty(ax, "no consolidation with risks yet")
         return fig

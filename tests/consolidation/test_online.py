@@ -116,3 +116,58 @@ def test_replay_saves_votes_without_losing_accuracy(load_crowd):
     assert result.online_accuracy > result.mv_accuracy
     capped = replay(t, w, y, truth, min_risk=0.0, max_votes=3, seed=0)
     assert capped.votes_used.max() == 3
+
+
+_FITTED = ("tasks_", "workers_", "labels_", "proba_", "risk_", "n_votes_", "finished_", "skills_", "soft_counts_")
+
+
+def _fitted(model) -> list[tuple]:
+    return [(k, np.asarray(getattr(model, k)).dtype.str, np.asarray(getattr(model, k)).tobytes()) for k in _FITTED]
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10_000), sorted_tasks=st.booleans(), split=st.floats(0.1, 0.9))
+def test_int32_codes_give_the_fit_of_intp_codes_bit_for_bit(seed, sorted_tasks, split):
+    """The model keeps its vote codes as int32 (half the bytes a vote): every fitted array, after
+    a fit or after partial fits, is the one intp codes give, bit for bit."""
+    import consolidation.online as online
+
+    t, w, y, _, _ = make_crowd(n_tasks=60, n_workers=9, votes_per_task=4, n_classes=2, seed=seed)
+    if sorted_tasks:  # the vote matrix's other path (tasks already in order)
+        order = np.argsort(t, kind="stable")
+        t, w, y = t[order], w[order], y[order]
+    cut = max(1, int(len(t) * split))
+
+    def fits():
+        full = OnlineBinary().fit(t, w, y)
+        parts = OnlineBinary().partial_fit(t[:cut], w[:cut], y[:cut]).partial_fit(t[cut:], w[cut:], y[cut:])
+        multi = OnlineMulticlass().fit(t, w, np.array(["no", "yes"])[y])
+        assert {full._t.dtype, parts._w.dtype, multi._y.dtype} == {np.dtype(online._code_dtype(0))}
+        return _fitted(full) + _fitted(parts) + _fitted(multi)
+
+    narrow = fits()
+    original = online._code_dtype
+    online._code_dtype = lambda n: np.intp
+    try:
+        wide = fits()
+    finally:
+        online._code_dtype = original
+    assert narrow == wide
+
+
+def test_partial_fits_keep_int32_codes_and_count_every_vote():
+    t, w, y, _, _ = make_crowd(n_tasks=30, n_workers=5, votes_per_task=3, n_classes=2, seed=3)
+    model = OnlineBinary().partial_fit(t[:40], w[:40], y[:40]).partial_fit(t[40:], w[40:], y[40:])
+    assert model._t.dtype == model._w.dtype == model._y.dtype == np.int32
+    assert len(model._t) == len(t) and int(model.n_votes_.sum()) == len(t)
+    assert model.worker_record(w[0])["n_votes"] == int(np.count_nonzero(w == w[0]))
+
+
+@given(st.lists(st.integers(0, 50), max_size=300), st.integers(0, 60), st.sampled_from([np.int32, np.int64, np.uint16]))
+def test_chunked_bincount_equals_numpy_bincount(values, minlength, dtype):
+    from consolidation.dawid_skene import bincount
+
+    codes = np.array(values, dtype=dtype)
+    expected = np.bincount(codes, minlength=minlength)
+    got = bincount(codes, minlength=minlength, chunk=7)
+    assert got.dtype == expected.dtype and got.tolist() == expected.tolist()

@@ -1,0 +1,285 @@
+"""Per-task consolidation results are rows of `consolidation_results` (app/services/results.py):
+they round-trip, a run stores what `compute` makes, the migration moves the old blobs into rows (and
+back), and the export reads them a batch at a time with the same bytes as in one batch."""
+from __future__ import annotations
+
+import itertools
+import json
+from datetime import datetime, timedelta, timezone
+from pathlib import Path
+
+import pytest
+import sqlalchemy as sa
+from alembic import command
+from alembic.autogenerate import compare_metadata
+from alembic.runtime.migration import MigrationContext
+from sqlalchemy import insert
+
+from app.db import make_engine, make_sessionmaker
+from app.migrate import alembic_config, upgrade_to_head
+from app.models import Answer, Assignment, Base, Consolidation, Export, Project, Task, Worker
+from app.services import consolidate, exporting
+from app.services import results as results_store
+
+T0 = datetime(2026, 1, 5, 9, 0, 0, tzinfo=timezone.utc)
+N_TASKS, VOTES_PER_TASK, N_JOINTS = 23, 3, 14
+
+
+def _seed(engine, n_tasks: int = N_TASKS) -> None:
+    """A pairwise_depth project: task ids 1..n_tasks, 3 votes each (tasks 1 and 2 have none)."""
+    pairs = list(itertools.combinations(range(N_JOINTS), 2))
+    with engine.begin() as conn:
+        conn.execute(insert(Project).values(id=1, name="depth", kind="pairwise_depth", redundancy=VOTES_PER_TASK,
+                                            lease_seconds=900, adaptive=None, instructions="", config={},
+                                            status="active", created_at=T0))
+        conn.execute(insert(Worker), [dict(id=w + 1, source="local", external_id=f"w{w}", blocked=False,
+                                           flagged=False, skill={}, created_at=T0) for w in range(VOTES_PER_TASK)])
+        conn.execute(insert(Task), [dict(
+            id=t + 1, project_id=1, external_id=f"im{t // 4:03d}_{t}", status="complete",
+            required_answers=VOTES_PER_TASK, answers_count=VOTES_PER_TASK, is_gold=False, created_at=T0,
+            payload={"image": {"url": f"images/im{t // 4:03d}.jpg", "width": 300, "height": 300},
+                     "keypoints": [[float(3 * k + t % 7), float(5 * k)] for k in range(N_JOINTS)],
+                     "keypoint_names": [f"j{k}" for k in range(N_JOINTS)], "pair": list(pairs[(t * 5) % len(pairs)]),
+                     "visibility": [2] * N_JOINTS}) for t in range(n_tasks)])
+        # Tasks answered in a scrambled order, so the model's task order is not the task-id order.
+        order = sorted(range(2, n_tasks), key=lambda t: (t * 7) % n_tasks)
+        rows = [(t + 1, w + 1, v) for v, (w, t) in enumerate(itertools.product(range(VOTES_PER_TASK), order))]
+        conn.execute(insert(Assignment), [dict(
+            id=f"{v:032x}", project_id=1, task_id=t, worker_id=w, status="submitted", submit_token_hash=f"{v:064x}",
+            leased_at=T0 + timedelta(seconds=v), expires_at=T0 + timedelta(hours=1),
+            submitted_at=T0 + timedelta(seconds=v + 3)) for t, w, v in rows])
+        conn.execute(insert(Answer), [dict(
+            assignment_id=f"{v:032x}", project_id=1, task_id=t, worker_id=w, answer={"closer": (t * w) % 2},
+            client_submission_id=None, started_at=T0 + timedelta(seconds=v), submitted_at=T0 + timedelta(seconds=v + 3),
+            active_ms=2500, flagged_fast=False) for t, w, v in rows])
+
+
+@pytest.fixture
+def engine(tmp_path):
+    url = f"sqlite:///{tmp_path / 'db.sqlite'}"
+    upgrade_to_head(url)
+    engine = make_engine(url)
+    _seed(engine)
+    yield engine
+    engine.dispose()
+
+
+def _run(session, method: str = "online") -> Consolidation:
+    run = consolidate.run_now(session, session.get(Project, 1), method, None, T0)
+    session.commit()
+    return run
+
+
+@pytest.mark.parametrize("method", ["online", "mv", "ds"])
+def test_a_run_stores_one_row_per_task_with_what_compute_makes(engine, method):
+    make_session = make_sessionmaker(engine)
+    with make_session() as session:
+        _, computed, _ = consolidate.compute(session, session.get(Project, 1), method, None)
+        run = _run(session, method)
+        run_id = run.id
+    assert len(computed) == N_TASKS - 2
+    if method == "online":  # the model's own order (first vote), not the task ids'
+        assert list(computed) != sorted(computed)
+    with make_session() as session:
+        stored = list(results_store.iterate(session, run_id))
+        assert [t for t, _ in stored] == sorted(computed)  # task-id order
+        # Through JSON (as the blob was), record for record, keys in the same order.
+        assert [json.dumps(r) for _, r in stored] == [json.dumps(computed[t]) for t in sorted(computed)]
+        assert results_store.count(session, run_id) == N_TASKS - 2
+        assert session.scalar(sa.select(sa.func.count()).select_from(Consolidation)) == 1
+
+
+def test_results_round_trip_write_read_iterate_in_batches_and_override(engine):
+    make_session = make_sessionmaker(engine)
+    records = {t: {"label": t % 2, "confidence": 0.5 + t / 100, "nested": {"k": [t, "é"]}}
+               for t in range(1, N_TASKS + 1)}
+    with make_session() as session:
+        run = Consolidation(project_id=1, method="mv", params={}, status="done", worker_skills={}, created_at=T0)
+        session.add(run)
+        session.flush()
+        other = Consolidation(project_id=1, method="mv", params={}, status="done", worker_skills={}, created_at=T0)
+        session.add(other)
+        session.flush()
+        # Out of order and in batches smaller than the whole (the generator is consumed once).
+        written = results_store.write(session, run.id, ((t, records[t]) for t in sorted(records, reverse=True)),
+                                      batch=4)
+        results_store.write(session, other.id, [(5, {"label": 9})])
+        session.commit()
+        run_id, other_id = run.id, other.id
+    assert written == N_TASKS
+    with make_session() as session:
+        assert results_store.get(session, run_id, 7) == records[7]
+        assert results_store.get(session, run_id, N_TASKS + 1) is None
+        assert results_store.get(session, other_id, 5) == {"label": 9}
+        for batch in (1, 2, 5, N_TASKS - 1, N_TASKS, N_TASKS + 1):
+            chunks = list(results_store.batches(session, run_id, batch=batch))
+            assert all(len(c) <= batch for c in chunks)
+            assert [r for c in chunks for r in c] == sorted(records.items())
+            assert list(results_store.iterate(session, run_id, batch=batch)) == sorted(records.items())
+        assert results_store.between(session, run_id, 4, 9) == {t: records[t] for t in range(4, 10)}
+        assert results_store.between(session, other_id, 1, 4) == {}
+        assert list(results_store.as_dict(session, run_id).items()) == [(str(t), records[t]) for t in sorted(records)]
+        assert results_store.counts(session, [run_id, other_id, 999]) == {run_id: N_TASKS, other_id: 1, 999: 0}
+        assert results_store.overrides(session, run_id) == {}
+
+        # The API's correction: the fields it replaces, and a note; a second one keeps the note.
+        assert results_store.set_override(session, run_id, 8, {"label": 1}, note="seen") == \
+            {**records[8], "override": {"label": 1}, "override_note": "seen"}
+        results_store.set_override(session, run_id, 3, {"label": 0})
+        assert results_store.set_override(session, run_id, 8, {"label": 0}) == \
+            {**records[8], "override": {"label": 0}, "override_note": "seen"}
+        # The console's: replaces the previous correction's fields, says who made it.
+        assert results_store.set_override(session, run_id, 3, {"label": 1}, by="admin", fresh=True) == \
+            {**records[3], "override": {"label": 1}, "override_by": "admin"}
+        assert results_store.set_override(session, run_id, N_TASKS + 5, {"label": 1}) is None
+        session.commit()
+    with make_session() as session:
+        assert results_store.overrides(session, run_id) == {"3": {"label": 1}, "8": {"label": 0}}
+        assert results_store.effective(results_store.get(session, run_id, 8)) == \
+            {**records[8], "label": 0, "override": {"label": 0}, "override_note": "seen"}
+        assert results_store.clear_override(session, run_id, 8) == records[8]
+        assert results_store.clear_override(session, run_id, N_TASKS + 5) is None
+        session.commit()
+    with make_session() as session:
+        assert results_store.overrides(session, run_id) == {"3": {"label": 1}}
+        assert results_store.get(session, run_id, 8) == records[8]
+        assert results_store.get(session, other_id, 5) == {"label": 9}  # another run's rows untouched
+
+
+def _export(make_session, root: Path, consolidation_id: int) -> Export:
+    with make_session() as session:
+        export_id = exporting.start(session, session.get(Project, 1), "lsp_relative", consolidation_id, T0).id
+    exporting.execute(make_session, export_id, root)
+    with make_session() as session:
+        export = session.get(Export, export_id)
+    assert export.status == "done", export.error
+    return export
+
+
+def test_the_export_reads_results_a_task_batch_at_a_time_with_the_bytes_of_one_batch(engine, tmp_path, monkeypatch):
+    make_session = make_sessionmaker(engine)
+    with make_session() as session:
+        run = _run(session)
+        results_store.set_override(session, run.id, 6, {"label": 1, "prob": 0.75}, note="author")
+        session.commit()
+        run_id = run.id
+    whole = _export(make_session, tmp_path / "whole", run_id)  # 23 tasks: one batch of 2,000
+
+    reads: list[tuple] = []
+
+    @sa.event.listens_for(engine, "before_cursor_execute")
+    def _watch(conn, cursor, statement, parameters, context, executemany):
+        if statement.lstrip().startswith("SELECT") and "FROM consolidation_results" in statement:
+            reads.append(parameters)
+
+    monkeypatch.setattr(exporting, "TASK_BATCH", 5)
+    batched = _export(make_session, tmp_path / "batched", run_id)
+    sa.event.remove(engine, "before_cursor_execute", _watch)
+    # One range read per batch of 5 tasks (23 tasks: 5 batches), plus the corrections' read.
+    assert len(reads) == 5 + 1
+    for name in ("lsp_relative.json", "votes.jsonl", "votes.csv"):
+        assert (Path(batched.path) / name).read_bytes() == (Path(whole.path) / name).read_bytes()
+    assert batched.manifest["consolidation"] == whole.manifest["consolidation"]
+    assert whole.manifest["consolidation"]["params"]["author_corrections"] == {"6": {"label": 1, "prob": 0.75}}
+    assert batched.manifest["counts"] == whole.manifest["counts"]
+    data = json.loads((Path(whole.path) / "lsp_relative.json").read_text())
+    anns = [a for image in data["images"] for a in image["anns"]]
+    assert len(anns) == N_TASKS - 2 and {0.75} <= {a["prob"] for a in anns}
+
+
+# -- the migration ----------------------------------------------------------------------------------
+
+def _old_blobs() -> dict[int, dict]:
+    return {
+        1: {"3": {"label": 1, "confidence": 0.9, "prob": 0.9}, "1": {"label": 0, "confidence": 0.6, "prob": 0.4},
+            "12": {"label": 1, "override": {"label": 0}, "override_note": "author", "override_by": "admin"}},
+        2: {},  # a pending or failed run
+        3: {str(t): {"angle_avg": t / 3, "n_votes": t, "unicode": "ü"} for t in range(1, 13)},
+    }
+
+
+def _seed_old(conn) -> None:
+    """What a 0002 database holds: runs with their results in the `consolidations.results` blob."""
+    conn.execute(sa.text("INSERT INTO projects (id, name, kind, redundancy, lease_seconds, instructions, config, "
+                         "status, created_at) VALUES (1, 'p', 'pairwise_depth', 3, 900, '', '{}', 'active', "
+                         ":at)"), {"at": T0.replace(tzinfo=None)})
+    conn.execute(sa.text("INSERT INTO tasks (id, project_id, payload, status, required_answers, answers_count, "
+                         "is_gold, created_at) VALUES (:id, 1, '{}', 'open', 3, 0, false, :at)"),
+                 [{"id": t, "at": T0.replace(tzinfo=None)} for t in range(1, 13)])
+    for run_id, blob in _old_blobs().items():
+        conn.execute(sa.text("INSERT INTO consolidations (id, project_id, method, params, status, results, "
+                             "worker_skills, created_at) VALUES (:id, 1, 'mv', '{}', 'done', :results, '{}', :at)"),
+                     {"id": run_id, "results": json.dumps(blob), "at": T0.replace(tzinfo=None)})
+    # An export that points at a run: the column's removal must not trip that foreign key.
+    conn.execute(sa.text("INSERT INTO exports (id, project_id, consolidation_id, format, version, status, progress, "
+                         "manifest, created_at) VALUES (1, 1, 1, 'lsp_relative', 1, 'done', 1.0, '{}', :at)"),
+                 {"at": T0.replace(tzinfo=None)})
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def empty_database_url(request, tmp_path):
+    """An empty database (no migration run) of each kind."""
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path / 'old.db'}"
+        return
+    import uuid
+
+    from conftest import _pg_admin_engine, drop_postgres_database, postgres_base_url
+
+    base = postgres_base_url()
+    name = f"m_{uuid.uuid4().hex[:12]}"
+    admin = _pg_admin_engine(base)
+    with admin.connect() as conn:
+        conn.exec_driver_sql(f"CREATE DATABASE {name}")
+    admin.dispose()
+    url = sa.engine.make_url(base).set(database=name).render_as_string(hide_password=False)
+    yield url
+    drop_postgres_database(url)
+
+
+def _blob_columns(engine) -> list[str]:
+    return [c["name"] for c in sa.inspect(engine).get_columns("consolidations")]
+
+
+def test_the_migration_moves_result_blobs_into_rows_and_back(empty_database_url):
+    url = empty_database_url
+    cfg = alembic_config(url)
+    command.upgrade(cfg, "0002")
+    engine = make_engine(url)
+    try:
+        with engine.begin() as conn:
+            _seed_old(conn)
+        command.upgrade(cfg, "0003")
+        assert "results" not in _blob_columns(engine)
+        with engine.connect() as conn:
+            rows = conn.execute(sa.text("SELECT consolidation_id, task_id, result, overridden FROM "
+                                        "consolidation_results ORDER BY consolidation_id, task_id")).all()
+        decode = (lambda v: json.loads(v) if isinstance(v, str) else v)
+        moved: dict[int, dict] = {}
+        for run_id, task_id, result, overridden in rows:
+            moved.setdefault(run_id, {})[str(task_id)] = decode(result)
+            assert bool(overridden) == ("override" in decode(result))
+        blobs = _old_blobs()
+        assert moved == {k: v for k, v in blobs.items() if v}
+        with make_sessionmaker(engine)() as session:  # what the app reads of them
+            assert results_store.as_dict(session, 1) == blobs[1]
+            assert results_store.as_dict(session, 2) == {}
+            assert results_store.overrides(session, 1) == {"12": {"label": 0}}
+            assert [t for t, _ in results_store.iterate(session, 3, batch=5)] == list(range(1, 13))
+
+        with engine.connect() as conn:  # the models and the migrated schema agree on these tables
+            diffs = compare_metadata(MigrationContext.configure(conn), Base.metadata)
+        assert [d for d in diffs if "consolidation" in repr(d)] == []
+
+        command.downgrade(cfg, "0002")
+        assert "results" in _blob_columns(engine)
+        assert "consolidation_results" not in sa.inspect(engine).get_table_names()
+        with engine.connect() as conn:
+            restored = {run_id: decode(blob) for run_id, blob in
+                        conn.execute(sa.text("SELECT id, results FROM consolidations ORDER BY id"))}
+        assert restored == blobs
+        command.upgrade(cfg, "head")  # and up again
+        with make_sessionmaker(engine)() as session:
+            assert results_store.as_dict(session, 3) == blobs[3]
+    finally:
+        engine.dispose()
