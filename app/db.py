@@ -15,6 +15,13 @@ SQLITE_BUSY_TIMEOUT_MS = 60_000
 _WRITE_LOCK_KEY = "crowdset_write_lock"
 _FLOCK_KEY = "crowdset_flock_held"
 _FLOCK_FD_KEY = "crowdset_flock_fd"
+# Execution option: False makes a write transaction raise WriteLockBusy at BEGIN instead of waiting for
+# the write lock (the event loop must never wait for it).
+WAIT_FOR_WRITE_LOCK = "crowdset_wait_for_write_lock"
+
+
+class WriteLockBusy(Exception):
+    """Another thread or process holds SQLite's write lock (raised only when asked not to wait)."""
 
 
 def make_engine(database_url: str, **kwargs) -> Engine:
@@ -68,24 +75,32 @@ def _configure_sqlite(engine: Engine, path: str | None) -> None:
                 fcntl.flock(fd, fcntl.LOCK_UN)
             write_lock.release()
 
-    def take_file_lock(info: dict) -> None:
+    def take_file_lock(info: dict, wait: bool) -> None:
         fd = info.get(_FLOCK_FD_KEY)
         if fd is None:
             fd = info[_FLOCK_FD_KEY] = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
-        fcntl.flock(fd, fcntl.LOCK_EX)  # blocks without the GIL
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)  # waits without the GIL
+        except BlockingIOError:
+            raise WriteLockBusy("another process is writing") from None
         info[_FLOCK_KEY] = fd
 
     @event.listens_for(engine, "begin")
     def _on_begin(conn):
-        mode = conn.get_execution_options().get("sqlite_begin", "IMMEDIATE")
+        options = conn.get_execution_options()
+        mode = options.get("sqlite_begin", "IMMEDIATE")
         info = conn.connection.info
         if mode == "IMMEDIATE" and not info.get(_WRITE_LOCK_KEY):
-            if not write_lock.acquire(timeout=SQLITE_BUSY_TIMEOUT_MS / 1000):
+            wait = options.get(WAIT_FOR_WRITE_LOCK, True)
+            if not wait:
+                if not write_lock.acquire(blocking=False):
+                    raise WriteLockBusy("another thread is writing")
+            elif not write_lock.acquire(timeout=SQLITE_BUSY_TIMEOUT_MS / 1000):
                 raise TimeoutError("the database is busy: no write slot within the busy timeout")
             info[_WRITE_LOCK_KEY] = True
             if lock_path is not None:
                 try:
-                    take_file_lock(info)
+                    take_file_lock(info, wait)
                 except BaseException:
                     release(info)
                     raise

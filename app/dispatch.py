@@ -1,5 +1,16 @@
-"""Group commit for the worker routes: leases and answers queue here, and one thread per process runs
-them many to a transaction, then wakes the event loop once per batch.
+"""Group commit for the worker routes: leases and answers queue here and run many to a transaction.
+
+On SQLite a batch runs on the event loop itself, once per turn of the loop (everything the requests
+parsed in that turn queued), when the write lock is free: a SQLite statement is a few microseconds of
+C, and handing it to a thread cost more than the work, since every statement gives up the GIL and
+the thread then waits for the loop to give it back (batches of 64 took 12 ms at the median and up to
+110 ms on a thread; measured, docs/benchmarks.md). What the loop must not do goes to a database
+thread instead: a batch whose operation needs the ORM (adaptive redundancy, gold, a build's next
+stage: `NeedsThread`), any batch that failed, and one whose write lock another process or thread
+has held for longer than `lock_poll_limit` (until then the loop tries the lock again every
+millisecond, without waiting for it, and the batch grows meanwhile).
+On PostgreSQL every batch runs on a thread (a statement is a round trip), one per process and more
+on demand, and wakes the event loop once per batch.
 
 Why: per request, a transaction of its own cost a commit (on PostgreSQL an fsync), a thread hop there
 and back, and, on SQLite, a turn on the write lock; under 64 annotators those, not the SQL, set the
@@ -22,11 +33,12 @@ from typing import Any, Callable
 
 from sqlalchemy import Engine
 
-from app.db import WalCheckpointer, is_sqlite
+from app.db import WAIT_FOR_WRITE_LOCK, WalCheckpointer, WriteLockBusy, is_sqlite
 from app.services.errors import Conflict, ServiceError
 from app.services.scheduling import RetryLater, WorkerTx
 
 POSTGRES_THREADS = 4
+LOCK_POLL_SECONDS = 0.001  # how soon the loop tries a busy SQLite write lock again
 MAX_RETRIES = 200  # RetryLater rounds of one lease, a few ms apart (about 2 s in all)
 
 
@@ -50,8 +62,15 @@ class WorkerDispatcher:
     after `idle_seconds` without work; a thread holds a database connection only while it runs a batch."""
 
     def __init__(self, engine: Engine, *, max_batch: int = 64, threads: int | None = None,
-                 idle_seconds: float = 5.0):
+                 idle_seconds: float = 5.0, on_loop: bool | None = None, lock_poll_limit: float = 1.0):
         self._engine = engine
+        self._lock_poll_limit = lock_poll_limit  # a lock busy longer than this: the batch waits on a thread
+        self._busy_since: float | None = None
+        # SQLite only: a PostgreSQL statement is a round trip, which the event loop must not wait for.
+        self._on_loop = is_sqlite(engine) if on_loop is None else on_loop and is_sqlite(engine)
+        self._loop_queue: deque[_Call] = deque()
+        self._drain_scheduled = False
+        self._loop_conn = None  # the connection the loop's batches use, opened on first use
         self._max_batch = max_batch
         self._max_threads = threads or (1 if is_sqlite(engine) else POSTGRES_THREADS)
         self._idle_seconds = idle_seconds
@@ -64,14 +83,25 @@ class WorkerDispatcher:
         self.batches = 0  # counters for benchmarks and tests
         self.calls = 0
         self.retries = 0
+        self.loop_batches = 0  # of `batches`, those run on the event loop
+        self.handed_off = 0  # loop batches that went to a thread instead
 
     async def call(self, operation: Callable[..., Any], *args) -> Any:
         loop = asyncio.get_running_loop()
         item = _Call(operation, args, loop, loop.create_future())
-        with self._wake:
-            self._queue.append(item)
-            self._dispatch()
+        if self._on_loop:
+            self._loop_queue.append(item)
+            if not self._drain_scheduled:
+                self._drain_scheduled = True
+                loop.call_soon(self._drain_on_loop)
+        else:
+            self._enqueue([item])
         return await item.future
+
+    def _enqueue(self, items: list[_Call]) -> None:
+        with self._wake:
+            self._queue.extend(items)
+            self._dispatch()
 
     def _dispatch(self) -> None:
         """Wake an idle thread for what is queued, or start one (the caller holds `_wake`)."""
@@ -88,6 +118,9 @@ class WorkerDispatcher:
 
     def close(self, timeout: float = 10.0) -> None:
         """Finish what is queued and stop the threads (at shutdown); a later call starts them again."""
+        if self._loop_queue:
+            self._enqueue([self._loop_queue.popleft() for _ in range(len(self._loop_queue))])
+        self._close_loop_connection()
         with self._wake:
             self._closing = True
             self._wake.notify_all()
@@ -96,6 +129,82 @@ class WorkerDispatcher:
             thread.join(timeout)
         with self._wake:
             self._closing = False
+
+    # ------------------------------------------------------------------ on the event loop ---------
+    def _drain_on_loop(self) -> None:
+        """One batch of what is queued, in a transaction on the loop's thread; a thread's, if it cannot."""
+        self._drain_scheduled = False
+        batch = [self._loop_queue.popleft() for _ in range(min(self._max_batch, len(self._loop_queue)))]
+        if not batch:
+            return
+        loop = asyncio.get_running_loop()
+        ran = self._run_on_loop(batch)
+        if ran is _BUSY and time.monotonic() - self._busy_since < self._lock_poll_limit:
+            # Another process or thread is writing: try again in a moment, with what queues meanwhile.
+            self._loop_queue.extendleft(reversed(batch))
+            self._drain_scheduled = True
+            loop.call_later(LOCK_POLL_SECONDS, self._drain_on_loop)
+            return
+        if ran is _DONE:
+            self.loop_batches += 1
+            retry = [item for item in batch if item.outcome is _RETRY]
+            _resolve([item for item in batch if item.outcome is not _RETRY])
+            if retry:
+                self._enqueue(retry)  # a thread runs them again once their `not_before` has passed
+        else:  # needs a thread: an operation wants the ORM, something failed, or the lock stays busy
+            self._busy_since = None
+            self.handed_off += 1
+            for item in batch:
+                item.outcome, item.failed = None, False
+            self._enqueue(batch)
+        if self._loop_queue:  # more than a batch was queued: the rest in the next turn, after the loop's I/O
+            self._drain_scheduled = True
+            loop.call_soon(self._drain_on_loop)
+
+    def _run_on_loop(self, batch: list[_Call]):
+        """_DONE when the batch ran and committed; else nothing of it was stored, and _BUSY means the write
+        lock was taken, _THREAD that it must run on a thread (which also applies the failure rules)."""
+        conn = None
+        try:
+            conn = self._loop_connection()
+            with conn.begin():
+                tx = WorkerTx(conn, orm=False)
+                for item in batch:
+                    self._run_one(tx, item)
+        except WriteLockBusy:
+            if self._busy_since is None:
+                self._busy_since = time.monotonic()
+            return _BUSY
+        except Exception:
+            if conn is not None and (conn.invalidated or conn.in_transaction()):
+                self._close_loop_connection()  # not rolled back cleanly: the next batch opens a fresh one
+            return _THREAD
+        self._busy_since = None
+        self.batches += 1
+        self.calls += len(batch)
+        if self._checkpointer is not None:
+            self._checkpointer.request()
+        return _DONE
+
+    def _loop_connection(self):
+        if self._loop_conn is None:
+            conn = self._engine.connect().execution_options(**{WAIT_FOR_WRITE_LOCK: False})
+            # No WAL checkpoint inside its commits (the checkpointer thread runs them).
+            conn.connection.driver_connection.execute("PRAGMA wal_autocheckpoint=0")
+            self._loop_conn = conn
+        return self._loop_conn
+
+    def _close_loop_connection(self) -> None:
+        conn, self._loop_conn = self._loop_conn, None
+        if conn is None:
+            return
+        try:
+            if not conn.invalidated:
+                conn.connection.driver_connection.execute("PRAGMA wal_autocheckpoint=1000")  # for the pool's other users
+        except Exception:
+            conn.invalidate()
+        finally:
+            conn.close()
 
     # ------------------------------------------------------------------ the threads ----------------
     def _serve(self) -> None:
@@ -186,6 +295,7 @@ class WorkerDispatcher:
 
 
 _RETRY = object()
+_DONE, _BUSY, _THREAD = object(), object(), object()
 
 
 def _resolve(calls: list[_Call]) -> None:

@@ -67,6 +67,11 @@ class RetryLater(Exception):
     """Every free slot is locked by other transactions in flight: lease again once they commit."""
 
 
+class NeedsThread(Exception):
+    """The operation needs the ORM (adaptive redundancy, gold, a build's next stage), which a
+    transaction run on the event loop does not offer: run it again on a database thread."""
+
+
 # ------------------------------------------------------------------------ the hot path's SQL -------
 # The two hot paths run as fixed SQL on the DBAPI cursor of the transaction's connection: at thousands
 # of requests per second SQLAlchemy's per-statement machinery (about 0.1 ms) costs more than SQLite's
@@ -197,8 +202,9 @@ class WorkerTx:
     """An open transaction for lease and answer work: the DBAPI cursor for the hot path, a Session for
     the rare paths that need the ORM (adaptive redundancy, gold checks, a build's next stage)."""
 
-    def __init__(self, connection: Connection, session: Session | None = None):
+    def __init__(self, connection: Connection, session: Session | None = None, *, orm: bool = True):
         self.connection = connection
+        self.orm = orm
         self.postgres = connection.dialect.name == "postgresql"
         self.dialect = _DIALECTS[self.postgres]
         self.cursor = connection.connection.driver_connection.cursor()
@@ -214,6 +220,8 @@ class WorkerTx:
 
     def session(self) -> Session:
         """An ORM session on this transaction. Call `settle()` when done with it."""
+        if not self.orm:
+            raise NeedsThread()
         if self._session is None:
             # Its commit releases a savepoint; it never commits the transaction itself.
             self._session = Session(bind=self.connection, join_transaction_mode="create_savepoint",

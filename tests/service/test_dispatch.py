@@ -3,6 +3,8 @@ failure, and the fast path answering exactly as the FastAPI routes do."""
 from __future__ import annotations
 
 import asyncio
+import threading
+import time
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 
@@ -59,8 +61,9 @@ def _notes(engine) -> dict[int, str]:
         return dict(conn.execute(sa.text("SELECT id, text FROM notes")).all())
 
 
-def test_one_failing_operation_loses_nothing_of_the_others(notes_engine):
-    dispatcher = WorkerDispatcher(notes_engine, max_batch=64)
+@pytest.mark.parametrize("on_loop", [True, False], ids=["on the loop", "on a thread"])
+def test_one_failing_operation_loses_nothing_of_the_others(notes_engine, on_loop):
+    dispatcher = WorkerDispatcher(notes_engine, max_batch=64, on_loop=on_loop)
     calls = [(_insert, i, f"n{i}") for i in range(30)]
     calls.insert(10, (_insert_then_crash, 100))
     calls.insert(20, (_insert_then_conflict, 200))
@@ -102,6 +105,72 @@ def test_retry_later_runs_again_after_the_batch_commits(notes_engine):
     assert _gather(dispatcher, [(busy_twice, 1), (_insert, 2, "y")]) == [1, 2]
     dispatcher.close()
     assert attempts[1] == 3 and _notes(notes_engine) == {1: "third time", 2: "y"}
+
+
+@pytest.fixture
+def sqlite_notes(tmp_path):
+    url = f"sqlite:///{tmp_path / 'notes.db'}"
+    engine = make_engine(url)
+    with engine.begin() as conn:
+        conn.exec_driver_sql("CREATE TABLE notes (id INTEGER PRIMARY KEY, text VARCHAR(20) NOT NULL)")
+    yield engine, url
+    engine.dispose()
+
+
+def _needs_orm(tx, note_id: int):
+    tx.session()  # what adaptive redundancy, gold checks and a build's next stage do
+    return _insert(tx, note_id, "orm")
+
+
+def test_sqlite_batches_run_on_the_event_loop_and_orm_work_goes_to_a_thread(sqlite_notes):
+    engine, _ = sqlite_notes
+    dispatcher = WorkerDispatcher(engine)
+    assert _gather(dispatcher, [(_insert, i, "x") for i in range(20)]) == list(range(20))
+    assert (dispatcher.loop_batches, dispatcher.handed_off, dispatcher.running) == (1, 0, 0)  # no thread at all
+
+    # One operation needs the ORM: its batch is rolled back and runs again, whole, on a thread.
+    calls = [(_insert, i, "y") for i in range(20, 30)] + [(_needs_orm, 100)] + [(_insert, 30, "y")]
+    assert _gather(dispatcher, calls) == list(range(20, 30)) + [100, 30]
+    dispatcher.close()
+    assert dispatcher.handed_off == 1 and dispatcher.loop_batches == 1
+    assert _notes(engine) == {**{i: "x" for i in range(20)}, **{i: "y" for i in range(20, 31)}, 100: "orm"}
+
+
+@pytest.mark.parametrize("poll_limit, on_loop", [(5.0, True), (0.02, False)],
+                         ids=["lock freed soon: the loop takes it", "lock busy too long: a thread waits for it"])
+def test_a_busy_write_lock_never_blocks_the_event_loop(sqlite_notes, poll_limit, on_loop):
+    engine, url = sqlite_notes
+    other = make_engine(url)  # another process's engine: its own thread lock, the same file lock
+    dispatcher = WorkerDispatcher(engine, lock_poll_limit=poll_limit)
+    held, release = threading.Event(), threading.Event()
+
+    def hold_the_write_lock():
+        with other.begin() as conn:
+            conn.exec_driver_sql("INSERT INTO notes (id, text) VALUES (900, 'other')")
+            held.set()
+            release.wait(10)
+
+    async def scenario():
+        loop = asyncio.get_running_loop()
+        holder = loop.run_in_executor(None, hold_the_write_lock)
+        await loop.run_in_executor(None, held.wait)
+        call = asyncio.ensure_future(dispatcher.call(_insert, 1, "mine"))
+        started = time.monotonic()
+        for _ in range(10):
+            await asyncio.sleep(0.01)  # a loop blocked on the lock would not get here before `release`
+        ticking = time.monotonic() - started
+        waiting = not call.done()
+        release.set()
+        await holder
+        return ticking, waiting, await call
+
+    with ThreadPoolExecutor(1) as pool:
+        ticking, waiting, result = pool.submit(asyncio.run, scenario()).result()
+    dispatcher.close()
+    other.dispose()
+    assert ticking < 5 and waiting and result == 1
+    assert (dispatcher.loop_batches, dispatcher.handed_off) == ((1, 0) if on_loop else (0, 1))
+    assert _notes(engine) == {900: "other", 1: "mine"}
 
 
 def test_the_thread_stops_when_idle_and_starts_again(notes_engine):
