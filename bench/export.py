@@ -372,6 +372,14 @@ def service_child(n: int, out: Path, db: str, result: dict) -> dict:
 
 
 # ------------------------------------------------------------------------- parent -------------------
+def upgrade_kept_seed(db: str) -> None:
+    """A seed kept by an older version of the code: migrate its copy to the current schema."""
+    from app.migrate import upgrade_to_head
+
+    upgrade_to_head(db)
+
+
+
 def run_child(step: str, n: int, tmp: Path, db: str | None = None) -> dict:
     out = tmp / f"{step}-{n}"
     argv = [sys.executable, __file__, "--child", step, "--n", str(n), "--out", str(out)]
@@ -477,6 +485,7 @@ def main(argv: list[str] | None = None) -> int:
                         seed_copy = keep / f"{name}.db" if keep is not None else None
                         if seed_copy is not None and seed_copy.exists():
                             shutil.copyfile(seed_copy, path)
+                            upgrade_kept_seed(db)
                             seeds[(dataset, n)] = json.loads(seed_copy.with_suffix(".json").read_text())
                         else:
                             proc = subprocess.run([sys.executable, __file__, "--seed-db", dataset, "--db", db,
