@@ -379,7 +379,6 @@ def upgrade_kept_seed(db: str) -> None:
     upgrade_to_head(db)
 
 
-
 def run_child(step: str, n: int, tmp: Path, db: str | None = None) -> dict:
     out = tmp / f"{step}-{n}"
     argv = [sys.executable, __file__, "--child", step, "--n", str(n), "--out", str(out)]

@@ -8,6 +8,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 from consolidation._encoding import encode_ids
+from consolidation.ragged import Ragged
 
 
 class KofN:
@@ -63,35 +64,65 @@ class SetKofN:
 
     The fit keeps only the (task, item) pairs that occur and their counts, as arrays;
     ``counts_``, ``levels_`` and ``labels_`` are sequences that build a task's dict or tuple when
-    it is read, so a fit holds a few bytes per pair, not a dict and tuples per task.
+    it is read, so a fit holds a few bytes per pair, not a dict and tuples per task. The answers
+    may be a :class:`consolidation.ragged.Ragged` column (what the service reads them into): its
+    arrays are used as they are, with no Python list per answer or per item.
     """
 
     def __init__(self, k: int = 3):
         self.k = k
 
-    def fit(self, tasks, workers, selections: Sequence[Iterable[Any]]) -> "SetKofN":
+    def fit(self, tasks, workers, selections: Sequence[Iterable[Any]] | Ragged) -> "SetKofN":
         _check_k(self.k)
         task_ids, t = encode_ids(tasks, "tasks")
         worker_ids, w = encode_ids(workers, "workers")
-        answers = [_as_collection(s, i) for i, s in enumerate(selections)]
-        _same_length(t, w, answers)
-        n_tasks, n_answers = len(task_ids), len(answers)
+        if not isinstance(selections, Ragged):
+            selections = Ragged.from_rows([_as_collection(s, i) for i, s in enumerate(selections)])
+        _same_length(t, w, selections)
+        n_tasks, n_answers = len(task_ids), len(selections)
         n_votes = np.bincount(t, minlength=n_tasks)
-        flat_items = [item for s in answers for item in s]
-        answer_of = np.repeat(np.arange(n_answers, dtype=np.int64), np.fromiter(map(len, answers), np.int64, n_answers))
-        del answers
-        if flat_items:
-            item_ids, item_code = encode_ids(flat_items, "items")
+        values = selections.values
+        if len(values):
+            # Integer ids as the array they are; other ids as the Python values of the answers.
+            item_ids, item_code = encode_ids(values.tolist() if values.dtype == object else values, "items")
         else:
             item_ids, item_code = np.empty(0, dtype=object), np.empty(0, dtype=np.int64)
-        del flat_items
         n_items = max(1, len(item_ids))
         # Keys, not a tasks × items table: item ids are often global (COCO annotation ids), and a
-        # dense table would grow with the square of the data.
-        answer_item = np.unique(answer_of * n_items + item_code)  # an id repeated in one answer counts once
-        answer_of, item_code = answer_item // n_items, answer_item % n_items
-        pairs, pair_of, pair_count = np.unique(t[answer_of].astype(np.int64) * n_items + item_code,
-                                               return_inverse=True, return_counts=True)
+        # dense table would grow with the square of the data. One int64 key per (answer, item),
+        # sorted in place and deduplicated (np.unique's result, without its copies): an id
+        # repeated in one answer counts once.
+        answer_item = selections.row_of_values()
+        answer_item *= n_items
+        answer_item += item_code
+        del item_code
+        answer_item.sort()
+        if len(answer_item) > 1:
+            first = np.empty(len(answer_item), dtype=bool)
+            first[0] = True
+            np.not_equal(answer_item[1:], answer_item[:-1], out=first[1:])
+            answer_item = answer_item[first]
+            del first
+        answer_of, item_code = np.divmod(answer_item, n_items)
+        del answer_item
+        # The (task, item) pairs: the entries sorted by pair key, each run of one key a pair (what
+        # np.unique(..., return_inverse=True, return_counts=True) gives, without its int64 inverse
+        # and copies: each entry only needs to know whether its pair is kept).
+        pair_key = t[answer_of].astype(np.int64, copy=False)  # a new array already: t[...] copies
+        pair_key *= n_items
+        pair_key += item_code
+        del item_code
+        order = np.argsort(pair_key)
+        pair_key = pair_key[order]
+        head = np.empty(len(pair_key), dtype=bool)
+        head[:1] = True
+        np.not_equal(pair_key[1:], pair_key[:-1], out=head[1:])
+        starts = np.flatnonzero(head)
+        del head
+        pairs = pair_key[starts]
+        del pair_key
+        pair_count = np.diff(np.append(starts, len(order)))
+        del starts
         pair_task = pairs // n_items
         self.tasks_ = task_ids
         self.workers_ = worker_ids
@@ -105,9 +136,19 @@ class SetKofN:
         self.labels_ = _PerTask(n_tasks, lambda j: self._kept(j, self.k))
         # Each answer's Jaccard similarity with its task's kept set: |A ∩ K| / (|A| + |K| − |A ∩ K|).
         kept = (pair_count >= self.k) & (n_votes[pair_task] >= self.k)
-        inter = np.bincount(answer_of, kept[pair_of.reshape(-1)], n_answers)
-        union = np.bincount(answer_of, minlength=n_answers) + np.bincount(pair_task, kept, n_tasks)[t] - inter
+        entry_kept = np.empty(len(order), dtype=bool)
+        entry_kept[order] = np.repeat(kept, pair_count)
+        del order
+        inter = np.bincount(answer_of, entry_kept, n_answers)
+        del entry_kept
+        size = np.bincount(answer_of, minlength=n_answers)
+        del answer_of
+        union = np.bincount(pair_task, kept, n_tasks)[t]  # whole numbers in float64: the sums are exact
+        union += size
+        del size
+        union -= inter
         jaccard = np.divide(inter, union, out=np.ones(n_answers), where=union > 0)
+        del inter, union
         self.skills_ = np.bincount(w, jaccard, len(worker_ids)) / np.bincount(w, minlength=len(worker_ids))
         return self
 

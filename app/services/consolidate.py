@@ -15,6 +15,7 @@ from sqlalchemy.orm import Session
 
 import consolidation as cons
 from annotation_tasks import get_kind
+from consolidation.ragged import Ragged, RaggedBuilder, concatenate_chunks
 from app.models import Answer, Assignment, Consolidation, Project, Task, Worker
 from app.services import results as results_store
 from app.services.errors import Invalid, NotFound
@@ -33,18 +34,20 @@ class Votes:
     names do and a model fitted on the codes orders its workers exactly as on the names (its
     `workers_` are codes: map them back with `names_of`). `columns` holds what the caller asked to
     keep of each answer (`counted_votes(columns=...)`): a numpy array when every value is a plain
-    int, float or bool (int64 / float64 / bool, what `np.asarray` makes of the list), else a list.
+    int, float or bool (int64 / float64 / bool, what `np.asarray` makes of the list), a
+    `consolidation.ragged.Ragged` (offsets and flat values, read as tuples) for a column declared
+    `ListValued` whose values are all lists or tuples, else a list.
     """
 
     task_ids: np.ndarray
     worker_codes: np.ndarray
     worker_names: tuple[str, ...]
-    columns: dict[str, np.ndarray | list]
+    columns: dict[str, np.ndarray | Ragged | list]
 
     def __len__(self) -> int:
         return len(self.task_ids)
 
-    def __getitem__(self, column: str) -> np.ndarray | list:
+    def __getitem__(self, column: str) -> np.ndarray | Ragged | list:
         return self.columns[column]
 
     @property
@@ -88,7 +91,40 @@ class _Column:
     def finish(self) -> np.ndarray | list:
         if self.items is not None:
             return self.items
-        return np.concatenate(self.chunks) if self.chunks else []
+        return concatenate_chunks(self.chunks, self.dtype) if self.chunks else []
+
+
+class ListValued:
+    """A `counted_votes` column whose values are lists of ids (set, multi-label and ranking answers):
+    kept as a `Ragged` column (8 B a vote and 8 B an integer id, not a Python list a vote)."""
+
+    def __init__(self, fn: Callable[[dict], Any]):
+        self.fn = fn
+
+    def __call__(self, answer: dict) -> Any:
+        return self.fn(answer)
+
+
+class _RaggedColumn:
+    """A `ListValued` column, filled batch by batch: a `Ragged` while every value is a list or a
+    tuple, a list of the values from the first batch with one that is not (the earlier rows turned
+    back into lists), so that a model sees the odd value and says what is wrong with it, as before."""
+
+    def __init__(self) -> None:
+        self.builder: RaggedBuilder | None = RaggedBuilder()
+        self.items: list | None = None
+
+    def add(self, values: list) -> None:
+        if self.items is None:
+            if all(type(v) in (list, tuple) for v in values):
+                self.builder.add(values)
+                return
+            self.items = self.builder.finish().tolist()
+            self.builder = None
+        self.items.extend(values)
+
+    def finish(self) -> Ragged | list:
+        return self.items if self.items is not None else self.builder.finish()
 
 
 def counted_votes(session: Session, project_id: int, columns: Mapping[str, Callable[[dict], Any]] | None = None,
@@ -97,7 +133,8 @@ def counted_votes(session: Session, project_id: int, columns: Mapping[str, Calla
 
     `columns` says what to keep of each answer: `{name: answer -> value}`; the answer dicts
     themselves are dropped batch by batch, so memory is the columns (a few bytes a vote for scalar
-    values: 20 B a vote for a label), never the answers. Without `columns` the whole answers are
+    values: 20 B a vote for a label; a `ListValued` column of int ids: 8 B a vote and 8 B an id),
+    never the answers. Without `columns` the whole answers are
     kept (`Votes.answers`), for small reads only.
 
     Each batch is its own statement. On SQLite the session's read transaction spans them all (one
@@ -108,7 +145,7 @@ def counted_votes(session: Session, project_id: int, columns: Mapping[str, Calla
     if columns is None:
         columns = {"answer": lambda a: a}
     extract = list(columns.items())
-    filled = {name: _Column() for name in columns}
+    filled = {name: _RaggedColumn() if isinstance(fn, ListValued) else _Column() for name, fn in columns.items()}
     task_chunks: list[np.ndarray] = []
     worker_chunks: list[np.ndarray] = []
     code_of_id: dict[int, int] = {}  # worker row id -> code (first seen)
@@ -145,10 +182,12 @@ def counted_votes(session: Session, project_id: int, columns: Mapping[str, Calla
     order = sorted(range(len(names)), key=names.__getitem__)
     rank = np.empty(len(names), dtype=np.int32)
     rank[order] = np.arange(len(names), dtype=np.int32)
-    first_seen = np.concatenate(worker_chunks) if worker_chunks else np.empty(0, np.int32)
+    # Each column's chunks are freed as they are copied: only one column is held twice at a time.
+    task_ids = concatenate_chunks(task_chunks, np.int64)
+    worker_codes = rank[concatenate_chunks(worker_chunks, np.int32)]
     return Votes(
-        task_ids=np.concatenate(task_chunks) if task_chunks else np.empty(0, np.int64),
-        worker_codes=rank[first_seen],
+        task_ids=task_ids,
+        worker_codes=worker_codes,
         worker_names=tuple(names[i] for i in order),
         columns={name: column.finish() for name, column in filled.items()},
     )
@@ -269,7 +308,7 @@ def _label_model(factory):
     return run
 
 
-@_reads(lambda kind: {"interactions": lambda a: a.get("interactions", []),
+@_reads(lambda kind: {"interactions": ListValued(lambda a: a.get("interactions", [])),
                       "occluded": lambda a: bool(a.get("occluded"))})
 def _interactions_kofn(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
     k = int(params.get("k", 3))
@@ -290,18 +329,22 @@ def _interactions_kofn(kind: str, votes: Votes, params: dict) -> tuple[Results, 
     return Results(_tasks_of(objects), record), _skills(objects, votes)
 
 
-@_reads(lambda kind: {"visual_actions": lambda a: a.get("visual_actions", []),
-                      "adverbs": lambda a: a.get("adverbs", [])})
+@_reads(lambda kind: {"visual_actions": ListValued(lambda a: a.get("visual_actions", [])),
+                      "adverbs": ListValued(lambda a: a.get("adverbs", []))})
 def _actions_agreement(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
     k = int(params.get("k", 2))
     actions = cons.MultiLabelAgreement(k=k).fit(votes.task_ids, votes.worker_codes, votes["visual_actions"])
     adverbs = cons.MultiLabelAgreement(k=k).fit(votes.task_ids, votes.worker_codes, votes["adverbs"])
-    adverb_index = {t: i for i, t in enumerate(np.asarray(adverbs.tasks_).tolist())}
     tasks = _tasks_of(actions)
-    task_list = tasks.tolist()  # as the adverbs' index keys them (COCO-a projects are small)
+    if np.array_equal(tasks, _tasks_of(adverbs)):
+        adverb_of = None  # both fitted on the same task ids: the same task order, no index to hold
+    else:
+        adverb_index = {t: i for i, t in enumerate(np.asarray(adverbs.tasks_).tolist())}
+        task_list = tasks.tolist()
+        adverb_of = lambda i: adverb_index[task_list[i]]  # noqa: E731
 
     def record(i: int) -> dict:
-        j = adverb_index[task_list[i]]
+        j = i if adverb_of is None else adverb_of(i)
         return {
             "n_votes": int(actions.n_votes_[i]),
             "action_votes": {str(key): int(c) for key, c in sorted(actions.counts_[i].items())},
@@ -324,7 +367,7 @@ def _circular(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
 
 
 def _ranking(factory):
-    @_reads(lambda kind: {"order": lambda a: a["order"]})
+    @_reads(lambda kind: {"order": ListValued(lambda a: a["order"])})
     def run(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
         model = factory(**params).fit(votes.task_ids, votes.worker_codes, votes["order"])
         return Results(_tasks_of(model), lambda i: {

@@ -26,7 +26,7 @@ from annotation_tasks import get_kind  # noqa: E402
 from app.models import Answer, Assignment, Consolidation, GoldAnswer, Project, Task  # noqa: E402
 from app.services import projects as project_svc  # noqa: E402
 from app.services import results as results_store  # noqa: E402
-from app.services.consolidate import Votes, counted_votes  # noqa: E402
+from app.services.consolidate import ListValued, Votes, counted_votes  # noqa: E402
 
 PACE_WINDOW = timedelta(hours=1)
 LOW_CONFIDENCE = 0.8
@@ -98,11 +98,12 @@ def gold_answers(session: Session, project_id: int) -> dict[int, dict]:
 
 
 # What the statistics and plots read of each answer, by answer type (the rest is never kept).
+# List-valued fields are `Ragged` columns: they read as tuples.
 QUALITY_FIELDS: dict[str, Callable[[dict], Any]] = {
     "binary": lambda a: a.get("closer", a.get("label", 0)),
-    "set": lambda a: a.get("interactions", []),
-    "multilabel": lambda a: a.get("visual_actions", []),
-    "ranking": lambda a: a.get("order", []),
+    "set": ListValued(lambda a: a.get("interactions", [])),
+    "multilabel": ListValued(lambda a: a.get("visual_actions", [])),
+    "ranking": ListValued(lambda a: a.get("order", [])),
     "angle": lambda a: a.get("angle_deg"),
 }
 

@@ -132,3 +132,61 @@ def test_set_kofn_memory_grows_with_the_votes_not_tasks_times_items():
     assert peak < 100 * 2**20, f"{peak / 2**20:.0f} MB traced for 30,000 votes"
     assert model.labels_[7] == (3 * 7,)  # its first object, clicked by 3 of its 5 workers
     assert model.counts_[7] == {3 * 7: 3, 3 * 7 + 1: 2}
+
+
+def _ragged_in_batches(selections, cut):
+    """The answers as the service reads them: a Ragged column filled batch by batch."""
+    from consolidation.ragged import RaggedBuilder
+
+    builder = RaggedBuilder()
+    for start in range(0, len(selections), cut):
+        builder.add(selections[start:start + cut])
+    return builder.finish()
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 5), st.sampled_from("abc"),
+                          st.lists(st.sampled_from([3, 1, 7, 10**12, 40, "cup"]), max_size=4)),
+                min_size=1, max_size=30),
+       st.integers(1, 4), st.integers(1, 7), st.booleans())
+def test_set_kofn_on_a_ragged_column_is_the_fit_on_lists(votes, k, cut, ints_only):
+    tasks, workers = [v[0] for v in votes], [v[1] for v in votes]
+    selections = [[x for x in v[2] if x != "cup"] if ints_only else v[2] for v in votes]
+    ragged = _ragged_in_batches(selections, cut)
+    assert ragged.values.dtype == (object if any("cup" in s for s in selections) else np.int64)
+    on_lists = SetKofN(k=k).fit(tasks, workers, selections)
+    model = SetKofN(k=k).fit(tasks, workers, ragged)
+    assert model.tasks_.tolist() == on_lists.tasks_.tolist()
+    assert model.workers_.tolist() == on_lists.workers_.tolist()
+    assert model.n_votes_.tolist() == on_lists.n_votes_.tolist()
+    assert list(model.counts_) == list(on_lists.counts_)
+    assert list(model.levels_) == list(on_lists.levels_) and model.labels_ == on_lists.labels_
+    assert model.skills_.tolist() == on_lists.skills_.tolist()  # bit for bit
+    if ints_only:  # orderable ids: the plain per-task count too
+        order, counts, levels, labels, skills = _reference_set_kofn(tasks, workers, selections, k)
+        assert list(model.levels_) == [levels[t] for t in order] and model.labels_ == [labels[t] for t in order]
+        assert [dict(sorted(c.items())) for c in model.counts_] == [dict(sorted(counts[t].items())) for t in order]
+        assert model.skills_.tolist() == pytest.approx([skills[w] for w in model.workers_.tolist()], abs=1e-12)
+
+
+def test_set_kofn_on_a_ragged_column_builds_no_python_list_per_item():
+    """10^5 answers of 1–3 global ids: the fit's traced peak is a few arrays of the ids, not lists."""
+    import tracemalloc
+
+    from consolidation.ragged import Ragged
+
+    n = 100_000
+    lengths = np.arange(n) % 3 + 1
+    offsets = np.concatenate([[0], np.cumsum(lengths)])
+    values = 10**9 + np.arange(offsets[-1]) // 4  # neighbours share ids: counts above 1
+    ragged = Ragged(offsets, values)
+    tracemalloc.start()
+    try:
+        model = MultiLabelAgreement(k=2).fit(np.arange(n) // 3, np.arange(n) % 40, ragged)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 64 * len(values), f"{peak / len(values):.0f} B traced per id"
+    on_lists = MultiLabelAgreement(k=2).fit(np.arange(n) // 3, np.arange(n) % 40, ragged.tolist())
+    assert list(model.levels_[:50]) == list(on_lists.levels_[:50])
+    assert model.skills_.tolist() == on_lists.skills_.tolist()

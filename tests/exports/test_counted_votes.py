@@ -209,3 +209,122 @@ def test_a_kind_without_a_single_label_is_refused_only_once_there_is_a_vote_to_l
         with pytest.raises(Invalid, match="no single-label answer"):
             consolidate.counted_votes(session, 1, {"label": refuse})
     engine.dispose()
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(crowds(), st.integers(1, 45), st.lists(st.lists(st.integers(0, 2**40), max_size=3), min_size=40, max_size=40),
+       st.sampled_from([None, "cup", 2**70]))
+def test_list_valued_columns_are_ragged_and_say_what_one_plain_read_says(crowd, batch, sets, odd):
+    """Set answers are read into a Ragged column (int64 ids) that reads as the answers' lists."""
+    from consolidation.ragged import Ragged
+
+    workers, answers, n_tasks = crowd
+    answers = [(pid, task, w, status, {"interactions": sets[i] + ([odd] if odd is not None and i % 7 == 3 else [])})
+               for i, (pid, task, w, status, _) in enumerate(answers)]
+    engine = _engine()
+    _seed(engine, workers, answers, n_tasks)
+    field = consolidate.ListValued(lambda a: a.get("interactions", []))
+    with Session(engine) as session:
+        for pid in (1, 2):
+            tasks, names, raw = _plain_read(session, pid)
+            column = consolidate.counted_votes(session, pid, {"value": field}, batch=batch)["value"]
+            assert isinstance(column, Ragged)
+            assert column.tolist() == [a["interactions"] for a in raw] and list(column) == [
+                tuple(a["interactions"]) for a in raw]
+            ints = odd is None or all(odd not in a["interactions"] for a in raw)
+            assert column.values.dtype == (np.int64 if ints else object)
+    engine.dispose()
+
+
+def test_a_list_valued_column_falls_back_to_the_values_when_one_is_not_a_list():
+    col = consolidate._RaggedColumn()
+    col.add([[1, 2], []])
+    col.add([(3,), "abc", None])  # the model says what is wrong with them, as it did before
+    assert col.finish() == [[1, 2], [], (3,), "abc", None]  # earlier rows as lists, this batch as it is
+    col = consolidate._RaggedColumn()
+    col.add([[1, 2], []])
+    col.add([("x", 3)])
+    out = col.finish()
+    assert out.values.dtype == object and list(out) == [(1, 2), (), ("x", 3)]
+
+
+def test_a_set_kofn_fit_refuses_a_non_list_answer_read_from_the_database():
+    engine = _engine()
+    _seed(engine, [("local", "w1", False)], [(1, 1, 0, "submitted", {"interactions": [4]}),
+                                             (1, 2, 0, "submitted", {"interactions": "4"})], 2)
+    with Session(engine) as session:
+        votes = consolidate.counted_votes(session, 1, {"interactions": consolidate.ListValued(
+            lambda a: a.get("interactions", []))}, batch=1)
+    engine.dispose()
+    assert votes["interactions"] == [[4], "4"]
+    with pytest.raises(ValueError, match="selection 1 must be a collection"):
+        cons.SetKofN().fit(votes.task_ids, votes.worker_codes, votes["interactions"])
+
+
+def test_reading_many_set_answers_holds_a_few_bytes_a_vote_not_a_list_a_vote():
+    """The COCO-a stages' columns: a list per vote is ~100 B; the Ragged column is 8 B a vote and 8 B an id."""
+    from consolidation.ragged import Ragged
+
+    n_votes, n_workers = 20_000, 50
+    n_tasks = n_votes // 5
+    votes = [(i, i % n_tasks + 1, (i // n_tasks * 11) % n_workers + 1) for i in range(n_votes)]  # 5 workers a task
+    engine = _engine()
+    with engine.begin() as conn:
+        conn.execute(insert(Project).values(id=1, name="p", kind="coco_a_actions", redundancy=5, lease_seconds=900,
+                                            adaptive=None, instructions="", config={}, status="active", created_at=T0))
+        conn.execute(insert(Worker), [dict(id=w + 1, source="local", external_id=f"w{w}", blocked=False,
+                                           flagged=False, skill={}, created_at=T0) for w in range(n_workers)])
+        conn.execute(insert(Task), [dict(id=t + 1, project_id=1, external_id=f"t{t}", status="open",
+                                         required_answers=5, answers_count=0, is_gold=False, created_at=T0,
+                                         payload={}) for t in range(n_tasks)])
+        conn.execute(insert(Assignment), [dict(
+            id=f"{i:032x}", project_id=1, task_id=t, worker_id=w, status="submitted", submit_token_hash=f"{i:064x}",
+            leased_at=T0, expires_at=T0, submitted_at=T0) for i, t, w in votes])
+        conn.execute(insert(Answer), [dict(
+            assignment_id=f"{i:032x}", project_id=1, task_id=t, worker_id=w, started_at=T0, submitted_at=T0,
+            answer={"visual_actions": [100 + i % 9, 120 + i % 5], "adverbs": [7]}) for i, t, w in votes])
+        del votes
+    project = Project(id=1, kind="coco_a_actions")
+    reads = consolidate.METHODS["multilabel"]["agreement_levels"].reads(project.kind)
+    with Session(engine) as session:
+        consolidate.counted_votes(session, 1, reads, batch=500)  # warm: compiled statements, caches
+        tracemalloc.start()
+        try:
+            before = tracemalloc.get_traced_memory()[0]
+            votes = consolidate.counted_votes(session, 1, reads, batch=500)
+            held = tracemalloc.get_traced_memory()[0]
+        finally:
+            tracemalloc.stop()
+    engine.dispose()
+    assert isinstance(votes["visual_actions"], Ragged) and isinstance(votes["adverbs"], Ragged)
+    assert votes["visual_actions"][3] == (103, 123) and votes["adverbs"][3] == (7,)
+    # task 8 + worker 4 + two columns of (offset 8 + ids 8 a vote): 12 + 24 + 16 = 52 B a vote
+    assert (held - before) / n_votes < 64, f"{(held - before) / n_votes:.0f} B a vote held after the read"
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(crowds(), st.sampled_from([("set", "kofn"), ("multilabel", "agreement_levels"), ("ranking", "kemeny"),
+                                  ("ranking", "borda")]), st.randoms(use_true_random=False))
+def test_list_valued_methods_give_on_ragged_columns_the_results_of_lists(crowd, method, rng):
+    answer_type, name = method
+    workers, answers, n_tasks = crowd
+
+    def answer() -> dict:
+        if answer_type == "ranking":
+            return {"order": rng.sample(["a", "b", "c", "d"], rng.randint(1, 4))}
+        ids = [rng.choice([3, 5, 8, 10**12]) for _ in range(rng.randint(0, 3))]
+        return {"interactions": ids, "occluded": rng.random() < 0.5, "visual_actions": ids, "adverbs": ids[:1]}
+
+    answers = [(pid, task, w, status, answer()) for pid, task, w, status, _ in answers]
+    engine = _engine()
+    _seed(engine, workers, answers, n_tasks)
+    run = consolidate.METHODS[answer_type][name]
+    with Session(engine) as session:
+        votes = consolidate.counted_votes(session, 1, run.reads("any"), batch=4)
+    engine.dispose()
+    if not len(votes):
+        return
+    as_lists = consolidate.Votes(votes.task_ids, votes.worker_codes, votes.worker_names,
+                                 {k: v.tolist() for k, v in votes.columns.items()})
+    (results, skills), (expected, expected_skills) = run("any", votes, {}), run("any", as_lists, {})
+    assert list(results.items()) == list(expected.items()) and skills == expected_skills
