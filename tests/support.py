@@ -46,3 +46,17 @@ def answer(svc, lease_body, closer=1, csid=None, token=None):
     if csid:
         body["client_submission_id"] = csid
     return svc.anon.post(f"/api/v1/assignments/{lease_body['assignment_id']}/answer", json=body)
+
+
+def insert_project_and_workers(conn, *, kind: str, redundancy: int, n_workers: int, created_at, name: str = "p") -> None:
+    """Project 1 (active, fixed redundancy) and workers 1..n_workers ("local", "w0"...), inserted in bulk
+    with Core: the start of a database seeded for a test without going through the service."""
+    from sqlalchemy import insert
+
+    from app.models import Project, Worker
+
+    conn.execute(insert(Project).values(id=1, name=name, kind=kind, redundancy=redundancy, lease_seconds=900,
+                                        adaptive=None, instructions="", config={}, status="active",
+                                        created_at=created_at))
+    conn.execute(insert(Worker), [dict(id=w + 1, source="local", external_id=f"w{w}", blocked=False, flagged=False,
+                                       skill={}, created_at=created_at) for w in range(n_workers)])

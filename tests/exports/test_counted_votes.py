@@ -21,6 +21,7 @@ import consolidation as cons
 from app.models import Answer, Assignment, Base, Project, Task, Worker
 from app.services import consolidate
 from app.services.errors import Invalid
+from support import insert_project_and_workers
 
 T0 = datetime(2026, 1, 5, 9, 0, 0, tzinfo=timezone.utc)
 STATUSES = ("submitted", "approved", "rejected", "leased", "expired")
@@ -165,10 +166,8 @@ def test_reading_many_votes_holds_a_few_bytes_a_vote_not_the_answers():
     n_tasks = n_votes // 5
     engine = _engine()
     with engine.begin() as conn:
-        conn.execute(insert(Project).values(id=1, name="p", kind="pairwise_depth", redundancy=5, lease_seconds=900,
-                                            adaptive=None, instructions="", config={}, status="active", created_at=T0))
-        conn.execute(insert(Worker), [dict(id=w + 1, source="local", external_id=f"w{w}", blocked=False,
-                                           flagged=False, skill={}, created_at=T0) for w in range(n_workers)])
+        insert_project_and_workers(conn, kind="pairwise_depth", redundancy=5, n_workers=n_workers,
+                                   created_at=T0, name="p")
         conn.execute(insert(Task), [dict(id=t + 1, project_id=1, external_id=f"t{t}", status="open",
                                          required_answers=5, answers_count=0, is_gold=False, created_at=T0,
                                          payload={}) for t in range(n_tasks)])
@@ -270,10 +269,8 @@ def test_reading_many_set_answers_holds_a_few_bytes_a_vote_not_a_list_a_vote():
     votes = [(i, i % n_tasks + 1, (i // n_tasks * 11) % n_workers + 1) for i in range(n_votes)]  # 5 workers a task
     engine = _engine()
     with engine.begin() as conn:
-        conn.execute(insert(Project).values(id=1, name="p", kind="coco_a_actions", redundancy=5, lease_seconds=900,
-                                            adaptive=None, instructions="", config={}, status="active", created_at=T0))
-        conn.execute(insert(Worker), [dict(id=w + 1, source="local", external_id=f"w{w}", blocked=False,
-                                           flagged=False, skill={}, created_at=T0) for w in range(n_workers)])
+        insert_project_and_workers(conn, kind="coco_a_actions", redundancy=5, n_workers=n_workers,
+                                   created_at=T0, name="p")
         conn.execute(insert(Task), [dict(id=t + 1, project_id=1, external_id=f"t{t}", status="open",
                                          required_answers=5, answers_count=0, is_gold=False, created_at=T0,
                                          payload={}) for t in range(n_tasks)])

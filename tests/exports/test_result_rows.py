@@ -17,9 +17,10 @@ from sqlalchemy import insert
 
 from app.db import make_engine, make_sessionmaker
 from app.migrate import alembic_config, upgrade_to_head
-from app.models import Answer, Assignment, Base, Consolidation, Export, Project, Task, Worker
+from app.models import Answer, Assignment, Base, Consolidation, Export, Project, Task
 from app.services import consolidate, exporting
 from app.services import results as results_store
+from support import insert_project_and_workers
 
 T0 = datetime(2026, 1, 5, 9, 0, 0, tzinfo=timezone.utc)
 N_TASKS, VOTES_PER_TASK, N_JOINTS = 23, 3, 14
@@ -29,11 +30,8 @@ def _seed(engine, n_tasks: int = N_TASKS) -> None:
     """A pairwise_depth project: task ids 1..n_tasks, 3 votes each (tasks 1 and 2 have none)."""
     pairs = list(itertools.combinations(range(N_JOINTS), 2))
     with engine.begin() as conn:
-        conn.execute(insert(Project).values(id=1, name="depth", kind="pairwise_depth", redundancy=VOTES_PER_TASK,
-                                            lease_seconds=900, adaptive=None, instructions="", config={},
-                                            status="active", created_at=T0))
-        conn.execute(insert(Worker), [dict(id=w + 1, source="local", external_id=f"w{w}", blocked=False,
-                                           flagged=False, skill={}, created_at=T0) for w in range(VOTES_PER_TASK)])
+        insert_project_and_workers(conn, kind="pairwise_depth", redundancy=VOTES_PER_TASK, n_workers=VOTES_PER_TASK,
+                                   created_at=T0, name="depth")
         conn.execute(insert(Task), [dict(
             id=t + 1, project_id=1, external_id=f"im{t // 4:03d}_{t}", status="complete",
             required_answers=VOTES_PER_TASK, answers_count=VOTES_PER_TASK, is_gold=False, created_at=T0,

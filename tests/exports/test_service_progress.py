@@ -9,8 +9,9 @@ from sqlalchemy import event, insert
 
 from app.db import make_engine, make_sessionmaker
 from app.migrate import upgrade_to_head
-from app.models import Answer, Assignment, Export, Project, Task, Worker
+from app.models import Answer, Assignment, Export, Project, Task
 from app.services import exporting
+from support import insert_project_and_workers
 
 T0 = datetime(2026, 1, 5, 9, 0, 0, tzinfo=timezone.utc)
 N_TASKS, VOTES_PER_TASK, N_JOINTS = 60, 3, 14
@@ -21,11 +22,8 @@ def _seed(url: str) -> None:
     engine = make_engine(url)
     pairs = list(itertools.combinations(range(N_JOINTS), 2))
     with engine.begin() as conn:
-        conn.execute(insert(Project).values(id=1, name="depth", kind="pairwise_depth", redundancy=VOTES_PER_TASK,
-                                            lease_seconds=900, adaptive=None, instructions="", config={},
-                                            status="active", created_at=T0))
-        conn.execute(insert(Worker), [dict(id=w + 1, source="local", external_id=f"w{w}", blocked=False,
-                                           flagged=False, skill={}, created_at=T0) for w in range(VOTES_PER_TASK)])
+        insert_project_and_workers(conn, kind="pairwise_depth", redundancy=VOTES_PER_TASK, n_workers=VOTES_PER_TASK,
+                                   created_at=T0, name="depth")
         conn.execute(insert(Task), [dict(
             id=t + 1, project_id=1, external_id=f"im{t // 6:03d}_{t}", status="complete",
             required_answers=VOTES_PER_TASK, answers_count=VOTES_PER_TASK, is_gold=False, created_at=T0,
