@@ -57,6 +57,7 @@ class _Call:
 class WorkerDispatcher:
     """`await dispatcher.call(operation, *args)` runs `operation(tx, *args)` in a shared transaction.
 
+    On SQLite (`on_loop`) it runs on the event loop when it can, on a connection the dispatcher keeps.
     Threads start on demand, up to `threads` (SQLite has one writer at a time, so one; PostgreSQL
     spends most of a statement on the round trip, so several, each with its own connection), and stop
     after `idle_seconds` without work; a thread holds a database connection only while it runs a batch."""
