@@ -48,7 +48,8 @@ def answer(svc, lease_body, closer=1, csid=None, token=None):
     return svc.anon.post(f"/api/v1/assignments/{lease_body['assignment_id']}/answer", json=body)
 
 
-def insert_project_and_workers(conn, *, kind: str, redundancy: int, n_workers: int, created_at, name: str = "p") -> None:
+def insert_project_and_workers(conn, *, kind: str, redundancy: int, n_workers: int, created_at,
+                               name: str = "p") -> None:
     """Project 1 (active, fixed redundancy) and workers 1..n_workers ("local", "w0"...), inserted in bulk
     with Core: the start of a database seeded for a test without going through the service."""
     from sqlalchemy import insert
@@ -60,3 +61,55 @@ def insert_project_and_workers(conn, *, kind: str, redundancy: int, n_workers: i
                                         created_at=created_at))
     conn.execute(insert(Worker), [dict(id=w + 1, source="local", external_id=f"w{w}", blocked=False, flagged=False,
                                        skill={}, created_at=created_at) for w in range(n_workers)])
+
+
+def insert_depth_tasks(conn, *, n_tasks: int, per_image: int, n_joints: int, answers: int, created_at) -> None:
+    """Tasks 1..n_tasks of project 1: complete `pairwise_depth` pairs, `per_image` pairs to an image."""
+    import itertools
+
+    from sqlalchemy import insert
+
+    from app.models import Task
+
+    pairs = list(itertools.combinations(range(n_joints), 2))
+    conn.execute(insert(Task), [dict(
+        id=t + 1, project_id=1, external_id=f"im{t // per_image:03d}_{t}", status="complete",
+        required_answers=answers, answers_count=answers, is_gold=False, created_at=created_at,
+        payload={"image": {"url": f"images/im{t // per_image:03d}.jpg", "width": 300, "height": 300},
+                 "keypoints": [[float(3 * k + t % 7), float(5 * k)] for k in range(n_joints)],
+                 "keypoint_names": [f"j{k}" for k in range(n_joints)], "pair": list(pairs[(t * 5) % len(pairs)]),
+                 "visibility": [2] * n_joints}) for t in range(n_tasks)])
+
+
+def insert_votes(conn, votes, answer_of, created_at, *, spaced: bool = True) -> None:
+    """A submitted assignment and its answer for each `(vote number, task id, worker id)` of project 1;
+    `spaced`: vote v leased v seconds after `created_at` and submitted 3 s later (else all at it)."""
+    from datetime import timedelta
+
+    from sqlalchemy import insert
+
+    from app.models import Answer, Assignment
+
+    def at(v: int, extra: int = 0):
+        return created_at + timedelta(seconds=v + extra) if spaced else created_at
+
+    votes = list(votes)
+    conn.execute(insert(Assignment), [dict(
+        id=f"{v:032x}", project_id=1, task_id=t, worker_id=w, status="submitted", submit_token_hash=f"{v:064x}",
+        leased_at=at(v), expires_at=created_at + timedelta(hours=1) if spaced else created_at,
+        submitted_at=at(v, 3)) for v, t, w in votes])
+    conn.execute(insert(Answer), [dict(
+        assignment_id=f"{v:032x}", project_id=1, task_id=t, worker_id=w, answer=answer_of(v, t, w),
+        client_submission_id=None, started_at=at(v), submitted_at=at(v, 3), active_ms=2500 if spaced else None,
+        flagged_fast=False) for v, t, w in votes])
+
+
+def insert_blank_tasks(conn, n_tasks: int, created_at) -> None:
+    """Tasks 1..n_tasks of project 1, open, empty payloads (for tests that read votes only)."""
+    from sqlalchemy import insert
+
+    from app.models import Task
+
+    conn.execute(insert(Task), [dict(id=t + 1, project_id=1, external_id=f"t{t}", status="open", required_answers=5,
+                                     answers_count=0, is_gold=False, created_at=created_at, payload={})
+                                for t in range(n_tasks)])

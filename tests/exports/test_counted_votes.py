@@ -21,7 +21,7 @@ import consolidation as cons
 from app.models import Answer, Assignment, Base, Project, Task, Worker
 from app.services import consolidate
 from app.services.errors import Invalid
-from support import insert_project_and_workers
+from support import insert_blank_tasks, insert_project_and_workers, insert_votes
 
 T0 = datetime(2026, 1, 5, 9, 0, 0, tzinfo=timezone.utc)
 STATUSES = ("submitted", "approved", "rejected", "leased", "expired")
@@ -168,17 +168,10 @@ def test_reading_many_votes_holds_a_few_bytes_a_vote_not_the_answers():
     with engine.begin() as conn:
         insert_project_and_workers(conn, kind="pairwise_depth", redundancy=5, n_workers=n_workers,
                                    created_at=T0, name="p")
-        conn.execute(insert(Task), [dict(id=t + 1, project_id=1, external_id=f"t{t}", status="open",
-                                         required_answers=5, answers_count=0, is_gold=False, created_at=T0,
-                                         payload={}) for t in range(n_tasks)])
+        insert_blank_tasks(conn, n_tasks, T0)
         # Vote i: task i mod n_tasks, by one of 5 different workers per task.
         votes = [(i, i % n_tasks + 1, (i // n_tasks * 11) % n_workers + 1) for i in range(n_votes)]
-        conn.execute(insert(Assignment), [dict(
-            id=f"{i:032x}", project_id=1, task_id=t, worker_id=w, status="submitted", submit_token_hash=f"{i:064x}",
-            leased_at=T0, expires_at=T0, submitted_at=T0) for i, t, w in votes])
-        conn.execute(insert(Answer), [dict(
-            assignment_id=f"{i:032x}", project_id=1, task_id=t, worker_id=w, answer={"closer": i % 2, "note": "x" * 40},
-            started_at=T0, submitted_at=T0) for i, t, w in votes])
+        insert_votes(conn, votes, lambda i, t, w: {"closer": i % 2, "note": "x" * 40}, T0, spaced=False)
         del votes
     label = consolidate.LABEL_OF["pairwise_depth"]
     with Session(engine) as session:
@@ -271,15 +264,9 @@ def test_reading_many_set_answers_holds_a_few_bytes_a_vote_not_a_list_a_vote():
     with engine.begin() as conn:
         insert_project_and_workers(conn, kind="coco_a_actions", redundancy=5, n_workers=n_workers,
                                    created_at=T0, name="p")
-        conn.execute(insert(Task), [dict(id=t + 1, project_id=1, external_id=f"t{t}", status="open",
-                                         required_answers=5, answers_count=0, is_gold=False, created_at=T0,
-                                         payload={}) for t in range(n_tasks)])
-        conn.execute(insert(Assignment), [dict(
-            id=f"{i:032x}", project_id=1, task_id=t, worker_id=w, status="submitted", submit_token_hash=f"{i:064x}",
-            leased_at=T0, expires_at=T0, submitted_at=T0) for i, t, w in votes])
-        conn.execute(insert(Answer), [dict(
-            assignment_id=f"{i:032x}", project_id=1, task_id=t, worker_id=w, started_at=T0, submitted_at=T0,
-            answer={"visual_actions": [100 + i % 9, 120 + i % 5], "adverbs": [7]}) for i, t, w in votes])
+        insert_blank_tasks(conn, n_tasks, T0)
+        insert_votes(conn, votes, lambda i, t, w: {"visual_actions": [100 + i % 9, 120 + i % 5], "adverbs": [7]}, T0,
+                     spaced=False)
         del votes
     project = Project(id=1, kind="coco_a_actions")
     reads = consolidate.METHODS["multilabel"]["agreement_levels"].reads(project.kind)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import itertools
 import json
-from datetime import datetime, timedelta, timezone
+from datetime import datetime, timezone
 from pathlib import Path
 
 import pytest
@@ -13,14 +13,13 @@ import sqlalchemy as sa
 from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
-from sqlalchemy import insert
 
 from app.db import make_engine, make_sessionmaker
 from app.migrate import alembic_config, upgrade_to_head
-from app.models import Answer, Assignment, Base, Consolidation, Export, Project, Task
+from app.models import Base, Consolidation, Export, Project
 from app.services import consolidate, exporting
 from app.services import results as results_store
-from support import insert_project_and_workers
+from support import insert_depth_tasks, insert_project_and_workers, insert_votes
 
 T0 = datetime(2026, 1, 5, 9, 0, 0, tzinfo=timezone.utc)
 N_TASKS, VOTES_PER_TASK, N_JOINTS = 23, 3, 14
@@ -28,28 +27,14 @@ N_TASKS, VOTES_PER_TASK, N_JOINTS = 23, 3, 14
 
 def _seed(engine, n_tasks: int = N_TASKS) -> None:
     """A pairwise_depth project: task ids 1..n_tasks, 3 votes each (tasks 1 and 2 have none)."""
-    pairs = list(itertools.combinations(range(N_JOINTS), 2))
     with engine.begin() as conn:
         insert_project_and_workers(conn, kind="pairwise_depth", redundancy=VOTES_PER_TASK, n_workers=VOTES_PER_TASK,
                                    created_at=T0, name="depth")
-        conn.execute(insert(Task), [dict(
-            id=t + 1, project_id=1, external_id=f"im{t // 4:03d}_{t}", status="complete",
-            required_answers=VOTES_PER_TASK, answers_count=VOTES_PER_TASK, is_gold=False, created_at=T0,
-            payload={"image": {"url": f"images/im{t // 4:03d}.jpg", "width": 300, "height": 300},
-                     "keypoints": [[float(3 * k + t % 7), float(5 * k)] for k in range(N_JOINTS)],
-                     "keypoint_names": [f"j{k}" for k in range(N_JOINTS)], "pair": list(pairs[(t * 5) % len(pairs)]),
-                     "visibility": [2] * N_JOINTS}) for t in range(n_tasks)])
+        insert_depth_tasks(conn, n_tasks=n_tasks, per_image=4, n_joints=N_JOINTS, answers=VOTES_PER_TASK, created_at=T0)
         # Tasks answered in a scrambled order, so the model's task order is not the task-id order.
         order = sorted(range(2, n_tasks), key=lambda t: (t * 7) % n_tasks)
-        rows = [(t + 1, w + 1, v) for v, (w, t) in enumerate(itertools.product(range(VOTES_PER_TASK), order))]
-        conn.execute(insert(Assignment), [dict(
-            id=f"{v:032x}", project_id=1, task_id=t, worker_id=w, status="submitted", submit_token_hash=f"{v:064x}",
-            leased_at=T0 + timedelta(seconds=v), expires_at=T0 + timedelta(hours=1),
-            submitted_at=T0 + timedelta(seconds=v + 3)) for t, w, v in rows])
-        conn.execute(insert(Answer), [dict(
-            assignment_id=f"{v:032x}", project_id=1, task_id=t, worker_id=w, answer={"closer": (t * w) % 2},
-            client_submission_id=None, started_at=T0 + timedelta(seconds=v), submitted_at=T0 + timedelta(seconds=v + 3),
-            active_ms=2500, flagged_fast=False) for t, w, v in rows])
+        votes = [(v, t + 1, w + 1) for v, (w, t) in enumerate(itertools.product(range(VOTES_PER_TASK), order))]
+        insert_votes(conn, votes, lambda v, t, w: {"closer": (t * w) % 2}, T0)
 
 
 @pytest.fixture

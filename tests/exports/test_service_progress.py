@@ -2,16 +2,16 @@
 from __future__ import annotations
 
 import itertools
-from datetime import datetime, timedelta, timezone
+from datetime import datetime, timezone
 from pathlib import Path
 
-from sqlalchemy import event, insert
+from sqlalchemy import event
 
 from app.db import make_engine, make_sessionmaker
 from app.migrate import upgrade_to_head
-from app.models import Answer, Assignment, Export, Project, Task
+from app.models import Export, Project
 from app.services import exporting
-from support import insert_project_and_workers
+from support import insert_depth_tasks, insert_project_and_workers, insert_votes
 
 T0 = datetime(2026, 1, 5, 9, 0, 0, tzinfo=timezone.utc)
 N_TASKS, VOTES_PER_TASK, N_JOINTS = 60, 3, 14
@@ -20,26 +20,12 @@ N_TASKS, VOTES_PER_TASK, N_JOINTS = 60, 3, 14
 def _seed(url: str) -> None:
     upgrade_to_head(url)
     engine = make_engine(url)
-    pairs = list(itertools.combinations(range(N_JOINTS), 2))
     with engine.begin() as conn:
         insert_project_and_workers(conn, kind="pairwise_depth", redundancy=VOTES_PER_TASK, n_workers=VOTES_PER_TASK,
                                    created_at=T0, name="depth")
-        conn.execute(insert(Task), [dict(
-            id=t + 1, project_id=1, external_id=f"im{t // 6:03d}_{t}", status="complete",
-            required_answers=VOTES_PER_TASK, answers_count=VOTES_PER_TASK, is_gold=False, created_at=T0,
-            payload={"image": {"url": f"images/im{t // 6:03d}.jpg", "width": 300, "height": 300},
-                     "keypoints": [[float(3 * k + t % 7), float(5 * k)] for k in range(N_JOINTS)],
-                     "keypoint_names": [f"j{k}" for k in range(N_JOINTS)], "pair": list(pairs[(t * 5) % len(pairs)]),
-                     "visibility": [2] * N_JOINTS}) for t in range(N_TASKS)])
-        rows = [(t + 1, w + 1, v) for v, (t, w) in enumerate(itertools.product(range(N_TASKS), range(VOTES_PER_TASK)))]
-        conn.execute(insert(Assignment), [dict(
-            id=f"{v:032x}", project_id=1, task_id=t, worker_id=w, status="submitted", submit_token_hash=f"{v:064x}",
-            leased_at=T0 + timedelta(seconds=v), expires_at=T0 + timedelta(hours=1),
-            submitted_at=T0 + timedelta(seconds=v + 3)) for t, w, v in rows])
-        conn.execute(insert(Answer), [dict(
-            assignment_id=f"{v:032x}", project_id=1, task_id=t, worker_id=w, answer={"closer": (t * w) % 2},
-            client_submission_id=None, started_at=T0 + timedelta(seconds=v), submitted_at=T0 + timedelta(seconds=v + 3),
-            active_ms=2500, flagged_fast=False) for t, w, v in rows])
+        insert_depth_tasks(conn, n_tasks=N_TASKS, per_image=6, n_joints=N_JOINTS, answers=VOTES_PER_TASK, created_at=T0)
+        votes = [(v, t + 1, w + 1) for v, (t, w) in enumerate(itertools.product(range(N_TASKS), range(VOTES_PER_TASK)))]
+        insert_votes(conn, votes, lambda v, t, w: {"closer": (t * w) % 2}, T0)
     engine.dispose()
 
 
