@@ -1,7 +1,9 @@
 """Dawid–Skene: per-worker confusion matrices learned by EM, and its one-coin special case."""
 from __future__ import annotations
 
-from typing import Any, Mapping
+import tempfile
+from types import SimpleNamespace
+from typing import Any, Iterator, Mapping
 
 import numpy as np
 from scipy import sparse
@@ -129,10 +131,17 @@ class TaskVoteMatrix:
             stop = min(start + block_tasks, self.n_tasks)
             lo, hi = indptr[start], indptr[stop]
             self.blocks.append((start, stop, indptr[start : stop + 1] - lo, m.indices[lo:hi], m.data[lo:hi]))
-        size = min(block_tasks, max(self.n_tasks, 1))
-        self._scores = np.empty((k, size), self.dtype)
-        self._peak, self._total = np.empty(size, self.dtype), np.empty(size, self.dtype)
+        self._buffers(min(block_tasks, max(self.n_tasks, 1)))
         self._soft = np.zeros((self.n_groups, k), self.dtype)
+
+    def _buffers(self, size: int) -> None:
+        """The E step's per-block buffers, for blocks of up to `size` tasks."""
+        self._scores = np.empty((self.n_classes, size), self.dtype)
+        self._peak, self._total = np.empty(size, self.dtype), np.empty(size, self.dtype)
+
+    def _blocks(self) -> Iterator[tuple]:
+        """`(start, stop, indptr, indices, data)` of each block of tasks, in task order."""
+        return iter(self.blocks)
 
     def label_counts(self) -> np.ndarray:
         """`(n_tasks, K)` number of votes for each label (the majority-vote table)."""
@@ -145,13 +154,15 @@ class TaskVoteMatrix:
         proba = np.ascontiguousarray(proba, dtype=self.dtype)
         return np.asarray(self.matrix_t @ proba, dtype=np.float64)
 
-    def posterior(self, log_obs, log_prior, out: np.ndarray, gold=None, next_soft: bool = False):
+    def posterior(self, log_obs, log_prior, out: np.ndarray | None, gold=None, next_soft: bool = False):
         """E step: write `P(z_j = k | votes)` into `out` `(n_tasks, K)`, `self.dtype`.
 
         `log_obs[w * K + l, k] = log P(vote l | true k)` for worker `w`; `gold = (rows, labels)`
         pins those tasks' posteriors. Returns `(log-likelihood, class totals, soft)`: the sum of
         the log normalisers (before pinning), the posteriors summed over tasks (after pinning)
-        and, with `next_soft`, the soft counts of `out` for the next M step (else None).
+        and, with `next_soft`, the soft counts of `out` for the next M step (else None). With
+        `out=None` (a `SpilledTaskVoteMatrix`) no posterior is kept: the soft counts are all the next
+        M step needs.
         """
         k, kernels = self.n_classes, self.kernels
         if kernels is not None:
@@ -163,13 +174,14 @@ class TaskVoteMatrix:
         order = np.argsort(gold_rows, kind="stable")
         gold_rows, gold_labels = gold_rows[order], gold_labels[order]
         fused = kernels is not None and next_soft
-        if fused and (out.dtype != self.dtype or not out.flags.c_contiguous):
+        if fused and out is not None and (out.dtype != self.dtype or not out.flags.c_contiguous):
             raise ValueError(f"out must be a C-contiguous {self.dtype} array, got {out.dtype}")
-        if fused:
+        blockwise_soft = next_soft and not fused and out is None  # no `out` to multiply at the end
+        if fused or blockwise_soft:
             soft = self._soft
             soft.fill(0)
         loglik, class_totals = 0.0, np.zeros(k)
-        for start, stop, indptr, indices, data in self.blocks:
+        for start, stop, indptr, indices, data in self._blocks():
             n = stop - start
             scores, peak, total = self._scores[:, :n], self._peak[:n], self._total[:n]
             if kernels is not None:
@@ -186,13 +198,92 @@ class TaskVoteMatrix:
                 scores[:, gold_rows[lo:hi] - start] = 0
                 scores[gold_labels[lo:hi], gold_rows[lo:hi] - start] = 1
             class_totals += scores.sum(axis=1, dtype=np.float64)
-            block_out = out[start:stop]
+            block_out = out[start:stop] if out is not None else self._block_out[:n]
             block_out[...] = scores.T
             if fused:  # soft += block.T @ block_out, while both are in cache
                 kernels[1](self.n_groups, n, k, indptr, indices, data, block_out.reshape(-1), soft.reshape(-1))
+            elif blockwise_soft:
+                block = sparse.csr_matrix((data, indices, indptr), shape=(n, self.n_groups))
+                soft += block.T @ block_out
         if not next_soft:
             return loglik, class_totals, None
-        return loglik, class_totals, soft.astype(np.float64) if fused else self.soft_counts(out)
+        return loglik, class_totals, soft.astype(np.float64) if fused or blockwise_soft else self.soft_counts(out)
+
+
+class SpilledTaskVoteMatrix(TaskVoteMatrix):
+    """A `TaskVoteMatrix` built one block of whole tasks at a time (`add`) and kept in a temporary
+    file: each pass reads one block back at a time, so an EM over it holds one block's votes and
+    the per-worker tables, however many votes there are (a service export of 10^7 votes). Each
+    block keeps its tasks' ids (`task_ids`) for the results; `blocks` holds where each one is."""
+
+    def __init__(self, n_classes: int, dtype=np.float64, kernels="auto"):
+        self.dtype = np.dtype(dtype)
+        self.n_classes = n_classes
+        self.n_tasks = self.n_votes = self.n_workers = 0
+        self.block_tasks = 0
+        self.kernels = _KERNELS if isinstance(kernels, str) and kernels == "auto" else kernels
+        self.blocks: list[tuple] = []  # (start, stop, offset, nnz, indptr, indices and ids dtypes)
+        self._file = tempfile.TemporaryFile(prefix="crowdset-votes-")
+
+    @property
+    def n_groups(self) -> int:
+        return self.n_workers * self.n_classes
+
+    def add(self, task_ids: np.ndarray, t: np.ndarray, w: np.ndarray, y: np.ndarray) -> None:
+        """Append the votes of `len(task_ids)` new tasks: `t` indexes `task_ids`, `w` and `y` are
+        worker and label codes (workers numbered across blocks, from 0)."""
+        n = len(task_ids)
+        if n == 0:
+            return
+        self.n_workers = max(self.n_workers, int(w.max()) + 1 if len(w) else 0)
+        block = vote_matrix(SimpleNamespace(n_classes=self.n_classes, n_tasks=n, n_workers=self.n_workers,
+                                            t=t, w=w, y=y), self.dtype)
+        task_ids = np.asarray(task_ids)
+        offset = self._file.seek(0, 2)
+        for array in (block.indptr, block.indices, block.data, task_ids):
+            array.tofile(self._file)
+        self.blocks.append((self.n_tasks, self.n_tasks + n, offset, block.nnz, block.indptr.dtype, block.indices.dtype,
+                            task_ids.dtype))
+        self.n_tasks += n
+        self.n_votes += len(t)
+        if n > self.block_tasks:
+            self.block_tasks = n
+            self._buffers(n)
+
+    def _buffers(self, size: int) -> None:
+        super()._buffers(size)
+        self._block_out = np.empty((size, self.n_classes), self.dtype)  # one block's posteriors
+
+    def _read(self, meta: tuple) -> tuple:
+        start, stop, offset, nnz, pointers, index, ids = meta
+        fh = self._file
+        fh.seek(offset)
+        indptr = np.fromfile(fh, pointers, stop - start + 1)
+        indices = np.fromfile(fh, index, nnz)
+        data = np.fromfile(fh, self.dtype, nnz)
+        return start, stop, indptr, indices, data, np.fromfile(fh, ids, stop - start)
+
+    def _blocks(self) -> Iterator[tuple]:
+        for meta in self.blocks:
+            yield self._read(meta)[:5]
+
+    def block_matrices(self) -> Iterator[tuple[np.ndarray, sparse.csr_matrix]]:
+        """`(task ids, the block's vote matrix)` of each block, in order."""
+        for meta in self.blocks:
+            start, stop, indptr, indices, data, task_ids = self._read(meta)
+            yield task_ids, sparse.csr_matrix((data, indices, indptr), shape=(stop - start, self.n_groups))
+
+    def posterior(self, log_obs, log_prior, out=None, gold=None, next_soft: bool = False):
+        """`TaskVoteMatrix.posterior` without `out` (no array of every task's posteriors)."""
+        if out is not None:
+            raise ValueError("a spilled vote matrix keeps no posteriors: pass out=None")
+        # The soft counts are sized for the workers of every block added so far.
+        if getattr(self, "_soft", None) is None or self._soft.shape[0] != self.n_groups:
+            self._soft = np.zeros((self.n_groups, self.n_classes), self.dtype)
+        return super().posterior(log_obs, log_prior, None, gold, next_soft)
+
+    def close(self) -> None:
+        self._file.close()
 
 
 def _softmax_rows(scores: np.ndarray, peak: np.ndarray, total: np.ndarray) -> None:

@@ -43,7 +43,7 @@ class KofN:
         self.levels_ = levels
         self.labels_ = n_pos >= self.k
         agree = (self.labels_[t] == flag_arr.astype(bool)).astype(float)
-        self.skills_ = np.bincount(w, agree, len(worker_ids)) / np.bincount(w, minlength=len(worker_ids))
+        _set_skills(self, w, agree, len(worker_ids))
         return self
 
     def labels_at(self, k: int) -> np.ndarray:
@@ -149,7 +149,7 @@ class SetKofN:
         union -= inter
         jaccard = np.divide(inter, union, out=np.ones(n_answers), where=union > 0)
         del inter, union
-        self.skills_ = np.bincount(w, jaccard, len(worker_ids)) / np.bincount(w, minlength=len(worker_ids))
+        _set_skills(self, w, jaccard, len(worker_ids))
         return self
 
     def _counts(self, j: int) -> dict[Any, int]:
@@ -207,6 +207,14 @@ class MultiLabelAgreement(SetKofN):
 
     def __init__(self, k: int = 2):
         super().__init__(k=k)
+
+
+def _set_skills(model, w: np.ndarray, scores: np.ndarray, n_workers: int) -> None:
+    """`skills_` as each worker's mean score, and the sums and counts behind it (`skill_sum_`,
+    `skill_count_`): the decisions are per task, so fits on disjoint sets of tasks combine by adding those."""
+    model.skill_sum_ = np.bincount(w, scores, n_workers)
+    model.skill_count_ = np.bincount(w, minlength=n_workers)
+    model.skills_ = model.skill_sum_ / model.skill_count_
 
 
 def _check_k(k: int) -> None:

@@ -1,12 +1,12 @@
 """Online crowd models with pooled worker priors, for adaptive redundancy (stop asking when sure)."""
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 
 from consolidation._encoding import Votes, _as_1d, encode_ids
-from consolidation.dawid_skene import TaskVoteMatrix, bincount, normalise_log
+from consolidation.dawid_skene import SpilledTaskVoteMatrix, TaskVoteMatrix, bincount, normalise_log
 
 
 class OnlineMulticlass:
@@ -180,6 +180,58 @@ class OnlineMulticlass:
         obs = np.exp(self.log_obs_)
         self.skills_ = np.diagonal(obs, axis1=1, axis2=2) @ np.exp(self.log_prior_)
 
+    def fit_blocks(self, matrix: SpilledTaskVoteMatrix) -> "OnlineMulticlass":
+        """`fit` on votes spilled block by block (worker and label codes; the classes are
+        `classes`, else the label codes): the same EM, with one block of votes in memory at a time.
+
+        Fits the worker records (`log_obs_`, `pooled_`, `skills_`, ...; `workers_` are the codes
+        0 .. n_workers - 1) but no per-task arrays: :meth:`posterior_blocks` gives those a block
+        at a time. The sums run block by block, so the numbers equal `fit`'s but for rounding.
+        """
+        if matrix.n_votes == 0:
+            raise ValueError("no votes: the vote matrix is empty")
+        self._reset()
+        k, n_workers = matrix.n_classes, matrix.n_workers
+        if self._class_index and len(self._class_index) != k:
+            raise ValueError(f"the vote matrix has {k} label codes, the model {len(self._class_index)} classes")
+        # Start from smoothed vote fractions, as `fit` does, block by block.
+        by_column = np.tile(np.eye(k), (n_workers, 1))
+        by_vote, class_totals = np.zeros((n_workers * k, k)), np.zeros(k)
+        for _, block in matrix.block_matrices():
+            counts = block @ by_column
+            proba = (counts + 1.0 / k) / (counts.sum(axis=1, keepdims=True) + 1.0)
+            class_totals += proba.sum(axis=0)
+            by_vote += block.T @ proba
+        previous = None
+        n_iter = max(self.n_iter, 1)
+        for i in range(n_iter):
+            soft = by_vote.reshape(n_workers, k, k).transpose(0, 2, 1)
+            self._m_step(soft, class_totals)
+            loglik, class_totals, by_vote = matrix.posterior(_by_vote(self.log_obs_), self.log_prior_,
+                                                             next_soft=i < n_iter - 1)
+            loss = loglik / matrix.n_votes
+            if previous is not None and abs(loss - previous) < self.tol:
+                break
+            previous = loss
+        self._worker_index = {code: code for code in range(n_workers)}
+        if not self._class_index:
+            self._class_index = {code: code for code in range(k)}
+        self.soft_counts_ = soft
+        self.workers_ = np.arange(n_workers)
+        self.classes_ = _ids(self._class_index)
+        obs = np.exp(self.log_obs_)
+        self.skills_ = np.diagonal(obs, axis1=1, axis2=2) @ np.exp(self.log_prior_)
+        return self
+
+    def posterior_blocks(self, matrix: SpilledTaskVoteMatrix) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """`(task ids, posteriors (tasks, K), number of votes)` of each block of `matrix`, in
+        order, from the records fitted by :meth:`fit_blocks`."""
+        self._check_fitted()
+        table = _by_vote(self._log_obs_for(matrix.n_workers))
+        for task_ids, block in matrix.block_matrices():
+            proba, _ = normalise_log(block @ table + self.log_prior_)
+            yield task_ids, proba, np.asarray(block.sum(axis=1), dtype=np.int64).reshape(-1)
+
     def _base_belief(self, k: int) -> np.ndarray:
         if k == 1:
             return np.ones((1, 1))
@@ -322,21 +374,21 @@ class OnlineBinary(OnlineMulticlass):
 
     def _codes(self, values, index, name, grow=True):
         if index is self._class_index:
-            arr = _as_1d(values, name)
-            dtype = _code_dtype(2)
-            if arr.dtype.kind == "b":
-                return arr.astype(dtype)
-            if arr.dtype.kind in "iu" and _all_binary(arr):
-                return arr.astype(dtype)
-            bad = [v for v in arr.tolist() if v not in (0, 1) or isinstance(v, str)]
-            if bad:
-                raise ValueError(f"binary votes must be 0/1 or booleans, got {bad[0]!r}")
-            return np.asarray(arr.tolist(), dtype=dtype)
+            return binary_codes(values, name)
         return super()._codes(values, index, name, grow)
 
     def _em(self, n_iter):
         super()._em(n_iter)
         self.prob_ = self.proba_[:, 1]
+        self._rates()
+
+    def fit_blocks(self, matrix: SpilledTaskVoteMatrix) -> "OnlineBinary":
+        """:meth:`OnlineMulticlass.fit_blocks` with label codes 0 and 1 (and `tpr_`, `tnr_`)."""
+        super().fit_blocks(matrix)
+        self._rates()
+        return self
+
+    def _rates(self) -> None:
         obs = np.exp(self.log_obs_)
         self.tpr_ = obs[:, 1, 1]
         self.tnr_ = obs[:, 0, 0]
@@ -346,6 +398,20 @@ class OnlineBinary(OnlineMulticlass):
         votes = [int(bool(v)) if isinstance(v, (bool, np.bool_)) else v for v in votes]
         proba, risk = super().task_posterior(worker_ids, votes)
         return float(proba[1]), risk
+
+
+def binary_codes(values, name: str = "labels") -> np.ndarray:
+    """Yes/no votes (0/1 or booleans) as int32 label codes; anything else is refused."""
+    arr = _as_1d(values, name)
+    dtype = _code_dtype(2)
+    if arr.dtype.kind == "b":
+        return arr.astype(dtype)
+    if arr.dtype.kind in "iu" and _all_binary(arr):
+        return arr.astype(dtype)
+    bad = [v for v in arr.tolist() if v not in (0, 1) or isinstance(v, str)]
+    if bad:
+        raise ValueError(f"binary votes must be 0/1 or booleans, got {bad[0]!r}")
+    return np.asarray(arr.tolist(), dtype=dtype)
 
 
 def _code_dtype(n: int):

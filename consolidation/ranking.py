@@ -147,6 +147,8 @@ class _ConsensusRanking:
         self.labels_ = labels
         self.position_agreement_ = agreement
         self.n_workers_ = np.asarray(n_workers)
+        # The consensus is per task, so fits on disjoint sets of tasks combine by adding these.
+        self.skill_sum_, self.skill_count_ = sums, counts
         with np.errstate(invalid="ignore", divide="ignore"):
             self.skills_ = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
         return self

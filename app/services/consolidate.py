@@ -5,9 +5,13 @@ answers stay in the database and in `votes.jsonl`, but never move a label).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import itertools
+import pickle
+import tempfile
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
 from datetime import datetime
-from typing import Any, Callable, Iterator, Mapping
+from typing import Any, Callable, Iterable, Iterator, Mapping
 
 import numpy as np
 from sqlalchemy import select
@@ -15,6 +19,8 @@ from sqlalchemy.orm import Session
 
 import consolidation as cons
 from annotation_tasks import get_kind
+from consolidation.dawid_skene import SpilledTaskVoteMatrix
+from consolidation.online import binary_codes
 from consolidation.ragged import Ragged, RaggedBuilder, concatenate_chunks
 from app.models import Answer, Assignment, Consolidation, Project, Task, Worker
 from app.services import results as results_store
@@ -22,6 +28,9 @@ from app.services.errors import Invalid, NotFound
 
 
 VOTE_BATCH = 5_000  # counted votes per query (the rows and answer dicts of one batch are all that is held)
+TASK_RANGE = 10_000  # tasks a per-task method fits at a time, at most
+VOTE_RANGE = 50_000  # and about this many votes (by the tasks' answer counts; at least one task)
+SPILL_BATCH = 2_000  # records per pickle when a run's records are made before they are written
 COUNTED_STATUSES = ("submitted", "approved")
 
 
@@ -127,9 +136,37 @@ class _RaggedColumn:
         return self.items if self.items is not None else self.builder.finish()
 
 
+def _answer_batches(session: Session, project_id: int, batch: int, tasks: tuple[int, int] | None) -> Iterator[list]:
+    """Rows `(answer id, task id, worker id, source, external id, answer)` of the counted votes, `batch`
+    at a time: all of them in keyset batches by answer id, or those of the tasks with ids in the
+    closed range `tasks` in (task id, answer id) order, one statement streamed in batches (the
+    task-id index gives that order without a sort)."""
+    query = (select(Answer.id, Answer.task_id, Answer.worker_id, Worker.source, Worker.external_id, Answer.answer)
+             .join(Worker, Worker.id == Answer.worker_id)
+             .join(Assignment, Assignment.id == Answer.assignment_id)
+             .where(Answer.project_id == project_id, Assignment.status.in_(COUNTED_STATUSES),
+                    Worker.blocked.is_(False)))
+    if tasks is not None:
+        ranged = query.where(Answer.task_id.between(*tasks)).order_by(Answer.task_id, Answer.id)
+        yield from session.execute(ranged.execution_options(yield_per=batch)).partitions()
+        return
+    last = 0
+    while True:
+        rows = session.execute(query.where(Answer.id > last).order_by(Answer.id).limit(batch)).all()
+        if not rows:
+            return
+        yield rows
+        if len(rows) < batch:
+            return
+        last = rows[-1][0]
+        del rows  # not held while the next batch is read
+
+
 def counted_votes(session: Session, project_id: int, columns: Mapping[str, Callable[[dict], Any]] | None = None,
-                  *, batch: int = VOTE_BATCH) -> Votes:
-    """The project's counted votes, read in keyset batches of `batch` answers (by answer id).
+                  *, batch: int = VOTE_BATCH, tasks: tuple[int, int] | None = None) -> Votes:
+    """The project's counted votes, read in keyset batches of `batch` answers (by answer id); with
+    `tasks = (first, last)`, only the votes on the tasks with ids in that range, in (task id, answer
+    id) order (a task's votes in answer-id order, as in the whole read).
 
     `columns` says what to keep of each answer: `{name: answer -> value}`; the answer dicts
     themselves are dropped batch by batch, so memory is the columns (a few bytes a vote for scalar
@@ -137,7 +174,7 @@ def counted_votes(session: Session, project_id: int, columns: Mapping[str, Calla
     never the answers. Without `columns` the whole answers are
     kept (`Votes.answers`), for small reads only.
 
-    Each batch is its own statement. On SQLite the session's read transaction spans them all (one
+    Each batch of the whole read is its own statement (a range is one). On SQLite the session's read transaction spans them all (one
     snapshot, as one query had); under PostgreSQL's read committed a later batch may see a newer
     state (a vote rejected or a worker blocked meanwhile drops out of the batches still to come,
     answers committed meanwhile join them if their ids come later), as a read a moment later would.
@@ -150,18 +187,7 @@ def counted_votes(session: Session, project_id: int, columns: Mapping[str, Calla
     worker_chunks: list[np.ndarray] = []
     code_of_id: dict[int, int] = {}  # worker row id -> code (first seen)
     code_of_name: dict[str, int] = {}  # "source:external_id" -> code (first seen)
-    last = 0
-    while True:
-        rows = session.execute(
-            select(Answer.id, Answer.task_id, Answer.worker_id, Worker.source, Worker.external_id, Answer.answer)
-            .join(Worker, Worker.id == Answer.worker_id)
-            .join(Assignment, Assignment.id == Answer.assignment_id)
-            .where(Answer.project_id == project_id, Answer.id > last, Assignment.status.in_(COUNTED_STATUSES),
-                   Worker.blocked.is_(False))
-            .order_by(Answer.id).limit(batch)
-        ).all()
-        if not rows:
-            break
+    for rows in _answer_batches(session, project_id, batch, tasks):
         codes = []
         for row in rows:
             code = code_of_id.get(row[2])
@@ -173,10 +199,7 @@ def counted_votes(session: Session, project_id: int, columns: Mapping[str, Calla
         answers = [row[5] for row in rows]
         for name, fn in extract:
             filled[name].add([fn(a) for a in answers])
-        last = rows[-1][0]
         del rows, answers
-        if len(task_chunks[-1]) < batch:
-            break
     # Codes in the order of the sorted names (np.unique's order of the names as strings).
     names = list(code_of_name)
     order = sorted(range(len(names)), key=names.__getitem__)
@@ -226,6 +249,7 @@ class Results:
 
     tasks: np.ndarray
     record: Callable[[int], dict]
+    skills: dict = field(default_factory=dict)  # per-worker skills by worker name
 
     def __len__(self) -> int:
         return len(self.tasks)
@@ -244,11 +268,125 @@ class Results:
 NO_RESULTS = Results(np.empty(0, np.int64), lambda i: {})
 
 
+class RangeResults:
+    """The results of a per-task method (`_per_task`), fitted one range of tasks at a time
+    (`_task_ranges`), so that a fit holds one range's votes, never the project's. Made once, in
+    task-id order; `skills`, the per-answer means over every range, once they are made."""
+
+    reads_database = True  # each range is read as its records are made
+
+    def __init__(self, fitted: Iterator[tuple[Results, dict]]):
+        self._fitted = fitted
+        self._totals: dict[str, list] = {}
+        self._made = False
+
+    def items(self, *, by_task: bool = True) -> Iterator[tuple[int, dict]]:
+        """`(task_id, record)` in task-id order (the ranges are in task-id order, and so is each one)."""
+        totals = self._totals
+        for results, skill_totals in self._fitted:
+            for name, (total, count) in skill_totals.items():
+                acc = totals.setdefault(name, [0.0, 0])
+                acc[0] += total
+                acc[1] += count
+            yield from results.items(by_task=True)
+            del results
+        self._made = True
+
+    def as_dict(self) -> dict[int, dict]:
+        return dict(self.items())
+
+    @property
+    def skills(self) -> dict[str, float | None]:
+        if not self._made:
+            raise RuntimeError("the skills of a per-task method are known once its results are made")
+        return {name: (total / count if count else None) for name, (total, count) in sorted(self._totals.items())}
+
+
+class SpilledResults:
+    """The results of the online model fitted on votes spilled a range of tasks at a time
+    (`_binary_online`): made from the spilled blocks (no database read), in task-id order, once."""
+
+    reads_database = False
+
+    def __init__(self, model: cons.OnlineBinary, matrix: SpilledTaskVoteMatrix, skills: dict):
+        self._model, self._matrix, self.skills = model, matrix, skills
+
+    def items(self, *, by_task: bool = True) -> Iterator[tuple[int, dict]]:
+        try:
+            for task_ids, proba, n_votes in self._model.posterior_blocks(self._matrix):
+                labels = proba.argmax(axis=1)
+                prob = proba[:, 1]
+                risk = prob * (1 - labels) + (1 - prob) * labels
+                for task_id, label, confidence, p, r, n in zip(task_ids.tolist(), labels.tolist(),
+                                                                proba.max(axis=1).tolist(), prob.tolist(),
+                                                                risk.tolist(), n_votes.tolist()):
+                    # `_label_results`' fields and the online model's own, in the order they always had.
+                    yield task_id, {"label": label, "confidence": confidence, "prob": p, "risk": r, "n_votes": n}
+        finally:
+            self._matrix.close()
+
+    def as_dict(self) -> dict[int, dict]:
+        return dict(self.items())
+
+
+def _task_ranges(session: Session, project_id: int, *, tasks: int | None = None,
+                 votes: int | None = None) -> Iterator[tuple[int, int]]:
+    """`(first, last)` task ids of consecutive ranges of a project's tasks, in id order: at most
+    `tasks` tasks (`TASK_RANGE`) and at most `votes` answers (`VOTE_RANGE`, by the tasks' answer
+    counts) each, but at least one task."""
+    tasks, votes = tasks or TASK_RANGE, votes or VOTE_RANGE
+    last = 0
+    while True:
+        rows = session.execute(select(Task.id, Task.answers_count).where(Task.project_id == project_id, Task.id > last)
+                               .order_by(Task.id).limit(tasks)).all()
+        if not rows:
+            return
+        end = total = 0
+        for i, (_, count) in enumerate(rows):
+            total += count or 0
+            if i and total > votes:
+                break
+            end = i
+        last = rows[end][0]
+        yield rows[0][0], last
+
+
+@contextmanager
+def _made(results: Results | RangeResults) -> Iterator[Iterable[tuple[int, dict]]]:
+    """The `(task_id, record)` of a run to write, once every record can be made without reading the
+    database: a run's rows are then inserted in one short write transaction (on SQLite the write
+    slot is held from the first insert), not while the ranges of a per-task method are read and
+    fitted. Those records are made first into a temporary file, a pickled batch at a time."""
+    if not getattr(results, "reads_database", False):  # made from the fitted model as they are written
+        yield results.items(by_task=True)
+        return
+    with tempfile.TemporaryFile(prefix="crowdset-results-") as spill:
+        batch: list[tuple[int, dict]] = []
+        for item in results.items():
+            batch.append(item)
+            if len(batch) >= SPILL_BATCH:
+                pickle.dump(batch, spill, pickle.HIGHEST_PROTOCOL)
+                batch = []
+        if batch:
+            pickle.dump(batch, spill, pickle.HIGHEST_PROTOCOL)
+        del batch
+        spill.seek(0)
+
+        def read_back() -> Iterator[tuple[int, dict]]:
+            while True:
+                try:
+                    yield from pickle.load(spill)
+                except EOFError:
+                    return
+
+        yield read_back()
+
+
 def _tasks_of(model) -> np.ndarray:
     return np.asarray(model.tasks_)
 
 
-def _label_results(model, extra: Callable[[int], dict] | None = None) -> Results:
+def _label_results(model) -> Results:
     proba = getattr(model, "proba_", None)
 
     def record(i: int) -> dict:
@@ -260,11 +398,23 @@ def _label_results(model, extra: Callable[[int], dict] | None = None) -> Results
             rec["confidence"] = float(row.max()) if row.ndim else float(max(row, 1 - row))
             if row.ndim and row.size == 2:
                 rec["prob"] = float(row[1])
-        if extra:
-            rec.update(extra(i))
         return rec
 
     return Results(_tasks_of(model), record)
+
+
+def _per_task(run):
+    """Mark a method whose record of a task depends on that task's votes alone and whose skills are
+    means of a score per answer: it returns the per-worker sums and counts of the scores
+    (`_skill_totals`) instead of the skills, and is fitted one range of tasks at a time."""
+    run.per_task = True
+    return run
+
+
+def _skill_totals(model, votes: Votes) -> dict[str, tuple[float, int]]:
+    """Per-worker `(sum, count)` of the scores behind a per-task model's skills, by worker name."""
+    return {w: (s, c) for w, s, c in zip(votes.names_of(model.workers_), np.asarray(model.skill_sum_, float).tolist(),
+                                           np.asarray(model.skill_count_).tolist())}
 
 
 def _skills(model, votes: Votes) -> dict[str, Any]:
@@ -276,19 +426,47 @@ def _skills(model, votes: Votes) -> dict[str, Any]:
             for w, s in zip(votes.names_of(model.workers_), np.asarray(skills, dtype=float).tolist())}
 
 
+def _spilled(run):
+    """Mark a method that reads the votes itself, `run(session, project, method, params)` -> results
+    with `skills` (it fits on a spilled vote matrix, `_binary_online`)."""
+    run.spilled = True
+    return run
+
+
+@_spilled
 @_LABEL
-def _binary_online(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
-    model = cons.OnlineBinary(**params).fit(votes.task_ids, votes.worker_codes, votes["label"])
-
-    def extra(i: int) -> dict:
-        prob = float(model.prob_[i])
-        label = int(model.labels_[i])
-        # n_votes_ follows the model's task order (first seen), as every other fitted array does.
-        return {"prob": prob, "risk": prob * (1 - label) + (1 - prob) * label, "n_votes": int(model.n_votes_[i])}
-
-    skills = {w: {"tpr": float(a), "tnr": float(b)}
-              for w, a, b in zip(votes.names_of(model.workers_), model.tpr_, model.tnr_)}
-    return _label_results(model, extra), skills
+def _binary_online(session: Session, project: Project, method: str, params: dict) -> SpilledResults | Results:
+    """The online model fitted on the counted votes read a range of tasks at a time into a spilled
+    vote matrix (`SpilledTaskVoteMatrix`): the fit holds one range's votes and the per-worker
+    records, never the project's votes. Workers are numbered in order of first vote by task id;
+    the skills are listed by name."""
+    try:
+        model = cons.OnlineBinary(**params)
+    except TypeError as exc:
+        raise _bad_params(method, exc) from None
+    columns = _binary_online.reads(project.kind)  # the label of each answer
+    matrix = SpilledTaskVoteMatrix(2)
+    code_of: dict[str, int] = {}
+    try:
+        for first, last in _task_ranges(session, project.id):
+            votes = counted_votes(session, project.id, columns, tasks=(first, last))
+            if not len(votes):
+                continue
+            codes = np.array([code_of.setdefault(name, len(code_of)) for name in votes.worker_names], np.int32)
+            task_ids, t = np.unique(votes.task_ids, return_inverse=True)
+            matrix.add(task_ids, t.astype(np.int32), codes[votes.worker_codes], binary_codes(votes["label"]))
+            del votes, codes, task_ids, t
+        if matrix.n_votes == 0:
+            matrix.close()
+            return NO_RESULTS
+        model.fit_blocks(matrix)
+    except BaseException:
+        matrix.close()
+        raise
+    names = list(code_of)
+    skills = {names[c]: {"tpr": float(model.tpr_[c]), "tnr": float(model.tnr_[c])}
+              for c in sorted(range(len(names)), key=names.__getitem__)}
+    return SpilledResults(model, matrix, skills)
 
 
 def _label_model(factory):
@@ -308,6 +486,7 @@ def _label_model(factory):
     return run
 
 
+@_per_task
 @_reads(lambda kind: {"interactions": ListValued(lambda a: a.get("interactions", [])),
                       "occluded": lambda a: bool(a.get("occluded"))})
 def _interactions_kofn(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
@@ -326,9 +505,10 @@ def _interactions_kofn(kind: str, votes: Votes, params: dict) -> tuple[Results, 
             "k": k,
         }
 
-    return Results(_tasks_of(objects), record), _skills(objects, votes)
+    return Results(_tasks_of(objects), record), _skill_totals(objects, votes)
 
 
+@_per_task
 @_reads(lambda kind: {"visual_actions": ListValued(lambda a: a.get("visual_actions", [])),
                       "adverbs": ListValued(lambda a: a.get("adverbs", []))})
 def _actions_agreement(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
@@ -355,7 +535,7 @@ def _actions_agreement(kind: str, votes: Votes, params: dict) -> tuple[Results, 
             "k": k,
         }
 
-    return Results(tasks, record), _skills(actions, votes)
+    return Results(tasks, record), _skill_totals(actions, votes)
 
 
 @_reads(lambda kind: {"angle_deg": lambda a: float(a["angle_deg"])})
@@ -367,13 +547,14 @@ def _circular(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
 
 
 def _ranking(factory):
+    @_per_task
     @_reads(lambda kind: {"order": ListValued(lambda a: a["order"])})
     def run(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
         model = factory(**params).fit(votes.task_ids, votes.worker_codes, votes["order"])
         return Results(_tasks_of(model), lambda i: {
             "consensus_order": [str(x) for x in model.labels_[i]],
             "position_agreement": [float(x) for x in model.position_agreement_[i]],
-            "n_workers": int(model.n_workers_[i])}), _skills(model, votes)
+            "n_workers": int(model.n_workers_[i])}), _skill_totals(model, votes)
     return run
 
 
@@ -388,7 +569,9 @@ def _part_clicks(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
         _skills(model, votes)
 
 
-METHODS: dict[str, dict[str, Callable[[str, Votes, dict], tuple[Results, dict]]]] = {
+# `run(kind, votes, params) -> (Results, skills)`; per-task methods return skill totals instead, and
+# spilled ones take `(session, project, method, params)` and return results with `skills`.
+METHODS: dict[str, dict[str, Callable]] = {
     "binary": {"online": _binary_online, "mv": _label_model(cons.MajorityVote), "ds": _label_model(cons.DawidSkene),
                "ds1": _label_model(cons.OneCoinDawidSkene)},
     "set": {"kofn": _interactions_kofn},
@@ -406,26 +589,35 @@ def methods_for(kind_name: str) -> dict[str, Callable]:
 def compute(session: Session, project: Project, method: str | None, params: dict | None) -> tuple[str, dict, dict]:
     """(method, per-task results `{task_id: record}` in the model's task order, per-worker skills) of
     a project's counted votes; no writes. Builds every record: runs store theirs with `fit_results`."""
-    method, results, skills = fit_results(session, project, method, params)
-    return method, results.as_dict(), skills
+    method, results = fit_results(session, project, method, params)
+    return method, results.as_dict(), results.skills
 
 
 def fit_results(session: Session, project: Project, method: str | None,
-                params: dict | None) -> tuple[str, Results, dict]:
-    """(method, per-task `Results` made one at a time from the fitted model, per-worker skills)."""
+                params: dict | None) -> tuple[str, Results | RangeResults]:
+    """(method, per-task results made one at a time, with the per-worker `skills`): from the model
+    fitted on all the counted votes; for a per-task method (`_per_task`) from one fit a range of
+    tasks, made as they are read (the first range is fitted here, so a bad parameter fails here);
+    for the online model (`_spilled`) from its fit on votes spilled a range of tasks at a time."""
     available = methods_for(project.kind)
     method = method or get_kind(project.kind).default_method
     if method not in available:
         raise Invalid([{"loc": ["body", "method"], "msg": f"method {method!r} does not apply to kind "
                         f"{project.kind!r}; choose one of {sorted(available)}", "type": "value_error"}])
     fit = available[method]
+    params = dict(params or {})
+    if getattr(fit, "spilled", False):
+        return method, fit(session, project, method, params)
+    if getattr(fit, "per_task", False):
+        fitted = _fit_ranges(session, project, method, fit, params)
+        first = next(fitted, None)
+        return method, NO_RESULTS if first is None else RangeResults(itertools.chain([first], fitted))
     try:  # the method's fields of each answer are read here: a TypeError in them is the method's, as before
         votes = counted_votes(session, project.id, fit.reads(project.kind))
     except TypeError as exc:
         raise _bad_params(method, exc) from None
     if not len(votes):
-        return method, NO_RESULTS, {}
-    params = dict(params or {})
+        return method, NO_RESULTS
     if method == "part_clicks" and project.adaptive:
         # "finished" in the results must mean what stopped the leasing: the project's own policy.
         for key in ("min_risk", "min_votes", "max_votes"):
@@ -435,7 +627,26 @@ def fit_results(session: Session, project: Project, method: str | None,
         results, skills = fit(project.kind, votes, params)
     except TypeError as exc:
         raise _bad_params(method, exc) from None
-    return method, results, skills
+    return method, replace(results, skills=skills)
+
+
+def _fit_ranges(session: Session, project: Project, method: str, fit, params: dict) -> Iterator[tuple[Results, dict]]:
+    """`(results, skill totals)` of a per-task method, one fit per range of tasks that has votes."""
+    columns = fit.reads(project.kind)
+    for first, last in _task_ranges(session, project.id):
+        try:
+            votes = counted_votes(session, project.id, columns, tasks=(first, last))
+        except TypeError as exc:
+            raise _bad_params(method, exc) from None
+        if not len(votes):
+            continue
+        try:
+            fitted = fit(project.kind, votes, params)
+        except TypeError as exc:
+            raise _bad_params(method, exc) from None
+        del votes
+        yield fitted
+        del fitted
 
 
 def _bad_params(method: str, exc: TypeError) -> Invalid:
@@ -461,9 +672,11 @@ def execute(make_session, consolidation_id: int, now: Callable[[], datetime]) ->
         run.status = "running"
         session.commit()
         try:
-            _, results, skills = fit_results(session, project, run.method, run.params)
-            results_store.write(session, run.id, results.items(by_task=True))
-            del results
+            _, results = fit_results(session, project, run.method, run.params)
+            with _made(results) as items:
+                results_store.write(session, run.id, items)
+            skills = results.skills
+            del results, items
         except Exception as exc:  # stored on the run so that the admin sees why it failed
             session.rollback()  # no half-written results
             run = session.get(Consolidation, consolidation_id)
@@ -494,14 +707,15 @@ def run_now(session: Session, project: Project, method: str | None = None, param
     from app.clock import utcnow
 
     now = now or utcnow()
-    method, results, skills = fit_results(session, project, method, params)
-    run = Consolidation(project_id=project.id, method=method, params=dict(params or {}), status="done",
-                        worker_skills=skills, created_at=now, finished_at=now)
-    session.add(run)
-    session.flush()
-    # Made and inserted a batch at a time, in task-id order (app/services/results.py).
-    results_store.write(session, run.id, results.items(by_task=True))
-    _store_worker_skills(session, project.id, skills)
+    method, results = fit_results(session, project, method, params)
+    with _made(results) as items:
+        run = Consolidation(project_id=project.id, method=method, params=dict(params or {}), status="done",
+                            worker_skills=results.skills, created_at=now, finished_at=now)
+        session.add(run)
+        session.flush()
+        # Inserted a batch at a time, in task-id order (app/services/results.py).
+        results_store.write(session, run.id, items)
+    _store_worker_skills(session, project.id, run.worker_skills)
     session.flush()
     return run
 

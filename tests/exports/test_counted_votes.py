@@ -7,13 +7,15 @@ and never the answers themselves; the models fit on worker codes that sort as th
 from __future__ import annotations
 
 import tracemalloc
+from collections import Counter
 from datetime import datetime, timedelta, timezone
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from sqlalchemy import create_engine, insert, select
+from unittest import mock
+from sqlalchemy import create_engine, insert, select, update
 from sqlalchemy.orm import Session
 from sqlalchemy.pool import StaticPool
 
@@ -51,6 +53,7 @@ def _seed(engine, workers: list[tuple[str, str, bool]], answers: list[tuple[int,
                                          created_at=T0, payload={}) for t in range(1, 2 * n_tasks + 1)])
         for i, (pid, task, w, status, answer) in enumerate(answers):
             task_id = task if pid == 1 else n_tasks + task
+            conn.execute(update(Task).where(Task.id == task_id).values(answers_count=Task.answers_count + 1))
             conn.execute(insert(Assignment).values(
                 id=f"{i:032x}", project_id=pid, task_id=task_id, worker_id=10 + 7 * w, status=status,
                 submit_token_hash=f"{i:064x}", leased_at=T0, expires_at=T0 + timedelta(hours=1), submitted_at=T0))
@@ -113,7 +116,7 @@ def test_batched_reads_give_the_votes_of_one_plain_read_as_compact_columns(crowd
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(crowds(), st.sampled_from(["online", "mv", "ds", "ds1"]))
+@given(crowds(), st.sampled_from(["mv", "ds", "ds1"]))
 def test_models_fitted_on_worker_codes_give_the_results_of_a_fit_on_worker_names(crowd, method):
     workers, answers, n_tasks = crowd
     engine = _engine()
@@ -126,19 +129,58 @@ def test_models_fitted_on_worker_codes_give_the_results_of_a_fit_on_worker_names
         assert results == {} and skills == {}
         return
     labels = [int(a["closer"]) for a in raw]
-    factory = {"online": cons.OnlineBinary, "mv": cons.MajorityVote, "ds": cons.DawidSkene,
-               "ds1": cons.OneCoinDawidSkene}[method]
+    factory = {"mv": cons.MajorityVote, "ds": cons.DawidSkene, "ds1": cons.OneCoinDawidSkene}[method]
     model = factory().fit(tasks, names, labels)
     assert list(results) == [int(t) for t in np.asarray(model.tasks_).tolist()]
     assert [r["label"] for r in results.values()] == np.asarray(model.labels_).tolist()
-    if method == "online":
-        assert [r["prob"] for r in results.values()] == model.prob_.tolist()
-        expected = {str(w): {"tpr": float(a), "tnr": float(b)}
-                    for w, a, b in zip(np.asarray(model.workers_).tolist(), model.tpr_, model.tnr_)}
-    else:
-        expected = {str(w): (None if np.isnan(s) else float(s))
-                    for w, s in zip(np.asarray(model.workers_).tolist(), np.asarray(model.skills_, float).tolist())}
+    expected = {str(w): (None if np.isnan(s) else float(s))
+                for w, s in zip(np.asarray(model.workers_).tolist(), np.asarray(model.skills_, float).tolist())}
     assert list(skills.items()) == list(expected.items())  # same workers, same order, same numbers
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(crowds(), st.integers(1, 3), st.integers(1, 8))
+def test_the_online_model_fitted_on_votes_spilled_range_by_range_gives_the_fit_on_all_votes(
+        crowd, max_tasks, max_votes):
+    """The service fits the online model (LSP depth) on one range of tasks' votes at a time, spilled
+    to a file: the same EM as one fit on the names, equal but for rounding, in task-id order."""
+    workers, answers, n_tasks = crowd
+    engine = _engine()
+    _seed(engine, workers, answers, n_tasks)
+    read_sizes = []
+    counted_votes = consolidate.counted_votes
+
+    def spy(*args, **kwargs):
+        votes = counted_votes(*args, **kwargs)
+        read_sizes.append(len(votes))
+        return votes
+
+    with Session(engine) as session:
+        tasks, names, raw = _plain_read(session, 1)
+        with mock.patch.object(consolidate, "TASK_RANGE", max_tasks), \
+                mock.patch.object(consolidate, "VOTE_RANGE", max_votes), \
+                mock.patch.object(consolidate, "counted_votes", spy):
+            _, results, skills = consolidate.compute(session, session.get(Project, 1), "online", None)
+    engine.dispose()
+    if not tasks:
+        assert results == {} and skills == {}
+        return
+    assert max(read_sizes) <= max(max_votes, max(Counter(tasks).values()))  # a range's votes, not all of them
+    model = cons.OnlineBinary().fit(tasks, names, [int(a["closer"]) for a in raw])
+    index = {int(t): i for i, t in enumerate(np.asarray(model.tasks_).tolist())}
+    assert list(results) == sorted(index)
+    for task, record in results.items():
+        i = index[task]
+        assert list(record) == ["label", "confidence", "prob", "risk", "n_votes"]
+        assert record["prob"] == pytest.approx(model.prob_[i], abs=1e-12)
+        if abs(model.prob_[i] - 0.5) > 1e-9:  # not a tie that rounding may break either way
+            assert record["label"] == int(model.labels_[i])
+        assert record["n_votes"] == int(model.n_votes_[i])
+        assert record["risk"] == pytest.approx(model.risk_[i], abs=1e-12)
+    expected = {str(w): (a, b) for w, a, b in zip(np.asarray(model.workers_).tolist(), model.tpr_, model.tnr_)}
+    assert list(skills) == sorted(expected)  # every worker, by name
+    for w, rates in skills.items():
+        assert (rates["tpr"], rates["tnr"]) == pytest.approx(expected[w], abs=1e-12)
 
 
 def test_columns_fall_back_to_lists_when_values_are_not_one_plain_scalar_type():
@@ -312,3 +354,81 @@ def test_list_valued_methods_give_on_ragged_columns_the_results_of_lists(crowd, 
                                  {k: v.tolist() for k, v in votes.columns.items()})
     (results, skills), (expected, expected_skills) = run("any", votes, {}), run("any", as_lists, {})
     assert list(results.items()) == list(expected.items()) and skills == expected_skills
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(crowds(), st.integers(1, 4), st.integers(1, 6), st.integers(1, 45))
+def test_task_ranges_cover_the_tasks_and_their_reads_give_each_tasks_votes_of_one_plain_read(
+        crowd, max_tasks, max_votes, batch):
+    workers, answers, n_tasks = crowd
+    engine = _engine()
+    _seed(engine, workers, answers, n_tasks)
+    label = consolidate.LABEL_OF["pairwise_depth"]
+    with Session(engine) as session:
+        for pid in (1, 2):
+            task_ids = session.scalars(select(Task.id).where(Task.project_id == pid).order_by(Task.id)).all()
+            answers_of = dict(session.execute(select(Task.id, Task.answers_count).where(Task.project_id == pid)).all())
+            ranges = list(consolidate._task_ranges(session, pid, tasks=max_tasks, votes=max_votes))
+            covered = [t for first, last in ranges for t in task_ids if first <= t <= last]
+            assert covered == task_ids  # consecutive, disjoint, in id order, every task once
+            for first, last in ranges:
+                inside = [t for t in task_ids if first <= t <= last]
+                assert 1 <= len(inside) <= max_tasks
+                assert len(inside) == 1 or sum(answers_of[t] for t in inside) <= max_votes
+            tasks, names, raw = _plain_read(session, pid)
+            by_task = sorted(range(len(tasks)), key=tasks.__getitem__)  # stable: answer-id order within a task
+            read = [consolidate.counted_votes(session, pid, {"label": label}, batch=batch, tasks=r) for r in ranges]
+            assert [t for v in read for t in v.task_ids.tolist()] == [tasks[i] for i in by_task]
+            assert [n for v in read for n in _names(v)] == [names[i] for i in by_task]
+            assert [int(y) for v in read for y in v["label"]] == [label(raw[i]) for i in by_task]
+    engine.dispose()
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(crowds(), st.sampled_from([("set", "kofn"), ("multilabel", "agreement_levels"), ("ranking", "kemeny"),
+                                  ("ranking", "borda")]), st.integers(1, 3), st.integers(1, 8),
+       st.randoms(use_true_random=False))
+def test_per_task_methods_fitted_a_range_of_tasks_at_a_time_give_the_results_of_one_fit(
+        crowd, method, max_tasks, max_votes, rng):
+    """The COCO-a stages and the rankings hold one range's votes, not the project's, and say the same."""
+    answer_type, name = method
+    workers, answers, n_tasks = crowd
+
+    def answer() -> dict:
+        if answer_type == "ranking":
+            return {"order": rng.sample(["a", "b", "c", "d"], rng.randint(1, 4))}
+        ids = [rng.choice([3, 5, 8, 10**12]) for _ in range(rng.randint(0, 3))]
+        return {"interactions": ids, "occluded": rng.random() < 0.5, "visual_actions": ids, "adverbs": ids[:1]}
+
+    answers = [(pid, task, w, status, answer()) for pid, task, w, status, _ in answers]
+    engine = _engine()
+    _seed(engine, workers, answers, n_tasks)
+    kind = {"set": "coco_a_interactions", "multilabel": "coco_a_actions", "ranking": "portrait_reorder"}[answer_type]
+    run = consolidate.METHODS[answer_type][name]
+    read_sizes = []
+    counted_votes = consolidate.counted_votes
+
+    def spy(*args, **kwargs):
+        votes = counted_votes(*args, **kwargs)
+        read_sizes.append(len(votes))
+        return votes
+
+    with Session(engine) as session:
+        session.execute(update(Project).values(kind=kind))
+        everything = counted_votes(session, 1, run.reads(kind))
+        per_task = Counter(everything.task_ids.tolist())
+        with mock.patch.object(consolidate, "TASK_RANGE", max_tasks), \
+                mock.patch.object(consolidate, "VOTE_RANGE", max_votes), \
+                mock.patch.object(consolidate, "counted_votes", spy):
+            _, results, skills = consolidate.compute(session, session.get(Project, 1), name, None)
+    engine.dispose()
+    if not len(everything):
+        assert results == {} and skills == {}
+        return
+    assert max(read_sizes) <= max(max_votes, max(per_task.values()))  # a range's votes, not all of them
+    expected, totals = run(kind, everything, {})
+    assert list(results.items()) == list(expected.items(by_task=True))
+    expected_skills = {w: (s / c if c else None) for w, (s, c) in sorted(totals.items())}
+    assert list(skills) == list(expected_skills)  # same workers, in name order
+    for w, value in skills.items():  # the sums add up range by range: equal but for rounding
+        assert value == (None if expected_skills[w] is None else pytest.approx(expected_skills[w], rel=1e-12))

@@ -61,8 +61,8 @@ def test_a_run_stores_one_row_per_task_with_what_compute_makes(engine, method):
         run = _run(session, method)
         run_id = run.id
     assert len(computed) == N_TASKS - 2
-    if method == "online":  # the model's own order (first vote), not the task ids'
-        assert list(computed) != sorted(computed)
+    if method == "online":  # fitted on the votes read a range of tasks at a time: task-id order
+        assert list(computed) == sorted(computed)
     with make_session() as session:
         stored = list(results_store.iterate(session, run_id))
         assert [t for t, _ in stored] == sorted(computed)  # task-id order
