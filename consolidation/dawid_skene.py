@@ -380,6 +380,45 @@ class _ConfusionEM:
     def fit_predict(self, tasks, workers, labels, gold=None) -> np.ndarray:
         return self.fit(tasks, workers, labels, gold).labels_
 
+    def fit_blocks(self, matrix: "SpilledTaskVoteMatrix") -> "_ConfusionEM":
+        """`fit` on votes spilled block by block (worker and label codes, no gold): the same EM
+        with one block of votes in memory at a time. Fits the worker records (`workers_` and
+        `classes_` are the codes) but no per-task arrays: :meth:`posterior_blocks` gives those a
+        block at a time. Sums run block by block: equal to `fit`'s but for rounding."""
+        if matrix.n_votes == 0:
+            raise ValueError("no votes: the vote matrix is empty")
+        k, n_workers = matrix.n_classes, matrix.n_workers
+        by_column = np.tile(np.eye(k, dtype=matrix.dtype), (n_workers, 1))
+        class_totals, soft = np.zeros(k), np.zeros((n_workers * k, k))
+        for _, block in matrix.block_matrices():  # start from the vote fractions, as `fit` does
+            proba = block @ by_column
+            proba /= proba.sum(axis=1, keepdims=True)
+            class_totals += proba.sum(axis=0, dtype=np.float64)
+            soft += block.T @ proba
+        history: list[float] = []
+        n_iter = max(self.n_iter, 1)
+        for i in range(n_iter):
+            log_prior, log_obs = self._m_step(soft.reshape(n_workers, k, k), class_totals)
+            loglik, class_totals, soft = matrix.posterior(log_obs, log_prior, next_soft=i < n_iter - 1)
+            history.append(loglik / matrix.n_votes)
+            if len(history) > 1 and abs(history[-1] - history[-2]) < self.tol:
+                break
+        self.workers_ = np.arange(n_workers)
+        self.classes_ = np.arange(k)
+        self.log_obs_, self.log_prior_ = log_obs, log_prior
+        self.priors_ = np.exp(log_prior)
+        self.loss_history_ = history
+        self.n_iter_ = len(history)
+        self._set_skills(log_obs.reshape(n_workers, k, k), self.priors_)
+        return self
+
+    def posterior_blocks(self, matrix: "SpilledTaskVoteMatrix") -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """`(task ids, posteriors (tasks, K), number of votes)` of each block, from :meth:`fit_blocks`."""
+        table = np.asarray(self.log_obs_, dtype=matrix.dtype)
+        for task_ids, block in matrix.block_matrices():
+            proba, _ = normalise_log(block @ table + self.log_prior_)
+            yield task_ids, proba, np.asarray(block.sum(axis=1), dtype=np.int64).reshape(-1)
+
     def _log_prior(self, class_totals: np.ndarray) -> np.ndarray:
         """`class_totals` = the posteriors summed over tasks."""
         totals = class_totals + self.smoothing

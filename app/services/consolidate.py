@@ -303,13 +303,14 @@ class RangeResults:
 
 
 class SpilledResults:
-    """The results of the online model fitted on votes spilled a range of tasks at a time
-    (`_binary_online`): made from the spilled blocks (no database read), in task-id order, once."""
+    """The results of a yes/no model fitted on votes spilled a range of tasks at a time
+    (`_spilled_label_model`): made from the spilled blocks (no database read), in task-id order,
+    once. Records: label, confidence, prob, risk, and with `n_votes` (the online model's) n_votes."""
 
     reads_database = False
 
-    def __init__(self, model: cons.OnlineBinary, matrix: SpilledTaskVoteMatrix, skills: dict):
-        self._model, self._matrix, self.skills = model, matrix, skills
+    def __init__(self, model, matrix: SpilledTaskVoteMatrix, skills: dict, n_votes: bool):
+        self._model, self._matrix, self.skills, self._n_votes = model, matrix, skills, n_votes
 
     def items(self, *, by_task: bool = True) -> Iterator[tuple[int, dict]]:
         try:
@@ -320,8 +321,11 @@ class SpilledResults:
                 for task_id, label, confidence, p, r, n in zip(task_ids.tolist(), labels.tolist(),
                                                                 proba.max(axis=1).tolist(), prob.tolist(),
                                                                 risk.tolist(), n_votes.tolist()):
-                    # `_label_results`' fields and the online model's own, in the order they always had.
-                    yield task_id, {"label": label, "confidence": confidence, "prob": p, "risk": r, "n_votes": n}
+                    # The fields of `_label_results` and `_label_model`, in the order they always had.
+                    record = {"label": label, "confidence": confidence, "prob": p, "risk": r}
+                    if self._n_votes:
+                        record["n_votes"] = n
+                    yield task_id, record
         finally:
             self._matrix.close()
 
@@ -426,47 +430,52 @@ def _skills(model, votes: Votes) -> dict[str, Any]:
             for w, s in zip(votes.names_of(model.workers_), np.asarray(skills, dtype=float).tolist())}
 
 
-def _spilled(run):
-    """Mark a method that reads the votes itself, `run(session, project, method, params)` -> results
-    with `skills` (it fits on a spilled vote matrix, `_binary_online`)."""
-    run.spilled = True
+def _spilled_label_model(factory, dtype, skills_of: Callable[[Any, int], Any], n_votes: bool = False):
+    """A yes/no method fitted on the counted votes read a range of tasks at a time into a spilled
+    vote matrix (`SpilledTaskVoteMatrix`, `fit_blocks`): the fit holds one range's votes and the
+    per-worker records, never the project's votes. The labels are 0 and 1; workers are numbered
+    in order of first vote by task id, and the skills (`skills_of(model, code)`) listed by name."""
+
+    @_LABEL
+    def run(session: Session, project: Project, method: str, params: dict) -> SpilledResults | Results:
+        try:
+            model = factory(**params)
+        except TypeError as exc:
+            raise _bad_params(method, exc) from None
+        columns = run.reads(project.kind)  # the label of each answer
+        matrix = SpilledTaskVoteMatrix(2, dtype=dtype)
+        code_of: dict[str, int] = {}
+        try:
+            for first, last in _task_ranges(session, project.id):
+                votes = counted_votes(session, project.id, columns, tasks=(first, last))
+                if not len(votes):
+                    continue
+                codes = np.array([code_of.setdefault(name, len(code_of)) for name in votes.worker_names], np.int32)
+                task_ids, t = np.unique(votes.task_ids, return_inverse=True)
+                matrix.add(task_ids, t.astype(np.int32), codes[votes.worker_codes], binary_codes(votes["label"]))
+                del votes, codes, task_ids, t
+            if matrix.n_votes == 0:
+                matrix.close()
+                return NO_RESULTS
+            model.fit_blocks(matrix)
+        except BaseException:
+            matrix.close()
+            raise
+        names = list(code_of)
+        skills = {names[c]: skills_of(model, c) for c in sorted(range(len(names)), key=names.__getitem__)}
+        return SpilledResults(model, matrix, skills, n_votes)
+
+    run.spilled = True  # `run(session, project, method, params)`: it reads the votes itself
     return run
 
 
-@_spilled
-@_LABEL
-def _binary_online(session: Session, project: Project, method: str, params: dict) -> SpilledResults | Results:
-    """The online model fitted on the counted votes read a range of tasks at a time into a spilled
-    vote matrix (`SpilledTaskVoteMatrix`): the fit holds one range's votes and the per-worker
-    records, never the project's votes. Workers are numbered in order of first vote by task id;
-    the skills are listed by name."""
-    try:
-        model = cons.OnlineBinary(**params)
-    except TypeError as exc:
-        raise _bad_params(method, exc) from None
-    columns = _binary_online.reads(project.kind)  # the label of each answer
-    matrix = SpilledTaskVoteMatrix(2)
-    code_of: dict[str, int] = {}
-    try:
-        for first, last in _task_ranges(session, project.id):
-            votes = counted_votes(session, project.id, columns, tasks=(first, last))
-            if not len(votes):
-                continue
-            codes = np.array([code_of.setdefault(name, len(code_of)) for name in votes.worker_names], np.int32)
-            task_ids, t = np.unique(votes.task_ids, return_inverse=True)
-            matrix.add(task_ids, t.astype(np.int32), codes[votes.worker_codes], binary_codes(votes["label"]))
-            del votes, codes, task_ids, t
-        if matrix.n_votes == 0:
-            matrix.close()
-            return NO_RESULTS
-        model.fit_blocks(matrix)
-    except BaseException:
-        matrix.close()
-        raise
-    names = list(code_of)
-    skills = {names[c]: {"tpr": float(model.tpr_[c]), "tnr": float(model.tnr_[c])}
-              for c in sorted(range(len(names)), key=names.__getitem__)}
-    return SpilledResults(model, matrix, skills)
+def _skill(model, code: int) -> float | None:
+    skill = float(model.skills_[code])
+    return None if np.isnan(skill) else skill
+
+
+_binary_online = _spilled_label_model(cons.OnlineBinary, np.float64, n_votes=True, skills_of=lambda model, c: {
+    "tpr": float(model.tpr_[c]), "tnr": float(model.tnr_[c])})
 
 
 def _label_model(factory):
@@ -572,8 +581,10 @@ def _part_clicks(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
 # `run(kind, votes, params) -> (Results, skills)`; per-task methods return skill totals instead, and
 # spilled ones take `(session, project, method, params)` and return results with `skills`.
 METHODS: dict[str, dict[str, Callable]] = {
-    "binary": {"online": _binary_online, "mv": _label_model(cons.MajorityVote), "ds": _label_model(cons.DawidSkene),
-               "ds1": _label_model(cons.OneCoinDawidSkene)},
+    # EM in float32 (`dawid_skene._EM_DTYPE`) for Dawid–Skene, float64 for the online model.
+    "binary": {"online": _binary_online, "mv": _label_model(cons.MajorityVote),
+               "ds": _spilled_label_model(cons.DawidSkene, np.float32, _skill),
+               "ds1": _spilled_label_model(cons.OneCoinDawidSkene, np.float32, _skill)},
     "set": {"kofn": _interactions_kofn},
     "multilabel": {"agreement_levels": _actions_agreement},
     "angle": {"circular": _circular},
@@ -598,7 +609,8 @@ def fit_results(session: Session, project: Project, method: str | None,
     """(method, per-task results made one at a time, with the per-worker `skills`): from the model
     fitted on all the counted votes; for a per-task method (`_per_task`) from one fit a range of
     tasks, made as they are read (the first range is fitted here, so a bad parameter fails here);
-    for the online model (`_spilled`) from its fit on votes spilled a range of tasks at a time."""
+    for the yes/no EM models (`_spilled_label_model`) from a fit on votes spilled a range of tasks
+    at a time."""
     available = methods_for(project.kind)
     method = method or get_kind(project.kind).default_method
     if method not in available:

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from consolidation import OnlineBinary, OnlineMulticlass
+from consolidation import DawidSkene, OneCoinDawidSkene, OnlineBinary, OnlineMulticlass
 from consolidation.dawid_skene import SpilledTaskVoteMatrix
 from consolidation.synthetic import make_crowd
 
@@ -58,6 +58,27 @@ def test_a_fit_on_spilled_blocks_equals_the_fit_on_all_votes_but_for_rounding(k,
     p, risk = spilled.task_posterior([int(w[0])], [int(y[0])])
     q, whole_risk = whole.task_posterior([w[0]], [y[0]])
     assert np.allclose(p, q, atol=1e-12) and risk == pytest.approx(whole_risk, abs=1e-12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.sampled_from([DawidSkene, OneCoinDawidSkene]), st.integers(2, 4), st.integers(1, 60), st.integers(1, 25),
+       st.integers(0, 10**6))
+def test_dawid_skene_on_spilled_blocks_equals_the_fit_on_all_votes_but_for_float32_rounding(model, k, n_tasks,
+                                                                                            block_tasks, seed):
+    t, w, y, _, _ = make_crowd(n_tasks=n_tasks, n_workers=8, votes_per_task=3, n_classes=k, seed=seed)
+    # A fixed number of iterations: float32 rounding may move a stop at `tol` by one iteration.
+    whole = model(n_iter=20, tol=0.0).fit(t, w, y)
+    if len(whole.classes_) < k:  # a label nobody voted: the fit on all votes does not know it
+        return
+    matrix = _spill(t, w, y, k, block_tasks)
+    spilled = model(n_iter=20, tol=0.0).fit_blocks(matrix)
+    blocks = list(spilled.posterior_blocks(matrix))
+    matrix.close()
+    assert np.concatenate([b[0] for b in blocks]).tolist() == np.asarray(whole.tasks_).tolist()
+    np.testing.assert_allclose(np.concatenate([b[1] for b in blocks]), whole.proba_, rtol=0, atol=1e-5)
+    codes = np.asarray(whole.workers_)  # every code 0..n-1 that voted, in order
+    np.testing.assert_allclose(spilled.skills_[codes], whole.skills_, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(spilled.priors_, whole.priors_, rtol=0, atol=1e-5)
 
 
 def test_a_spilled_fit_holds_one_block_of_votes_not_all_of_them():

@@ -116,7 +116,7 @@ def test_batched_reads_give_the_votes_of_one_plain_read_as_compact_columns(crowd
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(crowds(), st.sampled_from(["mv", "ds", "ds1"]))
+@given(crowds(), st.sampled_from(["mv"]))
 def test_models_fitted_on_worker_codes_give_the_results_of_a_fit_on_worker_names(crowd, method):
     workers, answers, n_tasks = crowd
     engine = _engine()
@@ -129,8 +129,7 @@ def test_models_fitted_on_worker_codes_give_the_results_of_a_fit_on_worker_names
         assert results == {} and skills == {}
         return
     labels = [int(a["closer"]) for a in raw]
-    factory = {"mv": cons.MajorityVote, "ds": cons.DawidSkene, "ds1": cons.OneCoinDawidSkene}[method]
-    model = factory().fit(tasks, names, labels)
+    model = cons.MajorityVote().fit(tasks, names, labels)
     assert list(results) == [int(t) for t in np.asarray(model.tasks_).tolist()]
     assert [r["label"] for r in results.values()] == np.asarray(model.labels_).tolist()
     expected = {str(w): (None if np.isnan(s) else float(s))
@@ -138,12 +137,13 @@ def test_models_fitted_on_worker_codes_give_the_results_of_a_fit_on_worker_names
     assert list(skills.items()) == list(expected.items())  # same workers, same order, same numbers
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(crowds(), st.integers(1, 3), st.integers(1, 8))
-def test_the_online_model_fitted_on_votes_spilled_range_by_range_gives_the_fit_on_all_votes(
-        crowd, max_tasks, max_votes):
-    """The service fits the online model (LSP depth) on one range of tasks' votes at a time, spilled
-    to a file: the same EM as one fit on the names, equal but for rounding, in task-id order."""
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(crowds(), st.integers(1, 3), st.integers(1, 8), st.sampled_from(["online", "ds", "ds1"]))
+def test_yes_no_em_models_fitted_on_votes_spilled_range_by_range_give_the_fit_on_all_votes(
+        crowd, max_tasks, max_votes, method):
+    """The service fits the online model (LSP depth) and Dawid–Skene on one range of tasks' votes at
+    a time, spilled to a file: the same EM as one fit on the names, equal but for rounding (float32
+    arithmetic for Dawid–Skene), in task-id order."""
     workers, answers, n_tasks = crowd
     engine = _engine()
     _seed(engine, workers, answers, n_tasks)
@@ -160,27 +160,44 @@ def test_the_online_model_fitted_on_votes_spilled_range_by_range_gives_the_fit_o
         with mock.patch.object(consolidate, "TASK_RANGE", max_tasks), \
                 mock.patch.object(consolidate, "VOTE_RANGE", max_votes), \
                 mock.patch.object(consolidate, "counted_votes", spy):
-            _, results, skills = consolidate.compute(session, session.get(Project, 1), "online", None)
+            # Dawid–Skene for a fixed number of iterations: float32 rounding may move a stop at `tol`.
+            params = None if method == "online" else {"n_iter": 20, "tol": 0.0}
+            _, results, skills = consolidate.compute(session, session.get(Project, 1), method, params)
     engine.dispose()
     if not tasks:
         assert results == {} and skills == {}
         return
     assert max(read_sizes) <= max(max_votes, max(Counter(tasks).values()))  # a range's votes, not all of them
-    model = cons.OnlineBinary().fit(tasks, names, [int(a["closer"]) for a in raw])
+    labels = [int(a["closer"]) for a in raw]
+    factory = {"online": cons.OnlineBinary, "ds": cons.DawidSkene, "ds1": cons.OneCoinDawidSkene}[method]
+    model = factory(**(params or {})).fit(tasks, names, labels)
+    tol = 1e-12 if method == "online" else 1e-5
     index = {int(t): i for i, t in enumerate(np.asarray(model.tasks_).tolist())}
     assert list(results) == sorted(index)
+    # Dawid–Skene on all the votes knows only the labels voted; spilled, a yes/no fit has both.
+    both = method == "online" or len(set(labels)) == 2
     for task, record in results.items():
         i = index[task]
-        assert list(record) == ["label", "confidence", "prob", "risk", "n_votes"]
-        assert record["prob"] == pytest.approx(model.prob_[i], abs=1e-12)
-        if abs(model.prob_[i] - 0.5) > 1e-9:  # not a tie that rounding may break either way
+        fields = ["label", "confidence", "prob", "risk"] + (["n_votes"] if method == "online" else [])
+        assert list(record) == fields
+        if not both:
+            assert record["label"] == labels[0] and record["risk"] < 0.5
+            continue
+        prob = float(model.proba_[i, 1])
+        assert record["prob"] == pytest.approx(prob, abs=tol)
+        assert record["risk"] == pytest.approx(min(prob, 1 - prob), abs=tol)
+        if abs(prob - 0.5) > 1e-4:  # not a tie that rounding may break either way
             assert record["label"] == int(model.labels_[i])
-        assert record["n_votes"] == int(model.n_votes_[i])
-        assert record["risk"] == pytest.approx(model.risk_[i], abs=1e-12)
-    expected = {str(w): (a, b) for w, a, b in zip(np.asarray(model.workers_).tolist(), model.tpr_, model.tnr_)}
-    assert list(skills) == sorted(expected)  # every worker, by name
-    for w, rates in skills.items():
-        assert (rates["tpr"], rates["tnr"]) == pytest.approx(expected[w], abs=1e-12)
+        if method == "online":
+            assert record["n_votes"] == int(model.n_votes_[i])
+    workers = np.asarray(model.workers_).tolist()
+    assert list(skills) == sorted(str(w) for w in workers)  # every worker, by name
+    if method == "online":
+        for w, a, b in zip(workers, model.tpr_, model.tnr_):
+            assert (skills[str(w)]["tpr"], skills[str(w)]["tnr"]) == pytest.approx((a, b), abs=tol)
+    elif both:
+        for w, skill in zip(workers, model.skills_):
+            assert skills[str(w)] == pytest.approx(float(skill), abs=tol)
 
 
 def test_columns_fall_back_to_lists_when_values_are_not_one_plain_scalar_type():

@@ -266,3 +266,35 @@ def test_the_migration_moves_result_blobs_into_rows_and_back(empty_database_url)
             assert results_store.as_dict(session, 3) == blobs[3]
     finally:
         engine.dispose()
+
+
+def test_a_run_read_a_range_of_tasks_at_a_time_stores_what_one_fit_on_all_votes_makes(database_url, monkeypatch):
+    """On both databases (PostgreSQL streams each range through a server-side cursor): many small
+    ranges of tasks, the online model on their spilled votes, rows equal to a fit on all votes."""
+    import numpy as np
+
+    import consolidation as cons
+
+    engine = make_engine(database_url)
+    _seed(engine)
+    monkeypatch.setattr(consolidate, "TASK_RANGE", 4)
+    monkeypatch.setattr(consolidate, "VOTE_RANGE", 7)
+    make_session = make_sessionmaker(engine)
+    with make_session() as session:
+        votes = consolidate.counted_votes(session, 1, {"label": consolidate.LABEL_OF["pairwise_depth"]})
+        model = cons.OnlineBinary().fit(votes.task_ids, votes.names_of(votes.worker_codes), votes["label"])
+        ranges = list(consolidate._task_ranges(session, 1))
+        run_id = _run(session).id
+    with make_session() as session:
+        stored = dict(results_store.iterate(session, run_id))
+        skills = session.get(Consolidation, run_id).worker_skills
+    engine.dispose()
+    assert len(ranges) >= 6  # 23 tasks, at most 4 a range, 3 votes each: at most 2 answered tasks a range
+    index = {int(t): i for i, t in enumerate(np.asarray(model.tasks_).tolist())}
+    assert sorted(stored) == list(stored) == sorted(index)
+    for task, record in stored.items():
+        assert record["label"] == int(model.labels_[index[task]])
+        assert record["prob"] == pytest.approx(float(model.prob_[index[task]]), abs=1e-12)
+    assert list(skills) == sorted(str(w) for w in model.workers_)
+    for w, tpr in zip(np.asarray(model.workers_).tolist(), model.tpr_):
+        assert skills[str(w)]["tpr"] == pytest.approx(float(tpr), abs=1e-12)
