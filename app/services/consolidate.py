@@ -434,7 +434,8 @@ def _spilled_label_model(factory, dtype, skills_of: Callable[[Any, int], Any], n
     """A yes/no method fitted on the counted votes read a range of tasks at a time into a spilled
     vote matrix (`SpilledTaskVoteMatrix`, `fit_blocks`): the fit holds one range's votes and the
     per-worker records, never the project's votes. The labels are 0 and 1; workers are numbered
-    in order of first vote by task id, and the skills (`skills_of(model, code)`) listed by name."""
+    by the first range they vote in (by name within it), and the skills (`skills_of(model, code)`)
+    are listed by name."""
 
     @_LABEL
     def run(session: Session, project: Project, method: str, params: dict) -> SpilledResults | Results:
