@@ -91,6 +91,26 @@ def _names(votes: consolidate.Votes) -> list[str]:
     return [votes.worker_names[c] for c in votes.worker_codes.tolist()]
 
 
+def _list_answer(answer_type: str, rng) -> dict:
+    """A random answer of a list-valued kind: a ranking, or sets of ids for the COCO-a stages."""
+    if answer_type == "ranking":
+        return {"order": rng.sample(["a", "b", "c", "d"], rng.randint(1, 4))}
+    ids = [rng.choice([3, 5, 8, 10**12]) for _ in range(rng.randint(0, 3))]
+    return {"interactions": ids, "occluded": rng.random() < 0.5, "visual_actions": ids, "adverbs": ids[:1]}
+
+
+def _counting_reads(sizes: list[int]):
+    """`(counted_votes, a stand-in for it that appends the number of votes of each read to `sizes`)`."""
+    counted_votes = consolidate.counted_votes
+
+    def spy(*args, **kwargs):
+        votes = counted_votes(*args, **kwargs)
+        sizes.append(len(votes))
+        return votes
+
+    return counted_votes, spy
+
+
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(crowds(), st.integers(1, 45))
 def test_batched_reads_give_the_votes_of_one_plain_read_as_compact_columns(crowd, batch):
@@ -147,14 +167,8 @@ def test_yes_no_em_models_fitted_on_votes_spilled_range_by_range_give_the_fit_on
     workers, answers, n_tasks = crowd
     engine = _engine()
     _seed(engine, workers, answers, n_tasks)
-    read_sizes = []
-    counted_votes = consolidate.counted_votes
-
-    def spy(*args, **kwargs):
-        votes = counted_votes(*args, **kwargs)
-        read_sizes.append(len(votes))
-        return votes
-
+    read_sizes: list[int] = []
+    _, spy = _counting_reads(read_sizes)
     with Session(engine) as session:
         tasks, names, raw = _plain_read(session, 1)
         with mock.patch.object(consolidate, "TASK_RANGE", max_tasks), \
@@ -352,13 +366,7 @@ def test_list_valued_methods_give_on_ragged_columns_the_results_of_lists(crowd, 
     answer_type, name = method
     workers, answers, n_tasks = crowd
 
-    def answer() -> dict:
-        if answer_type == "ranking":
-            return {"order": rng.sample(["a", "b", "c", "d"], rng.randint(1, 4))}
-        ids = [rng.choice([3, 5, 8, 10**12]) for _ in range(rng.randint(0, 3))]
-        return {"interactions": ids, "occluded": rng.random() < 0.5, "visual_actions": ids, "adverbs": ids[:1]}
-
-    answers = [(pid, task, w, status, answer()) for pid, task, w, status, _ in answers]
+    answers = [(pid, task, w, status, _list_answer(answer_type, rng)) for pid, task, w, status, _ in answers]
     engine = _engine()
     _seed(engine, workers, answers, n_tasks)
     run = consolidate.METHODS[answer_type][name]
@@ -411,25 +419,13 @@ def test_per_task_methods_fitted_a_range_of_tasks_at_a_time_give_the_results_of_
     answer_type, name = method
     workers, answers, n_tasks = crowd
 
-    def answer() -> dict:
-        if answer_type == "ranking":
-            return {"order": rng.sample(["a", "b", "c", "d"], rng.randint(1, 4))}
-        ids = [rng.choice([3, 5, 8, 10**12]) for _ in range(rng.randint(0, 3))]
-        return {"interactions": ids, "occluded": rng.random() < 0.5, "visual_actions": ids, "adverbs": ids[:1]}
-
-    answers = [(pid, task, w, status, answer()) for pid, task, w, status, _ in answers]
+    answers = [(pid, task, w, status, _list_answer(answer_type, rng)) for pid, task, w, status, _ in answers]
     engine = _engine()
     _seed(engine, workers, answers, n_tasks)
     kind = {"set": "coco_a_interactions", "multilabel": "coco_a_actions", "ranking": "portrait_reorder"}[answer_type]
     run = consolidate.METHODS[answer_type][name]
-    read_sizes = []
-    counted_votes = consolidate.counted_votes
-
-    def spy(*args, **kwargs):
-        votes = counted_votes(*args, **kwargs)
-        read_sizes.append(len(votes))
-        return votes
-
+    read_sizes: list[int] = []
+    counted_votes, spy = _counting_reads(read_sizes)
     with Session(engine) as session:
         session.execute(update(Project).values(kind=kind))
         everything = counted_votes(session, 1, run.reads(kind))
