@@ -174,10 +174,11 @@ def counted_votes(session: Session, project_id: int, columns: Mapping[str, Calla
     never the answers. Without `columns` the whole answers are
     kept (`Votes.answers`), for small reads only.
 
-    Each batch of the whole read is its own statement (a range is one). On SQLite the session's read transaction spans them all (one
-    snapshot, as one query had); under PostgreSQL's read committed a later batch may see a newer
-    state (a vote rejected or a worker blocked meanwhile drops out of the batches still to come,
-    answers committed meanwhile join them if their ids come later), as a read a moment later would.
+    Each batch of the whole read is its own statement (a range is one). On SQLite the session's
+    read transaction spans them all (one snapshot, as one query had); under PostgreSQL's read
+    committed a later batch may see a newer state (a vote rejected or a worker blocked meanwhile
+    drops out of the batches still to come, answers committed meanwhile join them if their ids come
+    later), as a read a moment later would; so may a later range.
     """
     if columns is None:
         columns = {"answer": lambda a: a}
@@ -356,7 +357,7 @@ def _task_ranges(session: Session, project_id: int, *, tasks: int | None = None,
 
 
 @contextmanager
-def _made(results: Results | RangeResults) -> Iterator[Iterable[tuple[int, dict]]]:
+def _made(results: Results | RangeResults | SpilledResults) -> Iterator[Iterable[tuple[int, dict]]]:
     """The `(task_id, record)` of a run to write, once every record can be made without reading the
     database: a run's rows are then inserted in one short write transaction (on SQLite the write
     slot is held from the first insert), not while the ranges of a per-task method are read and
@@ -606,7 +607,7 @@ def compute(session: Session, project: Project, method: str | None, params: dict
 
 
 def fit_results(session: Session, project: Project, method: str | None,
-                params: dict | None) -> tuple[str, Results | RangeResults]:
+                params: dict | None) -> tuple[str, Results | RangeResults | SpilledResults]:
     """(method, per-task results made one at a time, with the per-worker `skills`): from the model
     fitted on all the counted votes; for a per-task method (`_per_task`) from one fit a range of
     tasks, made as they are read (the first range is fitted here, so a bad parameter fails here);
