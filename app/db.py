@@ -6,6 +6,7 @@ import os
 import threading
 import time
 from pathlib import Path
+from typing import Iterator
 
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
@@ -138,6 +139,22 @@ def _configure_sqlite(engine: Engine, path: str | None) -> None:
         fd = record.info.pop(_FLOCK_FD_KEY, None)
         if fd is not None:
             os.close(fd)
+
+
+def keyset_batches(session: Session, query, key, batch: int) -> Iterator[list]:
+    """The rows of `query` in `key` order (`key` is its first column), `batch` at a time, each batch
+    its own statement (`key > last`): no long-lived cursor, and nothing held but one batch."""
+    last = None
+    while True:
+        stmt = query if last is None else query.where(key > last)
+        rows = session.execute(stmt.order_by(key).limit(batch)).all()
+        if not rows:
+            return
+        yield rows
+        if len(rows) < batch:
+            return
+        last = rows[-1][0]
+        del rows  # not held while the next batch is read
 
 
 def is_sqlite(engine: Engine) -> bool:

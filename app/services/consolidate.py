@@ -22,6 +22,7 @@ from annotation_tasks import get_kind
 from consolidation.dawid_skene import SpilledTaskVoteMatrix
 from consolidation.online import binary_codes
 from consolidation.ragged import Ragged, RaggedBuilder, concatenate_chunks
+from app.db import keyset_batches
 from app.models import Answer, Assignment, Consolidation, Project, Task, Worker
 from app.services import results as results_store
 from app.services.errors import Invalid, NotFound
@@ -150,16 +151,7 @@ def _answer_batches(session: Session, project_id: int, batch: int, tasks: tuple[
         ranged = query.where(Answer.task_id.between(*tasks)).order_by(Answer.task_id, Answer.id)
         yield from session.execute(ranged.execution_options(yield_per=batch)).partitions()
         return
-    last = 0
-    while True:
-        rows = session.execute(query.where(Answer.id > last).order_by(Answer.id).limit(batch)).all()
-        if not rows:
-            return
-        yield rows
-        if len(rows) < batch:
-            return
-        last = rows[-1][0]
-        del rows  # not held while the next batch is read
+    yield from keyset_batches(session, query, Answer.id, batch)
 
 
 def counted_votes(session: Session, project_id: int, columns: Mapping[str, Callable[[dict], Any]] | None = None,

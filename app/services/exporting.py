@@ -19,7 +19,7 @@ from sqlalchemy.orm import Session
 import exports
 import exports._io
 from consolidation import kendall_tau, position_accuracy
-from app.db import read_only_bind
+from app.db import keyset_batches, read_only_bind
 from app.models import Answer, Build, Consolidation, Export, Project, Task
 from app.services import consolidate, projects
 from app.services import results as results_store
@@ -65,16 +65,8 @@ class _Progress:
 def _task_batches(reader: Session, project_id: int, batch: int = TASK_BATCH) -> Iterator[list[tuple[int, dict]]]:
     """(id, payload) of a project's tasks in id order, in keyset batches of plain rows (no ORM
     objects, so nothing accumulates in the identity map)."""
-    last = 0
-    while True:
-        rows = reader.execute(
-            select(Task.id, Task.payload).where(Task.project_id == project_id, Task.id > last)
-            .order_by(Task.id).limit(batch)
-        ).all()
-        if not rows:
-            return
-        yield rows
-        last = rows[-1][0]
+    yield from keyset_batches(reader, select(Task.id, Task.payload).where(Task.project_id == project_id), Task.id,
+                              batch)
 
 
 def _task_rows(reader: Session, project_id: int, batch: int | None = None) -> Iterator[tuple[int, dict]]:

@@ -11,6 +11,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from annotation_tasks import KINDS, get_kind
+from app.db import keyset_batches
 from app.models import Answer, Assignment, GoldAnswer, Project, Task, Worker
 from app.services.errors import Conflict, Invalid, NotFound
 from app.services.scheduling import validate_answer
@@ -155,20 +156,14 @@ def iter_answer_records(session: Session, project_id: int, batch: int = 1000) ->
     """Every submitted answer of a project with its task and worker, in answer order, in batches.
 
     Plain columns, not ORM objects: the identity map stays empty however many answers stream by."""
-    last = 0
-    while True:
-        rows = session.execute(
-            select(Answer.id, Answer.project_id, Answer.task_id, Task.external_id, Worker.external_id, Worker.source,
-                   Answer.answer, Answer.started_at, Answer.submitted_at, Answer.active_ms, Answer.assignment_id,
-                   Assignment.status, Answer.flagged_fast)
-            .join(Task, Task.id == Answer.task_id)
-            .join(Worker, Worker.id == Answer.worker_id)
-            .join(Assignment, Assignment.id == Answer.assignment_id)
-            .where(Answer.project_id == project_id, Answer.id > last)
-            .order_by(Answer.id).limit(batch)
-        ).all()
-        if not rows:
-            return
+    query = (select(Answer.id, Answer.project_id, Answer.task_id, Task.external_id, Worker.external_id, Worker.source,
+                    Answer.answer, Answer.started_at, Answer.submitted_at, Answer.active_ms, Answer.assignment_id,
+                    Assignment.status, Answer.flagged_fast)
+             .join(Task, Task.id == Answer.task_id)
+             .join(Worker, Worker.id == Answer.worker_id)
+             .join(Assignment, Assignment.id == Answer.assignment_id)
+             .where(Answer.project_id == project_id))
+    for rows in keyset_batches(session, query, Answer.id, batch):
         for (answer_id, pid, task_id, task_ext, w_ext, w_source, answer, started, submitted, active_ms, assignment_id,
              status, flagged_fast) in rows:
             yield {
@@ -177,7 +172,6 @@ def iter_answer_records(session: Session, project_id: int, batch: int = 1000) ->
                 "started_at": started.isoformat(), "submitted_at": submitted.isoformat(), "active_ms": active_ms,
                 "assignment_id": assignment_id, "status": status, "flagged_fast": flagged_fast,
             }
-        last = rows[-1][0]
 
 
 def answers_agree(kind_name: str, answer: dict, gold: dict) -> bool:

@@ -15,6 +15,7 @@ from typing import Any, Iterable, Iterator
 from sqlalchemy import func, insert, select, update
 from sqlalchemy.orm import Session
 
+from app.db import keyset_batches
 from app.models import ConsolidationResult
 
 RESULT_BATCH = 2_000  # rows per insert or per read
@@ -51,20 +52,11 @@ def get(session: Session, consolidation_id: int, task_id: int) -> dict | None:
 def batches(session: Session, consolidation_id: int, *, batch: int = RESULT_BATCH,
             overridden_only: bool = False) -> Iterator[list[tuple[int, dict]]]:
     """The run's `(task_id, record)` in task-id order, a list of at most `batch` rows at a time."""
-    last = None
-    while True:
-        stmt = select(_R.task_id, _R.result).where(_R.consolidation_id == consolidation_id)
-        if overridden_only:
-            stmt = stmt.where(_R.overridden.is_(True))
-        if last is not None:
-            stmt = stmt.where(_R.task_id > last)
-        rows = [(task_id, record) for task_id, record in session.execute(stmt.order_by(_R.task_id).limit(batch))]
-        if not rows:
-            return
-        yield rows
-        if len(rows) < batch:
-            return
-        last = rows[-1][0]
+    stmt = select(_R.task_id, _R.result).where(_R.consolidation_id == consolidation_id)
+    if overridden_only:
+        stmt = stmt.where(_R.overridden.is_(True))
+    for rows in keyset_batches(session, stmt, _R.task_id, batch):
+        yield [(task_id, record) for task_id, record in rows]
 
 
 def iterate(session: Session, consolidation_id: int, *, batch: int = RESULT_BATCH) -> Iterator[tuple[int, dict]]:
