@@ -116,6 +116,8 @@ class AnswerIn(Body):
     answer: Any
     client_submission_id: str | None = Field(None, min_length=1, max_length=100)
     active_ms: int | None = Field(None, ge=0, le=7 * 24 * 3600 * 1000)
+    lease_next: bool = Field(False, description="also lease this worker's next task of the project, in the same "
+                                                "request (the answer stands whatever that gives)")
 
 
 class AnswerOut(BaseModel):
@@ -123,6 +125,10 @@ class AnswerOut(BaseModel):
     receipt: str
     task_complete: bool
     duplicate: bool
+    next_status: Literal["leased", "nothing_left", "retry"] | None = Field(
+        None, description="with lease_next only: 'leased' (the lease is in next), 'nothing_left' (as a 204 of the "
+                          "lease route) or 'retry' (lease with the lease route)")
+    next: LeaseOut | None = None
 
 
 class ReturnIn(Body):

@@ -192,6 +192,7 @@ class Record:
     answer_ms: list[float] = field(default_factory=list)
     request_ms: list[float] = field(default_factory=list)
     pairs: int = 0
+    requests: int = 0  # of the lease → answer rows, in the window
     errors: Counter = field(default_factory=Counter)
     ran_out: int = 0
 
@@ -224,6 +225,54 @@ async def annotator(i: int, conn: Connection, pid: int, prefix: str, window: Win
         if window.inside(t2):
             rec.answer_ms.append((t2 - t1) * 1000)
             rec.pairs += 1
+            rec.requests += 2
+
+
+async def annotator_next(i: int, conn: Connection, pid: int, prefix: str, window: Window, rec: Record) -> None:
+    """The annotator page's protocol: each answer asks for the next task too (`lease_next`), so a pair is one
+    request once the first lease is held; the lease route only when the answer's lease part says "retry"."""
+    rng = random.Random(i)
+    lease_path = f"/api/v1/projects/{pid}/assignments"
+    lease_body = dumps({"worker_id": f"{prefix}-{i}"})
+    clock = time.perf_counter
+    lease = None
+    while not window.stop:
+        if lease is None:
+            t0 = clock()
+            status, body = await conn.request("POST", lease_path, lease_body)
+            t1 = clock()
+            if status == 204:
+                rec.ran_out += 1
+                return
+            if status != 201:
+                rec.errors[f"lease {status}"] += 1
+                continue
+            if window.inside(t1):
+                rec.lease_ms.append((t1 - t0) * 1000)
+                rec.requests += 1
+            lease = json.loads(body)
+        answer = dumps({"submit_token": lease["submit_token"], "answer": {"closer": rng.randint(0, 1)},
+                        "client_submission_id": lease["assignment_id"], "active_ms": 2500, "lease_next": True})
+        t1 = clock()
+        status, body = await conn.request("POST", f"/api/v1/assignments/{lease['assignment_id']}/answer", answer)
+        t2 = clock()
+        if status != 200:
+            rec.errors[f"answer {status}"] += 1
+            lease = None
+            continue
+        if window.inside(t2):
+            rec.answer_ms.append((t2 - t1) * 1000)
+            rec.pairs += 1
+            rec.requests += 1
+        reply = json.loads(body)
+        if reply["next_status"] == "nothing_left":
+            rec.ran_out += 1
+            return
+        lease = reply["next"]  # None after "retry": the lease route next
+
+
+ANNOTATORS = {"two": annotator, "next": annotator_next}
+PROTOCOL_NAMES = {"two": "lease, answer", "next": "answer+next"}
 
 
 async def trivial_client(i: int, conn: Connection, window: Window, rec: Record) -> None:
@@ -275,8 +324,9 @@ def run_ceiling(args, processes: int, tmp: Path) -> dict:
             "p99": percentile(lat, 99), "errors": dict(rec.errors), **cpu}
 
 
-def run_crowdset(args, backend: str, processes: int, tmp: Path) -> dict:
-    label = f"{backend}-{processes}"
+def run_crowdset(args, backend: str, processes: int, tmp: Path, protocol: str = "two") -> dict:
+    label = f"{backend}-{processes}-{protocol}"
+    client = ANNOTATORS[protocol]
     env = {**os.environ, "CROWDSET_MEDIA_ROOT": str(tmp / "media"), "CROWDSET_EXPORTS_ROOT": str(tmp / "exports")}
     with fresh_database(backend, tmp, args.postgres_url, label) as url:
         token = migrate_and_token(url)
@@ -284,9 +334,10 @@ def run_crowdset(args, backend: str, processes: int, tmp: Path) -> dict:
             pid, upload_s = make_project(servers.ports[0], token, args.tasks, args.redundancy)
             rec, cpu = asyncio.run(drive(
                 servers.ports, args.clients, args.warmup, args.duration, servers.pids,
-                lambda i, conn, window, rec: annotator(i, conn, pid, "bench", window, rec)))
+                lambda i, conn, window, rec: client(i, conn, pid, "bench", window, rec)))
     lease, answer = sorted(rec.lease_ms), sorted(rec.answer_ms)
-    return {"backend": backend, "processes": processes, "pairs_per_s": rec.pairs / args.duration,
+    return {"backend": backend, "processes": processes, "protocol": protocol, "pairs_per_s": rec.pairs / args.duration,
+            "requests_per_s": rec.requests / args.duration,
             "lease": [percentile(lease, q) for q in (50, 95, 99)],
             "answer": [percentile(answer, q) for q in (50, 95, 99)],
             "errors": dict(rec.errors), "ran_out": rec.ran_out, "upload_s": upload_s, **cpu}
@@ -297,7 +348,7 @@ def verdict(ratio: float, worst_p99: float) -> str:
 
 
 def report(args, results: list[dict], ceilings: dict[tuple[int, int], dict]) -> None:
-    ms = lambda v: f"{v:.0f}" if v >= 10 else f"{v:.1f}"  # noqa: E731
+    ms = lambda v: "-" if v != v else f"{v:.0f}" if v >= 10 else f"{v:.1f}"  # noqa: E731  (nan: none measured)
     print(f"\nmachine: {machine_description()}; {args.clients} clients in one asyncio process; "
           f"{args.duration:g} s window after {args.warmup:g} s warm-up; {args.tasks} tasks, "
           f"redundancy {args.redundancy}; server processes: {args.mode}; {args.rounds} round(s)")
@@ -314,32 +365,34 @@ def report(args, results: list[dict], ceilings: dict[tuple[int, int], dict]) -> 
     for r in results:
         ceiling = ceilings[(r["round"], r["processes"])]["rps"]
         r["ratio"] = r["pairs_per_s"] / ceiling if ceiling else float("nan")
-        r["worst_p99"] = max(r["lease"][2], r["answer"][2])
-        rows.append([r["round"] + 1, r["backend"], r["processes"], f"{r['pairs_per_s']:.0f}",
-                     f"{2 * r['pairs_per_s']:.0f}", f"{r['ratio']:.2f}", "/".join(ms(v) for v in r["lease"]),
+        # answer+next leases only at a client's start (or after "retry"): often no lease in the window.
+        r["worst_p99"] = max(v for v in (r["lease"][2], r["answer"][2]) if v == v)
+        rows.append([r["round"] + 1, r["backend"], r["processes"], PROTOCOL_NAMES[r["protocol"]],
+                     f"{r['pairs_per_s']:.0f}", f"{r['requests_per_s']:.0f}", f"{r['ratio']:.2f}", "/".join(ms(v) for v in r["lease"]),
                      "/".join(ms(v) for v in r["answer"]), f"{r['client_cpu']:.2f}", f"{r['server_cpu']:.2f}",
-                     per_request(r["server_cpu"], 2 * r["pairs_per_s"]), f"{r['machine_cpu']:.2f}/{r['cores']}",
+                     per_request(r["server_cpu"], r["requests_per_s"]), f"{r['machine_cpu']:.2f}/{r['cores']}",
                      sum(r["errors"].values()) + r["ran_out"], verdict(r["ratio"], r["worst_p99"])])
-    print(table(["round", "db", "processes", "pairs/s", "req/s", "pairs/ceiling", "lease p50/p95/p99 ms",
+    print(table(["round", "db", "processes", "requests", "pairs/s", "req/s", "pairs/ceiling", "lease p50/p95/p99 ms",
                  "answer p50/p95/p99 ms", "client CPU", "server CPU", "server CPU ms/req", "machine CPU", "errors",
                  "target"], rows))
     if args.rounds > 1:
         print(f"\nMedians over {args.rounds} rounds (min–max):\n")
         summary = []
-        for key in dict.fromkeys((r["backend"], r["processes"]) for r in results):
-            group = [r for r in results if (r["backend"], r["processes"]) == key]
+        for key in dict.fromkeys((r["backend"], r["processes"], r["protocol"]) for r in results):
+            group = [r for r in results if (r["backend"], r["processes"], r["protocol"]) == key]
             spread = lambda name, fmt: (f"{fmt(statistics.median(g[name] for g in group))} "  # noqa: E731
                                         f"({fmt(min(g[name] for g in group))}–{fmt(max(g[name] for g in group))})")
             ratio = statistics.median(g["ratio"] for g in group)
             worst = statistics.median(g["worst_p99"] for g in group)
-            summary.append([*key, spread("pairs_per_s", lambda v: f"{v:.0f}"), spread("ratio", lambda v: f"{v:.2f}"),
+            summary.append([*key[:2], PROTOCOL_NAMES[key[2]], spread("pairs_per_s", lambda v: f"{v:.0f}"), spread("ratio", lambda v: f"{v:.2f}"),
                             spread("worst_p99", ms), verdict(ratio, worst)])
-        print(table(["db", "processes", "pairs/s", "pairs/ceiling", "worst p99 ms", "target (medians)"], summary))
+        print(table(["db", "processes", "requests", "pairs/s", "pairs/ceiling", "worst p99 ms", "target (medians)"],
+                    summary))
     print(f"\ntarget: pairs/s >= {TARGET_RATIO:.0%} of the ceiling's req/s at the same process count, "
           f"p99 < {TARGET_P99_MS:.0f} ms (lease and answer)")
     for r in results:
         if r["errors"] or r["ran_out"]:
-            print(f"round {r['round'] + 1}, {r['backend']} × {r['processes']}: errors {r['errors']}, "
+            print(f"round {r['round'] + 1}, {r['backend']} × {r['processes']} ({PROTOCOL_NAMES[r['protocol']]}): errors {r['errors']}, "
                   f"workers out of tasks {r['ran_out']}")
     if any(r["ran_out"] for r in results):
         print("some annotators ran out of tasks: raise --tasks")
@@ -445,7 +498,7 @@ def profile(args) -> None:
           f"event loop thread {loop_cpu * 1000:.3f} ms, database thread(s) {(cpu - loop_cpu) * 1000:.3f} ms; "
           f"{per_batch:.1f} requests per group commit")
     print("\ncProfile of the event loop's thread (one more round):")
-    pstats.Stats(profiler).sort_stats("cumulative").print_stats(25)
+    pstats.Stats(profiler).sort_stats(args.profile_sort).print_stats(args.profile_lines)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -463,9 +516,14 @@ def main(argv: list[str] | None = None) -> int:
                                                          "when a PostgreSQL URL is given)")
     parser.add_argument("--postgres-url", default=os.environ.get("CROWDSET_TEST_POSTGRES_URL"),
                         help="default $CROWDSET_TEST_POSTGRES_URL")
+    parser.add_argument("--protocols", default="two,next",
+                        help="two: lease, then answer (two requests a pair); next: answer with lease_next, the "
+                             "annotator page's protocol (one request a pair); default both, side by side")
     parser.add_argument("--tiny", action="store_true", help="seconds, not minutes: a smoke test")
     parser.add_argument("--profile", action="store_true", help="cProfile the service calls instead")
     parser.add_argument("--profile-pairs", type=int, default=500)
+    parser.add_argument("--profile-sort", default="cumulative", help="pstats order: cumulative, tottime, ...")
+    parser.add_argument("--profile-lines", type=int, default=25)
     args = parser.parse_args(argv)
     if args.tiny:
         args.clients, args.duration, args.warmup, args.tasks = min(args.clients, 8), 1.0, 0.3, 3_000
@@ -478,6 +536,9 @@ def main(argv: list[str] | None = None) -> int:
                 ["sqlite", "postgres"] if args.postgres_url else ["sqlite"])
     if "postgres" in backends and not args.postgres_url:
         parser.error("postgres needs --postgres-url or $CROWDSET_TEST_POSTGRES_URL")
+    protocols = args.protocols.split(",")
+    if not protocols or set(protocols) - set(ANNOTATORS):
+        parser.error(f"--protocols: a comma-separated list of {', '.join(ANNOTATORS)}")
     processes = [int(p) for p in (args.processes or ("1" if args.tiny else "1,2")).split(",")]
     results, ceilings = [], {}
     with tempfile.TemporaryDirectory(prefix="crowdset-bench-") as tmp:
@@ -488,9 +549,11 @@ def main(argv: list[str] | None = None) -> int:
                 ceilings[(round_no, n)] = run_ceiling(args, n, Path(tmp))
                 print(f"round {round_no + 1}: ceiling × {n}: {ceilings[(round_no, n)]['rps']:.0f} req/s", flush=True)
                 for backend in backends:
-                    results.append({**run_crowdset(args, backend, n, Path(tmp)), "round": round_no})
-                    print(f"round {round_no + 1}: {backend} × {n}: {results[-1]['pairs_per_s']:.0f} pairs/s "
-                          f"(tasks uploaded in {results[-1]['upload_s']:.1f} s)", flush=True)
+                    for protocol in protocols:
+                        results.append({**run_crowdset(args, backend, n, Path(tmp), protocol), "round": round_no})
+                        print(f"round {round_no + 1}: {backend} × {n} ({PROTOCOL_NAMES[protocol]}): "
+                              f"{results[-1]['pairs_per_s']:.0f} pairs/s "
+                              f"(tasks uploaded in {results[-1]['upload_s']:.1f} s)", flush=True)
     report(args, results, ceilings)
     return 0
 

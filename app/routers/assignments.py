@@ -42,21 +42,32 @@ async def _lease(state, project_id: int, raw: bytes, client_ip: str | None) -> t
                                          state.clock())
     if leased is None:
         return 204, b""
+    return 201, _lease_json(leased)
+
+
+def _lease_json(leased: scheduling.Lease) -> bytes:
+    """A `LeaseOut` as JSON, the task's stored payload text passed through without a parse."""
     head = to_json({"assignment_id": leased.assignment_id, "submit_token": leased.submit_token,
                     "expires_at": leased.expires_at})
     task = b'"task":{"id":%d,"kind":%b,"payload":%b,"external_id":%b}}' % (
         leased.task_id, to_json(leased.kind), leased.payload_json.encode(), to_json(leased.external_id))
-    return 201, head[:-1] + b"," + task
+    return head[:-1] + b"," + task
 
 
 async def _answer(state, assignment_id: str, raw: bytes, client_ip: str | None) -> tuple[int, bytes]:
     body = _parse(raw, AnswerIn)
     state.rate_limiter.check(client_ip, assignment_id)
-    result = await state.dispatcher.call(scheduling.answer_and_advance, assignment_id, body.submit_token,
-                                         body.answer, body.client_submission_id, body.active_ms, state.clock(),
-                                         state.settings.min_seconds_on_task)
-    return 200, to_json({"status": "submitted", "receipt": result.receipt, "task_complete": result.task_complete,
-                         "duplicate": result.duplicate})
+    operation = scheduling.answer_and_lease_next if body.lease_next else scheduling.answer_and_advance
+    outcome = await state.dispatcher.call(operation, assignment_id, body.submit_token, body.answer,
+                                          body.client_submission_id, body.active_ms, state.clock(),
+                                          state.settings.min_seconds_on_task)
+    result, following = outcome if body.lease_next else (outcome, None)
+    content = to_json({"status": "submitted", "receipt": result.receipt, "task_complete": result.task_complete,
+                       "duplicate": result.duplicate})
+    if following is None:
+        return 200, content
+    lease = _lease_json(following.lease) if following.lease is not None else b"null"
+    return 200, content[:-1] + b',"next_status":%b,"next":%b}' % (to_json(following.status), lease)
 
 
 def _client_ip(scope) -> str | None:

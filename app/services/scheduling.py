@@ -61,6 +61,7 @@ class SubmitResult:
     duplicate: bool = False
     project_id: int | None = None
     build_id: int | None = None
+    worker: tuple[str, str] | None = None  # (source, external id) of the worker who answered
 
 
 class RetryLater(Exception):
@@ -118,7 +119,8 @@ _SQL = {
     "answer_context": (
         "SELECT a.id, a.status, a.submit_token_hash, a.task_id, a.worker_id, a.project_id, a.leased_at, "
         "a.expires_at, w.blocked, w.flagged, t.payload, t.status, t.required_answers, t.answers_count, "
-        "t.is_gold, p.kind, p.adaptive, p.build_id FROM assignments a JOIN workers w ON w.id = a.worker_id "
+        "t.is_gold, p.kind, p.adaptive, p.build_id, w.source, w.external_id "
+        "FROM assignments a JOIN workers w ON w.id = a.worker_id "
         "JOIN tasks t ON t.id = a.task_id JOIN projects p ON p.id = a.project_id "
         "WHERE a.id = :aid{lock:OF a, t SKIP LOCKED}"),
     "assignment_exists": "SELECT 1 FROM assignments WHERE id = :aid",
@@ -392,14 +394,17 @@ def answer_in(tx: WorkerTx, assignment_id: str, submit_token: str, answer: Any, 
             raise RetryLater()  # another transaction holds it or its task
         raise NotFound(f"assignment {assignment_id} not found")
     (aid, status, token_hash, task_id, worker_id, project_id, leased_at, expires_at, blocked, flagged,
-     payload, task_status, required, answers_count, is_gold, kind, adaptive, build_id) = row
+     payload, task_status, required, answers_count, is_gold, kind, adaptive, build_id, worker_source,
+     worker_external_id) = row
+    worker = (worker_source, worker_external_id)
     if not submit_token or not token_matches(submit_token, token_hash):
         raise Forbidden("submit_token does not belong to this assignment")
     receipt = receipt_for(aid, token_hash)
     if status in ("submitted", "approved", "rejected"):
         stored = tx.first("stored_answer", {"aid": aid})
         if stored is not None and client_submission_id and stored[0] == client_submission_id:
-            return SubmitResult("submitted", receipt, stored[1] == "complete", duplicate=True, project_id=project_id)
+            return SubmitResult("submitted", receipt, stored[1] == "complete", duplicate=True, project_id=project_id,
+                                worker=worker)
         raise Conflict("this assignment was already answered")
     if status == "returned":
         raise Conflict("this assignment was returned; lease a new task")
@@ -440,7 +445,8 @@ def answer_in(tx: WorkerTx, assignment_id: str, submit_token: str, answer: Any, 
         session = tx.session()
         gold.enforce_gold_threshold(session, session.get(Project, project_id), session.get(Worker, worker_id))
         tx.settle()
-    return SubmitResult("submitted", receipt, new_status == "complete", project_id=project_id, build_id=build_id)
+    return SubmitResult("submitted", receipt, new_status == "complete", project_id=project_id, build_id=build_id,
+                        worker=worker)
 
 
 def _next_state(tx: WorkerTx, project_id: int, task_id: int, answers_count: int, required: int,
@@ -474,6 +480,32 @@ def answer_and_advance(tx: WorkerTx, assignment_id: str, submit_token: str, answ
                        min_seconds_on_task)
     after_answer(tx, result, now)
     return result
+
+
+@dataclass
+class NextLease:
+    """What an answer that asked for the worker's next task got: `status` is "leased" (with `lease`),
+    "nothing_left" (the project has nothing more for them, or is not active) or "retry" (no slot could
+    be taken in this transaction: lease with the lease route)."""
+    status: str
+    lease: Lease | None = None
+
+
+def answer_and_lease_next(tx: WorkerTx, assignment_id: str, submit_token: str, answer: Any,
+                          client_submission_id: str | None, active_ms: int | None, now: datetime,
+                          min_seconds_on_task: float = 0.0) -> tuple[SubmitResult, NextLease]:
+    """`answer_and_advance`, then the same worker's next lease in the same project, in `tx`: one round trip
+    per task for an annotator instead of two. The answer stands whatever the lease part gives; an error
+    of the answer (403, 409, 422) is raised as without the lease, and no lease is taken."""
+    result = answer_and_advance(tx, assignment_id, submit_token, answer, client_submission_id, active_ms, now,
+                                min_seconds_on_task)
+    source, external_id = result.worker
+    try:
+        lease = lease_in(tx, result.project_id, source, external_id, now)
+    except (RetryLater, ServiceError):
+        # Not raised: a RetryLater would run the answer again, and the answer is already written.
+        return result, NextLease("retry")
+    return result, NextLease("leased", lease) if lease is not None else NextLease("nothing_left")
 
 
 def submit_answer(session: Session, assignment_id: str, submit_token: str, answer: Any,

@@ -32,7 +32,7 @@ def table_rows(stdout: str, *first_headers: str) -> list[list[str]]:
     return rows
 
 
-@pytest.mark.slow  # starts eight server processes: ~30 s, more on a busy machine
+@pytest.mark.slow  # starts 12 (24 with PostgreSQL) server processes: ~45 s, more on a busy machine
 def test_serve_tiny_prints_ceiling_and_lease_answer_tables_with_answers_served():
     # Two server processes: the path that splits clients over two ports is the one that can break.
     # Two rounds: the per-round ratios and the medians table.
@@ -43,18 +43,24 @@ def test_serve_tiny_prints_ceiling_and_lease_answer_tables_with_answers_served()
     pairs = table_rows(out, "round", "db")
     # PostgreSQL joins when the suite runs with the throw-away cluster (make test).
     backends = ["sqlite"] + (["postgres"] if os.environ.get("CROWDSET_TEST_POSTGRES_URL") else [])
-    assert [tuple(row[:3]) for row in pairs] == [(r, b, "2") for r in "12" for b in backends]
+    protocols = ["lease, answer", "answer+next"]
+    assert [tuple(row[:4]) for row in pairs] == [(r, b, "2", p) for r in "12" for b in backends for p in protocols]
     for row in pairs:
-        assert float(row[3]) > 0, "no lease → answer pair completed in the window"
-        assert row[12] == "0", f"requests failed: {out}"
+        pairs_per_s, requests_per_s = float(row[4]), float(row[5])
+        assert pairs_per_s > 0, "no lease → answer pair completed in the window"
+        assert row[13] == "0", f"requests failed: {out}"
+        if row[3] == "lease, answer":
+            assert requests_per_s == pytest.approx(2 * pairs_per_s, abs=1)
+        else:  # one request a pair, plus the first lease of each client when it falls in the window
+            assert pairs_per_s <= requests_per_s <= pairs_per_s + 8 / 1.0 + 1
         # The ratio is to the same round's ceiling.
         ceiling_rps = float(ceiling[int(row[0]) - 1][2])
-        assert abs(float(row[5]) - float(row[3]) / ceiling_rps) < 0.01
+        assert abs(float(row[6]) - pairs_per_s / ceiling_rps) < 0.01
     medians = table_rows(out, "db", "processes")
-    assert [tuple(row[:2]) for row in medians] == [(b, "2") for b in backends]
-    for row, backend in zip(medians, backends):
-        ratios = sorted(float(r[5]) for r in pairs if r[1] == backend)
-        assert float(row[3].split()[0]) == pytest.approx(sum(ratios) / 2, abs=0.011)
+    assert [tuple(row[:3]) for row in medians] == [(b, "2", p) for b in backends for p in protocols]
+    for row in medians:
+        ratios = sorted(float(r[6]) for r in pairs if (r[1], r[3]) == (row[0], row[2]))
+        assert float(row[4].split()[0]) == pytest.approx(sum(ratios) / 2, abs=0.011)
 
 
 @pytest.mark.slow  # eighteen subprocesses: ~25 s

@@ -41,9 +41,13 @@ def test_two_answers_by_keyboard_and_mouse_are_stored(page, live_server, ui):
     page.keyboard.press("1")
     ui.screenshot(page, "pairwise_depth")
     first_task = page.evaluate("document.body.dataset.taskId")
+    posts: list[str] = []
+    page.on("request", lambda request: posts.append(request.url) if request.method == "POST" else None)
     page.wait_for_timeout(300)
     page.keyboard.press("Enter")
     ui.wait_for_next_task(page, first_task)  # the next task arrives without a page load
+    # ... with the answer's response: one request per task, no separate lease.
+    assert len(posts) == 1 and posts[0].endswith("/answer"), posts
 
     page.click("#choice-1")
     ui.submit_and_wait(page, 2)

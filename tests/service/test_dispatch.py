@@ -243,6 +243,9 @@ def _exchange(svc, pid: int) -> list[tuple[int, object]]:
     post("/api/v1/assignments/nope/answer", json={"submit_token": "t", "answer": {}})
     for _ in range(3):
         post(f"/api/v1/projects/{pid}/assignments", json={"worker_id": "same"})
+    other = post(f"/api/v1/projects/{pid}/assignments", json={"worker_id": "other"}).json()
+    post(f"/api/v1/assignments/{other['assignment_id']}/answer",
+         json={"submit_token": other["submit_token"], "answer": {"closer": 0}, "lease_next": True})
     return out
 
 
@@ -277,5 +280,6 @@ def test_fast_path_answers_exactly_as_the_fastapi_routes(tmp_path, monkeypatch):
     monkeypatch.setattr(assignments, "_FAST_ROUTES", ())  # every request through FastAPI's routing
     routed_exchange = _run_exchange(tmp_path, "routed")
 
-    assert [s for s, _ in fast_exchange] == [201, 422, 422, 422, 404, 403, 422, 200, 200, 409, 404, 201, 201, 201]
+    assert [s for s, _ in fast_exchange] == [201, 422, 422, 422, 404, 403, 422, 200, 200, 409, 404, 201, 201, 201, 201, 200]
     assert _scrub(fast_exchange) == _scrub(routed_exchange)
+    assert fast_exchange[-1][1]["next_status"] == "nothing_left" and fast_exchange[-1][1]["next"] is None

@@ -300,6 +300,8 @@
     var body = {
       submit_token: lease.submit_token, answer: answer,
       client_submission_id: this.submissionId, active_ms: this.timer.ms(),
+      // The next task comes back with the answer (one round trip per task); not on MTurk, whose HIT ends here.
+      lease_next: !this.data.mturk,
     };
     var url = "/api/v1/assignments/" + encodeURIComponent(lease.assignment_id) + "/answer";
     this.post(url, body).then(function (res) {
@@ -344,8 +346,15 @@
     var s = storage("local");
     try { if (s) s.setItem(this.instructionsKey(), "1"); } catch (e) { /* ignore */ }
     if (this.data.mturk) { this.mturkSubmit(body.receipt || ""); return; }
+    if (body.next_status === "leased" && body.next) { this.showTask(body.next); return; }
+    if (body.next_status === "nothing_left") { window.location.replace(window.location.href); return; }
     this.say("ok", "Saved. Loading the next task…");
-    this.nextTask();
+    this.nextTask();  // no lease came with the answer ("retry"): ask the lease route
+  };
+  App.prototype.showTask = function (lease) {
+    this.loadTask(lease);
+    this.timer.start();
+    window.scrollTo(0, 0);
   };
   App.prototype.mturkSubmit = function (receipt) {
     this.say("ok", "Saved. Sending the HIT to Mechanical Turk…");
@@ -372,9 +381,7 @@
         var json = null;
         try { json = text ? JSON.parse(text) : null; } catch (e) { json = null; }
         if (res.status === 201 || res.status === 200) {
-          self.loadTask(json);
-          self.timer.start();
-          window.scrollTo(0, 0);
+          self.showTask(json);
         } else {
           self.say("error", "Could not get the next task (HTTP " + res.status + (errorDetail(json) ? ": " + errorDetail(json) : "") + ").",
             res.status === 403 ? [] : [retry]);
