@@ -60,7 +60,13 @@ def test_crowd_completes_every_task_once_per_slot_despite_retries_and_abandons(t
     assert all(len({a["worker_id"] for a in service.answers.values() if a["task_id"] == t}) == 3 for t in service.tasks)
 
     figures = {f["kind"]: f for f in cli.run_report(run)}
-    assert figures["pairwise_depth"]["n"] == 4 * len(PAIRS) and figures["pairwise_depth"]["accuracy"] >= 0.75
+    assert figures["pairwise_depth"]["n"] == 4 * len(PAIRS)
+    # The good workers answer from the truth. Which worker answers which task depends on timing, so the
+    # check is on all 72 depth answers: over 40 runs 0.80 on average (s.d. 0.044, lowest 0.71); guessing
+    # would reach 0.65 in 0.6 % of runs. (The merged accuracy of the 24 pairs spread 0.71-1.0.)
+    depth = [s for s in run.submissions if s.kind == "pairwise_depth"]
+    assert len(depth) == 3 * 4 * len(PAIRS)
+    assert sum(s.answer["closer"] == s.truth["closer"] for s in depth) / len(depth) >= 0.65
     assert figures["orientation"]["mean_deg"] < 25
     assert figures["portrait_reorder"]["per_position"][0] == 1.0
 
