@@ -111,7 +111,11 @@ class CircularMean:
         self.std_ = np.rad2deg(np.sqrt(-2.0 * np.log(np.clip(resultant, 1e-300, 1.0))))
         self.n_votes_ = counts
         self.bias_ = np.rad2deg(bias)
-        self.skills_ = np.bincount(w, np.cos(resid), n_workers) / n_w
+        # The sums and counts behind `skills_`: without bias or spread estimation each task's mean is its
+        # own, so fits on disjoint sets of tasks combine by adding them.
+        self.skill_sum_ = np.bincount(w, np.cos(resid), n_workers)
+        self.skill_count_ = n_w
+        self.skills_ = self.skill_sum_ / n_w
         self.spread_ = np.rad2deg(np.sqrt(-2.0 * np.log(np.clip(self.skills_, 1e-300, 1.0))))
         self.concentration_ = kappa
         return self

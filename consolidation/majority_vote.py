@@ -32,7 +32,7 @@ class MajorityVote:
     Ties are deterministic: with ``tie_break="first"`` the smallest label (in sorted order) wins;
     with ``tie_break="random"`` a tied label is drawn with ``random_state``, so repeated fits with
     one seed agree. ``proba_`` holds the vote fractions; ``skills_`` the fraction of each worker's
-    votes that agree with the majority.
+    votes that agree with the majority (``skill_sum_`` / ``skill_count_``).
 
     >>> mv = MajorityVote().fit(["a", "a", "b"], ["w1", "w2", "w1"], [1, 1, 0])
     >>> dict(zip(mv.tasks_, mv.labels_))
@@ -43,9 +43,11 @@ class MajorityVote:
         self.tie_break = tie_break
         self.random_state = random_state
 
-    def fit(self, tasks, workers, labels, weights=None) -> "MajorityVote":
-        """`weights`, one per vote, turns it into a weighted vote (e.g. by worker skill)."""
-        votes = encode_votes(tasks, workers, labels)
+    def fit(self, tasks, workers, labels, weights=None, classes=None) -> "MajorityVote":
+        """`weights`, one per vote, turns it into a weighted vote (e.g. by worker skill). `classes` fixes
+        the labels and their order (`proba_` has a column for each, voted for or not); default: the
+        labels seen."""
+        votes = encode_votes(tasks, workers, labels, classes=classes)
         if weights is not None:
             weights = np.asarray(weights, dtype=float)
             if weights.shape != votes.t.shape:
@@ -61,7 +63,10 @@ class MajorityVote:
         self.label_index_ = best
         self.labels_ = votes.classes[best]
         agree = (best[votes.t] == votes.y).astype(float)
-        self.skills_ = np.bincount(votes.w, agree, votes.n_workers) / np.bincount(votes.w, minlength=votes.n_workers)
+        # The sums and counts behind `skills_`: fits on disjoint sets of tasks combine by adding them.
+        self.skill_sum_ = np.bincount(votes.w, agree, votes.n_workers)
+        self.skill_count_ = np.bincount(votes.w, minlength=votes.n_workers)
+        self.skills_ = self.skill_sum_ / self.skill_count_
         return self
 
     def fit_predict(self, tasks, workers, labels) -> np.ndarray:

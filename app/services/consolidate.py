@@ -314,7 +314,7 @@ class SpilledResults:
                 for task_id, label, confidence, p, r, n in zip(task_ids.tolist(), labels.tolist(),
                                                                 proba.max(axis=1).tolist(), prob.tolist(),
                                                                 risk.tolist(), n_votes.tolist()):
-                    # The fields of `_label_results` and `_label_model`, in the order they always had.
+                    # The fields of `_label_results` and `_binary_mv`, in the order they always had.
                     record = {"label": label, "confidence": confidence, "prob": p, "risk": r}
                     if self._n_votes:
                         record["n_votes"] = n
@@ -408,6 +408,19 @@ def _per_task(run):
     return run
 
 
+def _per_task_when(predicate: Callable[[dict], bool]):
+    """`_per_task` for the fits whose parameters allow it (`predicate(params)`, e.g. no estimate shared
+    across tasks); with other parameters the method reads all the votes and returns the skills."""
+    def mark(run):
+        run.per_task = predicate
+        return run
+    return mark
+
+
+def _skills_or_totals(model, votes: Votes, per_task: bool) -> dict:
+    return _skill_totals(model, votes) if per_task else _skills(model, votes)
+
+
 def _skill_totals(model, votes: Votes) -> dict[str, tuple[float, int]]:
     """Per-worker `(sum, count)` of the scores behind a per-task model's skills, by worker name."""
     return {w: (s, c) for w, s, c in zip(votes.names_of(model.workers_), np.asarray(model.skill_sum_, float).tolist(),
@@ -472,21 +485,25 @@ _binary_online = _spilled_label_model(cons.OnlineBinary, np.float64, n_votes=Tru
     "tpr": float(model.tpr_[c]), "tnr": float(model.tnr_[c])})
 
 
-def _label_model(factory):
-    @_LABEL
-    def run(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
-        model = factory(**params).fit(votes.task_ids, votes.worker_codes, votes["label"])
-        labels = _label_results(model)
+def _mv_per_task(params: dict) -> bool:
+    return params.get("tie_break", "first") != "random"  # random ties are drawn in order over the whole fit
 
-        def record(i: int) -> dict:
-            rec = labels.record(i)
-            if rec.get("prob") is not None:
-                lab = rec["label"]
-                rec["risk"] = rec["prob"] * (1 - lab) + (1 - rec["prob"]) * lab if lab in (0, 1) else None
-            return rec
 
-        return Results(labels.tasks, record), _skills(model, votes)
-    return run
+@_per_task_when(_mv_per_task)
+@_LABEL
+def _binary_mv(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
+    # Both labels always (a range, or a project, may have votes for one only): `prob` in every record.
+    model = cons.MajorityVote(**params).fit(votes.task_ids, votes.worker_codes, binary_codes(votes["label"]),
+                                            classes=[0, 1])
+    labels = _label_results(model)
+
+    def record(i: int) -> dict:
+        rec = labels.record(i)
+        lab = rec["label"]
+        rec["risk"] = rec["prob"] * (1 - lab) + (1 - rec["prob"]) * lab
+        return rec
+
+    return Results(labels.tasks, record), _skills_or_totals(model, votes, _mv_per_task(params))
 
 
 @_per_task
@@ -541,12 +558,18 @@ def _actions_agreement(kind: str, votes: Votes, params: dict) -> tuple[Results, 
     return Results(tasks, record), _skill_totals(actions, votes)
 
 
+def _circular_per_task(params: dict) -> bool:
+    return not (params.get("estimate_bias") or params.get("estimate_spread"))  # those span the tasks
+
+
+@_per_task_when(_circular_per_task)
 @_reads(lambda kind: {"angle_deg": lambda a: float(a["angle_deg"])})
 def _circular(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
     model = cons.CircularMean(**params).fit(votes.task_ids, votes.worker_codes, votes["angle_deg"])
     return Results(_tasks_of(model), lambda i: {"angle_avg": float(model.labels_[i]),
                                                 "angle_dev": float(model.std_[i]),
-                                                "n_votes": int(model.n_votes_[i])}), _skills(model, votes)
+                                                "n_votes": int(model.n_votes_[i])}), \
+        _skills_or_totals(model, votes, _circular_per_task(params))
 
 
 def _ranking(factory):
@@ -576,7 +599,7 @@ def _part_clicks(kind: str, votes: Votes, params: dict) -> tuple[Results, dict]:
 # spilled ones take `(session, project, method, params)` and return results with `skills`.
 METHODS: dict[str, dict[str, Callable]] = {
     # EM in float32 (`dawid_skene._EM_DTYPE`) for Dawid–Skene, float64 for the online model.
-    "binary": {"online": _binary_online, "mv": _label_model(cons.MajorityVote),
+    "binary": {"online": _binary_online, "mv": _binary_mv,
                "ds": _spilled_label_model(cons.DawidSkene, np.float32, _skill),
                "ds1": _spilled_label_model(cons.OneCoinDawidSkene, np.float32, _skill)},
     "set": {"kofn": _interactions_kofn},
@@ -601,7 +624,8 @@ def compute(session: Session, project: Project, method: str | None, params: dict
 def fit_results(session: Session, project: Project, method: str | None,
                 params: dict | None) -> tuple[str, Results | RangeResults | SpilledResults]:
     """(method, per-task results made one at a time, with the per-worker `skills`): from the model
-    fitted on all the counted votes; for a per-task method (`_per_task`) from one fit a range of
+    fitted on all the counted votes; for a per-task method (`_per_task`, or `_per_task_when` its
+    parameters allow it) from one fit a range of
     tasks, made as they are read (the first range is fitted here, so a bad parameter fails here);
     for the yes/no EM models (`_spilled_label_model`) from a fit on votes spilled a range of tasks
     at a time."""
@@ -614,7 +638,8 @@ def fit_results(session: Session, project: Project, method: str | None,
     params = dict(params or {})
     if getattr(fit, "spilled", False):
         return method, fit(session, project, method, params)
-    if getattr(fit, "per_task", False):
+    per_task = getattr(fit, "per_task", False)
+    if per_task is True or callable(per_task) and per_task(params):
         fitted = _fit_ranges(session, project, method, fit, params)
         first = next(fitted, None)
         return method, NO_RESULTS if first is None else RangeResults(itertools.chain([first], fitted))

@@ -68,3 +68,24 @@ def test_row_order_does_not_matter(seed):
     b = MajorityVote().fit(t[perm], w[perm], y[perm])
     assert (a.labels_ == b.labels_).all()
     assert np.allclose(a.skills_, b.skills_)
+
+
+def test_fixed_classes_score_labels_nobody_voted_and_refuse_others():
+    mv = MajorityVote().fit(["a", "a", "b"], ["w1", "w2", "w1"], [1, 1, 1], classes=[0, 1])
+    assert mv.classes_.tolist() == [0, 1]
+    assert mv.proba_.tolist() == [[0.0, 1.0], [0.0, 1.0]]  # a column for 0 although nobody chose it
+    assert mv.labels_.tolist() == [1, 1]
+    with pytest.raises(ValueError, match="not one of classes"):
+        MajorityVote().fit(["a"], ["w1"], [2], classes=[0, 1])
+
+
+def test_skills_are_the_sums_over_the_counts_so_disjoint_fits_add_up():
+    t, w, y, _, _ = make_crowd(n_tasks=40, n_workers=6, votes_per_task=3, seed=4)
+    whole = MajorityVote().fit(t, w, y)
+    halves = [MajorityVote().fit(t[m], w[m], y[m]) for m in (t < 20, t >= 20)]
+    sums, counts = np.zeros(len(whole.workers_)), np.zeros(len(whole.workers_))
+    for half in halves:
+        index = np.searchsorted(whole.workers_, half.workers_)
+        sums[index] += half.skill_sum_
+        counts[index] += half.skill_count_
+    np.testing.assert_allclose(sums / counts, whole.skills_, rtol=1e-12)

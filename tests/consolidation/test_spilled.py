@@ -3,6 +3,7 @@ fit on all the votes: the service's export of a 10^7-vote LSP project must not h
 from __future__ import annotations
 
 import tracemalloc
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from consolidation import DawidSkene, OneCoinDawidSkene, OnlineBinary, OnlineMulticlass
+from consolidation import dawid_skene
 from consolidation.dawid_skene import SpilledTaskVoteMatrix
 from consolidation.synthetic import make_crowd
 
@@ -63,11 +65,14 @@ def test_a_fit_on_spilled_blocks_equals_the_fit_on_all_votes_but_for_rounding(k,
 @settings(max_examples=40, deadline=None)
 @given(st.sampled_from([DawidSkene, OneCoinDawidSkene]), st.integers(2, 4), st.integers(1, 60), st.integers(1, 25),
        st.integers(0, 10**6))
-def test_dawid_skene_on_spilled_blocks_equals_the_fit_on_all_votes_but_for_float32_rounding(model, k, n_tasks,
-                                                                                            block_tasks, seed):
+def test_dawid_skene_on_spilled_blocks_equals_the_fit_on_all_votes_but_for_rounding(model, k, n_tasks,
+                                                                                    block_tasks, seed):
     t, w, y, _, _ = make_crowd(n_tasks=n_tasks, n_workers=8, votes_per_task=3, n_classes=k, seed=seed)
-    # A fixed number of iterations: float32 rounding may move a stop at `tol` by one iteration.
-    whole = model(n_iter=20, tol=0.0).fit(t, w, y)
+    # Both fits in float64 (the in-memory fit's EM runs in float32 by default: over 20 iterations of a
+    # small, nearly flat crowd its rounding moved posteriors by up to 5e-5), so that what differs is only
+    # the order of the sums; and a fixed number of iterations.
+    with mock.patch.object(dawid_skene, "_EM_DTYPE", np.float64):
+        whole = model(n_iter=20, tol=0.0).fit(t, w, y)
     if len(whole.classes_) < k:  # a label nobody voted: the fit on all votes does not know it
         return
     matrix = _spill(t, w, y, k, block_tasks)
@@ -75,10 +80,10 @@ def test_dawid_skene_on_spilled_blocks_equals_the_fit_on_all_votes_but_for_float
     blocks = list(spilled.posterior_blocks(matrix))
     matrix.close()
     assert np.concatenate([b[0] for b in blocks]).tolist() == np.asarray(whole.tasks_).tolist()
-    np.testing.assert_allclose(np.concatenate([b[1] for b in blocks]), whole.proba_, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(np.concatenate([b[1] for b in blocks]), whole.proba_, rtol=0, atol=1e-9)
     codes = np.asarray(whole.workers_)  # every code 0..n-1 that voted, in order
-    np.testing.assert_allclose(spilled.skills_[codes], whole.skills_, rtol=0, atol=1e-5)
-    np.testing.assert_allclose(spilled.priors_, whole.priors_, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(spilled.skills_[codes], whole.skills_, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(spilled.priors_, whole.priors_, rtol=0, atol=1e-9)
 
 
 def test_a_spilled_fit_holds_one_block_of_votes_not_all_of_them():

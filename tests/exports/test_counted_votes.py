@@ -95,6 +95,10 @@ def _list_answer(answer_type: str, rng) -> dict:
     """A random answer of a list-valued kind: a ranking, or sets of ids for the COCO-a stages."""
     if answer_type == "ranking":
         return {"order": rng.sample(["a", "b", "c", "d"], rng.randint(1, 4))}
+    if answer_type == "binary":
+        return {"closer": rng.randint(0, 1)}
+    if answer_type == "angle":
+        return {"angle_deg": rng.choice([0.0, 90.0, 359.5, rng.uniform(0, 360)])}
     ids = [rng.choice([3, 5, 8, 10**12]) for _ in range(rng.randint(0, 3))]
     return {"interactions": ids, "occluded": rng.random() < 0.5, "visual_actions": ids, "adverbs": ids[:1]}
 
@@ -409,20 +413,22 @@ def test_task_ranges_cover_the_tasks_and_their_reads_give_each_tasks_votes_of_on
     engine.dispose()
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(crowds(), st.sampled_from([("set", "kofn"), ("multilabel", "agreement_levels"), ("ranking", "kemeny"),
-                                  ("ranking", "borda")]), st.integers(1, 3), st.integers(1, 8),
-       st.randoms(use_true_random=False))
+                                  ("ranking", "borda"), ("binary", "mv"), ("angle", "circular")]),
+       st.integers(1, 3), st.integers(1, 8), st.randoms(use_true_random=False))
 def test_per_task_methods_fitted_a_range_of_tasks_at_a_time_give_the_results_of_one_fit(
         crowd, method, max_tasks, max_votes, rng):
-    """The COCO-a stages and the rankings hold one range's votes, not the project's, and say the same."""
+    """The COCO-a stages, the rankings, majority vote and the circular mean hold one range's votes, not
+    the project's, and say the same."""
     answer_type, name = method
     workers, answers, n_tasks = crowd
 
     answers = [(pid, task, w, status, _list_answer(answer_type, rng)) for pid, task, w, status, _ in answers]
     engine = _engine()
     _seed(engine, workers, answers, n_tasks)
-    kind = {"set": "coco_a_interactions", "multilabel": "coco_a_actions", "ranking": "portrait_reorder"}[answer_type]
+    kind = {"set": "coco_a_interactions", "multilabel": "coco_a_actions", "ranking": "portrait_reorder",
+            "binary": "pairwise_depth", "angle": "orientation"}[answer_type]
     run = consolidate.METHODS[answer_type][name]
     read_sizes: list[int] = []
     counted_votes, spy = _counting_reads(read_sizes)
@@ -444,4 +450,45 @@ def test_per_task_methods_fitted_a_range_of_tasks_at_a_time_give_the_results_of_
     expected_skills = {w: (s / c if c else None) for w, (s, c) in sorted(totals.items())}
     assert list(skills) == list(expected_skills)  # same workers, in name order
     for w, value in skills.items():  # the sums add up range by range: equal but for rounding
-        assert value == (None if expected_skills[w] is None else pytest.approx(expected_skills[w], rel=1e-12))
+        assert value == (None if expected_skills[w] is None else
+                         pytest.approx(expected_skills[w], rel=1e-12, abs=1e-12))
+
+
+@pytest.mark.parametrize("kind, answer_type, method, params", [
+    ("orientation", "angle", "circular", {"estimate_bias": True}),
+    ("orientation", "angle", "circular", {"estimate_spread": True}),
+    ("pairwise_depth", "binary", "mv", {"tie_break": "random", "random_state": 3}),
+])
+def test_fits_with_an_estimate_shared_across_tasks_read_all_the_votes_at_once(kind, answer_type, method, params):
+    """Worker biases and spreads, and random tie-breaks, depend on every task: no range fits for them."""
+    import random
+
+    rng = random.Random(5)
+    workers = [(*NAMES[i], False) for i in range(4)]
+    answers = [(1, task, w, "submitted", _list_answer(answer_type, rng)) for task in range(1, 7) for w in range(3)]
+    engine = _engine()
+    _seed(engine, workers, answers, 6)
+    run = consolidate.METHODS[answer_type][method]
+    read_sizes: list[int] = []
+    counted_votes, spy = _counting_reads(read_sizes)
+    with Session(engine) as session:
+        session.execute(update(Project).values(kind=kind))
+        everything = counted_votes(session, 1, run.reads(kind))
+        with mock.patch.object(consolidate, "TASK_RANGE", 1), mock.patch.object(consolidate, "counted_votes", spy):
+            _, results, skills = consolidate.compute(session, session.get(Project, 1), method, params)
+    engine.dispose()
+    assert read_sizes == [18]  # one read of every vote
+    expected, expected_skills = run(kind, everything, params)
+    assert list(results.items()) == list(expected.items()) and skills == expected_skills
+    assert run.per_task({}) and not run.per_task(params)  # without the shared estimate: range fits
+
+
+def test_majority_vote_gives_every_task_a_probability_even_when_only_one_label_was_voted():
+    workers = [(*NAMES[i], False) for i in range(3)]
+    answers = [(1, task, w, "submitted", {"closer": 1}) for task in (1, 2) for w in range(3)]
+    engine = _engine()
+    _seed(engine, workers, answers, 2)
+    with Session(engine) as session:
+        _, results, _ = consolidate.compute(session, session.get(Project, 1), "mv", None)
+    engine.dispose()
+    assert results == {t: {"label": 1, "confidence": 1.0, "prob": 1.0, "risk": 0.0} for t in (1, 2)}
