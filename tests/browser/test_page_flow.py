@@ -1,9 +1,13 @@
 """What every task page does: refusals, retries, platforms (MTurk, Prolific), headers, phones."""
 from __future__ import annotations
 
+import json
 from urllib.parse import parse_qs
 
 import pytest
+from sqlalchemy import func, select
+
+from app.models import Assignment
 
 pytestmark = pytest.mark.browser
 
@@ -164,3 +168,34 @@ def test_phone_layout_fits_and_works_by_touch(phone_page, live_server, ui):
     phone_page.wait_for_selector("#done")
     (answer,) = ui.stored_answers(live_server, project_id)
     assert answer["answer"] == {"closer": 0}
+
+
+def test_when_the_answer_brings_no_lease_the_page_asks_the_lease_route(page, live_server, ui):
+    """An answer whose lease part said "retry": the page leases on its own, and resumes the lease the
+    server took for it (no second slot)."""
+    project_id = ui.make_project(live_server, "pairwise_depth", [depth_payload(ui, live_server, i) for i in range(3)],
+                                 redundancy=1)
+    ui.open_task(page, live_server, project_id)
+
+    def without_the_lease(route):
+        response = route.fetch()
+        body = response.json()
+        assert body["next_status"] == "leased"  # the page asked for the next task with its answer
+        route.fulfill(response=response, body=json.dumps({**body, "next_status": "retry", "next": None}))
+
+    page.route("**/answer", without_the_lease)
+    leases: list[str] = []
+    page.on("request", lambda r: leases.append(r.url) if r.method == "POST" and r.url.endswith("/assignments") else None)
+    first_task = page.evaluate("document.body.dataset.taskId")
+    page.keyboard.press("1")
+    page.keyboard.press("Enter")
+    ui.wait_for_next_task(page, first_task)
+    assert len(leases) == 1  # the lease route, once
+    page.unroute("**/answer")
+    page.keyboard.press("2")
+    ui.submit_and_wait(page, 2)
+    answers = ui.stored_answers(live_server, project_id)
+    assert sorted(a["answer"]["closer"] for a in answers) == [0, 1]
+    assert len({a["task_id"] for a in answers}) == 2
+    with live_server.app.state.sessionmaker() as session:  # the lease the answer took was resumed, not doubled
+        assert session.scalar(select(func.count()).select_from(Assignment)) == 3
