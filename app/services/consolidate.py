@@ -625,10 +625,9 @@ def fit_results(session: Session, project: Project, method: str | None,
                 params: dict | None) -> tuple[str, Results | RangeResults | SpilledResults]:
     """(method, per-task results made one at a time, with the per-worker `skills`): from the model
     fitted on all the counted votes; for a per-task method (`_per_task`, or `_per_task_when` its
-    parameters allow it) from one fit a range of
-    tasks, made as they are read (the first range is fitted here, so a bad parameter fails here);
-    for the yes/no EM models (`_spilled_label_model`) from a fit on votes spilled a range of tasks
-    at a time."""
+    parameters allow it) from one fit a range of tasks, made as they are read (the first range is
+    fitted here, so a bad parameter fails here); for the yes/no EM models (`_spilled_label_model`)
+    from a fit on votes spilled a range of tasks at a time."""
     available = methods_for(project.kind)
     method = method or get_kind(project.kind).default_method
     if method not in available:
