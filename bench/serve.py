@@ -197,40 +197,11 @@ class Record:
     ran_out: int = 0
 
 
-async def annotator(i: int, conn: Connection, pid: int, prefix: str, window: Window, rec: Record) -> None:
-    rng = random.Random(i)
-    lease_path = f"/api/v1/projects/{pid}/assignments"
-    lease_body = dumps({"worker_id": f"{prefix}-{i}"})
-    clock = time.perf_counter
-    while not window.stop:
-        t0 = clock()
-        status, body = await conn.request("POST", lease_path, lease_body)
-        t1 = clock()
-        if status == 204:
-            rec.ran_out += 1
-            return
-        if status != 201:
-            rec.errors[f"lease {status}"] += 1
-            continue
-        if window.inside(t1):
-            rec.lease_ms.append((t1 - t0) * 1000)
-        lease = json.loads(body)
-        answer = dumps({"submit_token": lease["submit_token"], "answer": {"closer": rng.randint(0, 1)},
-                        "client_submission_id": lease["assignment_id"], "active_ms": 2500})
-        status, _ = await conn.request("POST", f"/api/v1/assignments/{lease['assignment_id']}/answer", answer)
-        t2 = clock()
-        if status != 200:
-            rec.errors[f"answer {status}"] += 1
-            continue
-        if window.inside(t2):
-            rec.answer_ms.append((t2 - t1) * 1000)
-            rec.pairs += 1
-            rec.requests += 2
-
-
-async def annotator_next(i: int, conn: Connection, pid: int, prefix: str, window: Window, rec: Record) -> None:
-    """The annotator page's protocol: each answer asks for the next task too (`lease_next`), so a pair is one
-    request once the first lease is held; the lease route only when the answer's lease part says "retry"."""
+async def annotator(i: int, conn: Connection, pid: int, prefix: str, window: Window, rec: Record,
+                    lease_next: bool = False) -> None:
+    """Lease, then answer, in a loop. With `lease_next` (the annotator page's protocol) each answer asks
+    for the next task too, so a pair is one request once the first lease is held; the lease route is
+    asked again only when an answer's lease part says "retry"."""
     rng = random.Random(i)
     lease_path = f"/api/v1/projects/{pid}/assignments"
     lease_body = dumps({"worker_id": f"{prefix}-{i}"})
@@ -249,12 +220,15 @@ async def annotator_next(i: int, conn: Connection, pid: int, prefix: str, window
                 continue
             if window.inside(t1):
                 rec.lease_ms.append((t1 - t0) * 1000)
-                rec.requests += 1
+                rec.requests += lease_next  # two requests a pair are counted with the pair
             lease = json.loads(body)
-        answer = dumps({"submit_token": lease["submit_token"], "answer": {"closer": rng.randint(0, 1)},
-                        "client_submission_id": lease["assignment_id"], "active_ms": 2500, "lease_next": True})
+        fields = {"submit_token": lease["submit_token"], "answer": {"closer": rng.randint(0, 1)},
+                  "client_submission_id": lease["assignment_id"], "active_ms": 2500}
+        if lease_next:
+            fields["lease_next"] = True
         t1 = clock()
-        status, body = await conn.request("POST", f"/api/v1/assignments/{lease['assignment_id']}/answer", answer)
+        status, body = await conn.request("POST", f"/api/v1/assignments/{lease['assignment_id']}/answer",
+                                          dumps(fields))
         t2 = clock()
         if status != 200:
             rec.errors[f"answer {status}"] += 1
@@ -263,7 +237,10 @@ async def annotator_next(i: int, conn: Connection, pid: int, prefix: str, window
         if window.inside(t2):
             rec.answer_ms.append((t2 - t1) * 1000)
             rec.pairs += 1
-            rec.requests += 1
+            rec.requests += 1 if lease_next else 2
+        if not lease_next:
+            lease = None
+            continue
         reply = json.loads(body)
         if reply["next_status"] == "nothing_left":
             rec.ran_out += 1
@@ -271,7 +248,6 @@ async def annotator_next(i: int, conn: Connection, pid: int, prefix: str, window
         lease = reply["next"]  # None after "retry": the lease route next
 
 
-ANNOTATORS = {"two": annotator, "next": annotator_next}
 PROTOCOL_NAMES = {"two": "lease, answer", "next": "answer+next"}
 
 
@@ -326,7 +302,7 @@ def run_ceiling(args, processes: int, tmp: Path) -> dict:
 
 def run_crowdset(args, backend: str, processes: int, tmp: Path, protocol: str = "two") -> dict:
     label = f"{backend}-{processes}-{protocol}"
-    client = ANNOTATORS[protocol]
+    lease_next = protocol == "next"
     env = {**os.environ, "CROWDSET_MEDIA_ROOT": str(tmp / "media"), "CROWDSET_EXPORTS_ROOT": str(tmp / "exports")}
     with fresh_database(backend, tmp, args.postgres_url, label) as url:
         token = migrate_and_token(url)
@@ -334,7 +310,7 @@ def run_crowdset(args, backend: str, processes: int, tmp: Path, protocol: str = 
             pid, upload_s = make_project(servers.ports[0], token, args.tasks, args.redundancy)
             rec, cpu = asyncio.run(drive(
                 servers.ports, args.clients, args.warmup, args.duration, servers.pids,
-                lambda i, conn, window, rec: client(i, conn, pid, "bench", window, rec)))
+                lambda i, conn, window, rec: annotator(i, conn, pid, "bench", window, rec, lease_next)))
     lease, answer = sorted(rec.lease_ms), sorted(rec.answer_ms)
     return {"backend": backend, "processes": processes, "protocol": protocol, "pairs_per_s": rec.pairs / args.duration,
             "requests_per_s": rec.requests / args.duration,
@@ -537,8 +513,8 @@ def main(argv: list[str] | None = None) -> int:
     if "postgres" in backends and not args.postgres_url:
         parser.error("postgres needs --postgres-url or $CROWDSET_TEST_POSTGRES_URL")
     protocols = args.protocols.split(",")
-    if not protocols or set(protocols) - set(ANNOTATORS):
-        parser.error(f"--protocols: a comma-separated list of {', '.join(ANNOTATORS)}")
+    if not protocols or set(protocols) - set(PROTOCOL_NAMES):
+        parser.error(f"--protocols: a comma-separated list of {', '.join(PROTOCOL_NAMES)}")
     processes = [int(p) for p in (args.processes or ("1" if args.tiny else "1,2")).split(",")]
     results, ceilings = [], {}
     with tempfile.TemporaryDirectory(prefix="crowdset-bench-") as tmp:
