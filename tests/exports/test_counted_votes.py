@@ -38,9 +38,10 @@ def _engine():
     return engine
 
 
-def _seed(engine, workers: list[tuple[str, str, bool]], answers: list[tuple[int, int, int, str, dict]],
-          n_tasks: int) -> None:
-    """answers: (project, task, worker index, assignment status, answer) in answer-id order."""
+def _seeded(workers: list[tuple[str, str, bool]], answers: list[tuple[int, int, int, str, dict]], n_tasks: int):
+    """A fresh in-memory database with two projects of `n_tasks` tasks each and these answers: (project,
+    task, worker index, assignment status, answer) in answer-id order."""
+    engine = _engine()
     with engine.begin() as conn:
         for pid in (1, 2):
             conn.execute(insert(Project).values(id=pid, name=f"p{pid}", kind="pairwise_depth", redundancy=3,
@@ -60,6 +61,7 @@ def _seed(engine, workers: list[tuple[str, str, bool]], answers: list[tuple[int,
             conn.execute(insert(Answer).values(
                 assignment_id=f"{i:032x}", project_id=pid, task_id=task_id, worker_id=10 + 7 * w, answer=answer,
                 started_at=T0, submitted_at=T0))
+    return engine
 
 
 def _plain_read(session: Session, project_id: int) -> tuple[list[int], list[str], list[dict]]:
@@ -119,8 +121,7 @@ def _counting_reads(sizes: list[int]):
 @given(crowds(), st.integers(1, 45))
 def test_batched_reads_give_the_votes_of_one_plain_read_as_compact_columns(crowd, batch):
     workers, answers, n_tasks = crowd
-    engine = _engine()
-    _seed(engine, workers, answers, n_tasks)
+    engine = _seeded(workers, answers, n_tasks)
     label = consolidate.LABEL_OF["pairwise_depth"]
     with Session(engine) as session:
         for pid in (1, 2):
@@ -143,8 +144,7 @@ def test_batched_reads_give_the_votes_of_one_plain_read_as_compact_columns(crowd
 @given(crowds(), st.sampled_from(["mv"]))
 def test_models_fitted_on_worker_codes_give_the_results_of_a_fit_on_worker_names(crowd, method):
     workers, answers, n_tasks = crowd
-    engine = _engine()
-    _seed(engine, workers, answers, n_tasks)
+    engine = _seeded(workers, answers, n_tasks)
     with Session(engine) as session:
         tasks, names, raw = _plain_read(session, 1)
         _, results, skills = consolidate.compute(session, session.get(Project, 1), method, None)
@@ -169,8 +169,7 @@ def test_yes_no_em_models_fitted_on_votes_spilled_range_by_range_give_the_fit_on
     a time, spilled to a file: the same EM as one fit on the names, equal but for rounding (float32
     arithmetic for Dawid–Skene), in task-id order."""
     workers, answers, n_tasks = crowd
-    engine = _engine()
-    _seed(engine, workers, answers, n_tasks)
+    engine = _seeded(workers, answers, n_tasks)
     read_sizes: list[int] = []
     _, spy = _counting_reads(read_sizes)
     with Session(engine) as session:
@@ -271,8 +270,7 @@ def test_reading_many_votes_holds_a_few_bytes_a_vote_not_the_answers():
 def test_a_kind_without_a_single_label_is_refused_only_once_there_is_a_vote_to_label():
     # As before the batched reads: a label method on such a kind gives empty results without votes.
     refuse = consolidate._label_of("orientation")
-    engine = _engine()
-    _seed(engine, [("local", "w1", False)], [(1, 1, 0, "submitted", {"angle_deg": 10.0})], 2)
+    engine = _seeded([("local", "w1", False)], [(1, 1, 0, "submitted", {"angle_deg": 10.0})], 2)
     with Session(engine) as session:
         assert len(consolidate.counted_votes(session, 2, {"label": refuse})) == 0
         with pytest.raises(Invalid, match="no single-label answer"):
@@ -290,8 +288,7 @@ def test_list_valued_columns_are_ragged_and_say_what_one_plain_read_says(crowd, 
     workers, answers, n_tasks = crowd
     answers = [(pid, task, w, status, {"interactions": sets[i] + ([odd] if odd is not None and i % 7 == 3 else [])})
                for i, (pid, task, w, status, _) in enumerate(answers)]
-    engine = _engine()
-    _seed(engine, workers, answers, n_tasks)
+    engine = _seeded(workers, answers, n_tasks)
     field = consolidate.ListValued(lambda a: a.get("interactions", []))
     with Session(engine) as session:
         for pid in (1, 2):
@@ -318,8 +315,7 @@ def test_a_list_valued_column_falls_back_to_the_values_when_one_is_not_a_list():
 
 
 def test_a_set_kofn_fit_refuses_a_non_list_answer_read_from_the_database():
-    engine = _engine()
-    _seed(engine, [("local", "w1", False)], [(1, 1, 0, "submitted", {"interactions": [4]}),
+    engine = _seeded([("local", "w1", False)], [(1, 1, 0, "submitted", {"interactions": [4]}),
                                              (1, 2, 0, "submitted", {"interactions": "4"})], 2)
     with Session(engine) as session:
         votes = consolidate.counted_votes(session, 1, {"interactions": consolidate.ListValued(
@@ -371,8 +367,7 @@ def test_list_valued_methods_give_on_ragged_columns_the_results_of_lists(crowd, 
     workers, answers, n_tasks = crowd
 
     answers = [(pid, task, w, status, _list_answer(answer_type, rng)) for pid, task, w, status, _ in answers]
-    engine = _engine()
-    _seed(engine, workers, answers, n_tasks)
+    engine = _seeded(workers, answers, n_tasks)
     run = consolidate.METHODS[answer_type][name]
     with Session(engine) as session:
         votes = consolidate.counted_votes(session, 1, run.reads("any"), batch=4)
@@ -390,8 +385,7 @@ def test_list_valued_methods_give_on_ragged_columns_the_results_of_lists(crowd, 
 def test_task_ranges_cover_the_tasks_and_their_reads_give_each_tasks_votes_of_one_plain_read(
         crowd, max_tasks, max_votes, batch):
     workers, answers, n_tasks = crowd
-    engine = _engine()
-    _seed(engine, workers, answers, n_tasks)
+    engine = _seeded(workers, answers, n_tasks)
     label = consolidate.LABEL_OF["pairwise_depth"]
     with Session(engine) as session:
         for pid in (1, 2):
@@ -425,8 +419,7 @@ def test_per_task_methods_fitted_a_range_of_tasks_at_a_time_give_the_results_of_
     workers, answers, n_tasks = crowd
 
     answers = [(pid, task, w, status, _list_answer(answer_type, rng)) for pid, task, w, status, _ in answers]
-    engine = _engine()
-    _seed(engine, workers, answers, n_tasks)
+    engine = _seeded(workers, answers, n_tasks)
     kind = {"set": "coco_a_interactions", "multilabel": "coco_a_actions", "ranking": "portrait_reorder",
             "binary": "pairwise_depth", "angle": "orientation"}[answer_type]
     run = consolidate.METHODS[answer_type][name]
@@ -466,8 +459,7 @@ def test_fits_with_an_estimate_shared_across_tasks_read_all_the_votes_at_once(ki
     rng = random.Random(5)
     workers = [(*NAMES[i], False) for i in range(4)]
     answers = [(1, task, w, "submitted", _list_answer(answer_type, rng)) for task in range(1, 7) for w in range(3)]
-    engine = _engine()
-    _seed(engine, workers, answers, 6)
+    engine = _seeded(workers, answers, 6)
     run = consolidate.METHODS[answer_type][method]
     read_sizes: list[int] = []
     counted_votes, spy = _counting_reads(read_sizes)
@@ -486,8 +478,7 @@ def test_fits_with_an_estimate_shared_across_tasks_read_all_the_votes_at_once(ki
 def test_majority_vote_gives_every_task_a_probability_even_when_only_one_label_was_voted():
     workers = [(*NAMES[i], False) for i in range(3)]
     answers = [(1, task, w, "submitted", {"closer": 1}) for task in (1, 2) for w in range(3)]
-    engine = _engine()
-    _seed(engine, workers, answers, 2)
+    engine = _seeded(workers, answers, 2)
     with Session(engine) as session:
         _, results, _ = consolidate.compute(session, session.get(Project, 1), "mv", None)
     engine.dispose()
