@@ -10,6 +10,8 @@ the script prints our figures alone and says so.
     python bench/consolidate.py                      # real crowds + 10^5, 10^6, 10^7 votes
     python bench/consolidate.py --sizes 1e5,1e6      # fewer sizes
     python bench/consolidate.py --tiny               # a few seconds, a smoke test
+    python bench/consolidate.py --iterations 1e6:2000,1e7:2000,1e7:20000
+                                                     # one EM iteration per crowd, interleaved in one process
 """
 from __future__ import annotations
 
@@ -153,6 +155,70 @@ def write_synthetic(n_votes: int, path: str) -> None:
     np.savez(path, t=t, w=w, y=y, truth=truth)
 
 
+# ------------------------------------------------------------------------- one EM iteration -----
+def parse_iteration_specs(text: str) -> list[tuple[int, int]]:
+    """"1e6:2000,1e7:20000" → [(votes, workers), ...]."""
+    specs = []
+    for part in text.split(","):
+        votes, _, workers = part.strip().partition(":")
+        if not votes or not workers:
+            raise argparse.ArgumentTypeError(f"{part!r}: expected VOTES:WORKERS, e.g. 1e6:2000")
+        n_votes, n_workers = int(float(votes)), int(float(workers))
+        if n_votes < 5 or n_workers < 5:
+            raise argparse.ArgumentTypeError(f"{part!r}: at least 5 votes and 5 workers (5 distinct workers a task)")
+        specs.append((n_votes, n_workers))
+    return specs
+
+
+def iteration_times(specs: list[tuple[int, int]], repeats: int) -> list[dict]:
+    """Seconds of one Dawid–Skene EM iteration (E step, normalisation and the next M step's soft counts:
+    `TaskVoteMatrix.posterior`) on each crowd, the crowds timed in turn `repeats` times in this process,
+    so that the machine's drift hits all of them alike. Separates how the work grows with the votes
+    from a single fit's one-off costs (fresh memory, id encoding), and with the workers (the per-worker
+    tables outgrow the cache) from the votes."""
+    import numpy as np
+
+    sys.path.insert(0, str(ROOT))
+    from consolidation import DawidSkene
+    from consolidation._encoding import encode_votes
+    from consolidation.dawid_skene import TaskVoteMatrix
+    from consolidation.synthetic import make_crowd
+
+    crowds = []
+    for n_votes, n_workers in specs:
+        t, w, y, _, _ = make_crowd(n_tasks=n_votes // 5, n_workers=n_workers, votes_per_task=5, n_classes=5,
+                                   accuracy=(0.5, 0.95), seed=n_votes + n_workers)
+        votes = encode_votes(t, w, y)
+        del t, w, y
+        matrix = TaskVoteMatrix(votes)
+        proba = matrix.label_counts()
+        proba /= proba.sum(axis=1, keepdims=True)
+        soft, class_totals = matrix.soft_counts(proba), proba.sum(axis=0, dtype=np.float64)
+        log_prior, log_obs = DawidSkene()._m_step(soft.reshape(votes.n_workers, 5, 5), class_totals)
+        crowds.append({"votes": len(votes.t), "workers": votes.n_workers, "matrix": matrix, "proba": proba,
+                       "log_obs": log_obs, "log_prior": log_prior, "seconds": []})
+        del votes
+    for _ in range(repeats):
+        for crowd in crowds:
+            start = time.perf_counter()
+            crowd["matrix"].posterior(crowd["log_obs"], crowd["log_prior"], out=crowd["proba"], next_soft=True)
+            crowd["seconds"].append(time.perf_counter() - start)
+    return [{"votes": c["votes"], "workers": c["workers"], "min": min(c["seconds"]),
+             "median": float(np.median(c["seconds"]))} for c in crowds]
+
+
+def print_iterations(rows: list[dict], repeats: int) -> None:
+    print(f"One EM iteration (Dawid–Skene, 5 classes, 5 votes a task), crowds timed in turn, {repeats} times each:")
+    widths = (12, 8, 9, 9, 16, 12)
+    print(fmt_row(("votes", "workers", "min ms", "median ms", "median ms/10^6", "vs first"), widths))
+    first = rows[0]
+    for row in rows:
+        per_million = row["median"] * 1e3 / (row["votes"] / 1e6)
+        growth = f"x{row['median'] / first['median']:.1f} for x{row['votes'] / first['votes']:g} votes"
+        print(fmt_row((f"{row['votes']:,}", f"{row['workers']:,}", f"{row['min'] * 1e3:.1f}",
+                       f"{row['median'] * 1e3:.1f}", f"{per_million:.1f}", growth), widths))
+
+
 def fmt_row(cells, widths):
     return "  ".join(str(c).rjust(wd) if i else str(c).ljust(wd) for i, (c, wd) in enumerate(zip(cells, widths)))
 
@@ -166,6 +232,9 @@ def main(argv=None) -> int:
     parser.add_argument("--methods", default=",".join(METHODS))
     parser.add_argument("--timeout", type=float, default=1800, help="seconds per run")
     parser.add_argument("--setup-crowdkit", action="store_true", help="create bench/.venv-crowdkit and exit")
+    parser.add_argument("--iterations", type=parse_iteration_specs, metavar="VOTES:WORKERS,...",
+                        help="time one EM iteration on each crowd instead (ours only, in this process)")
+    parser.add_argument("--repeats", type=int, default=12, help="with --iterations: times each crowd is timed")
     parser.add_argument("--make-data", nargs=2, metavar=("VOTES", "PATH"), help=argparse.SUPPRESS)
     parser.add_argument("--child", nargs=3, metavar=("IMPL", "METHOD", "DATA"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -177,6 +246,11 @@ def main(argv=None) -> int:
         return 0
     if args.setup_crowdkit:
         return setup_crowdkit()
+    if args.iterations:
+        if args.repeats < 1:
+            parser.error("--repeats must be at least 1")
+        print_iterations(iteration_times(args.iterations, args.repeats), args.repeats)
+        return 0
 
     methods = [m for m in args.methods.split(",") if m]
     sizes = [20_000] if args.tiny else [int(float(s)) for s in args.sizes.split(",") if s]

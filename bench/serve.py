@@ -18,6 +18,8 @@ over uvicorn's `--workers`), or one `crowdset serve --workers N` (`--mode worker
     .venv/bin/python bench/serve.py --postgres-url postgresql+psycopg://...
     .venv/bin/python bench/serve.py --tiny                  # a few seconds, a smoke test
     .venv/bin/python bench/serve.py --profile               # where the time of one lease+answer goes
+    ./scripts/with-postgres.sh .venv/bin/python bench/serve.py --round-trips
+                                                            # what one statement costs the server's process
 """
 from __future__ import annotations
 
@@ -477,6 +479,50 @@ def profile(args) -> None:
     pstats.Stats(profiler).sort_stats(args.profile_sort).print_stats(args.profile_lines)
 
 
+# ------------------------------------------------------------------------- round trips --------------
+def round_trips(backends: list[str], postgres_url: str | None, n: int) -> list[list]:
+    """Wall and CPU time of this process per statement (`SELECT` of a parameter, the row fetched), one
+    at a time as the worker routes run them, and on PostgreSQL also pipelined (psycopg's pipeline mode,
+    one sync for all). The CPU is what a statement costs the serving process besides the database's own
+    work: on PostgreSQL the driver, the socket and the wake-up, paid per round trip."""
+    rows = []
+    for backend in backends:
+        if backend == "sqlite":
+            import sqlite3
+
+            with tempfile.TemporaryDirectory(prefix="crowdset-rtt-") as tmp:
+                conn = sqlite3.connect(Path(tmp) / "rtt.db")
+                conn.execute("PRAGMA journal_mode=WAL")
+                run = lambda i: conn.execute("SELECT ?", (i,)).fetchone()  # noqa: E731
+                wall, cpu = _per_statement(run, n)
+                conn.close()
+            rows.append(["sqlite", n, f"{wall:.1f}", f"{cpu:.1f}", "-"])
+            continue
+        import psycopg
+        from sqlalchemy.engine import make_url
+
+        url = make_url(postgres_url).set(drivername="postgresql").render_as_string(hide_password=False)
+        with psycopg.connect(url, autocommit=True) as conn:
+            cursor = conn.cursor()
+            wall, cpu = _per_statement(lambda i: cursor.execute("SELECT %s::int", (i,)).fetchone(), n)
+            start = time.perf_counter()
+            with conn.pipeline():
+                for i in range(n):
+                    cursor.execute("SELECT %s::int", (i,))
+            pipelined = (time.perf_counter() - start) / n * 1e6
+        rows.append(["postgres", n, f"{wall:.1f}", f"{cpu:.1f}", f"{pipelined:.1f}"])
+    return rows
+
+
+def _per_statement(run, n: int) -> tuple[float, float]:
+    for i in range(min(n, 200)):  # warm: prepared statements, caches
+        run(i)
+    wall, cpu = time.perf_counter(), time.process_time()
+    for i in range(n):
+        run(i)
+    return (time.perf_counter() - wall) / n * 1e6, (time.process_time() - cpu) / n * 1e6
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--clients", type=int, default=64)
@@ -500,6 +546,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--profile-pairs", type=int, default=500)
     parser.add_argument("--profile-sort", default="cumulative", help="pstats order: cumulative, tottime, ...")
     parser.add_argument("--profile-lines", type=int, default=25)
+    parser.add_argument("--round-trips", action="store_true",
+                        help="time one statement of each database, serial and (PostgreSQL) pipelined, instead")
     args = parser.parse_args(argv)
     if args.tiny:
         args.clients, args.duration, args.warmup, args.tasks = min(args.clients, 8), 1.0, 0.3, 3_000
@@ -512,6 +560,12 @@ def main(argv: list[str] | None = None) -> int:
                 ["sqlite", "postgres"] if args.postgres_url else ["sqlite"])
     if "postgres" in backends and not args.postgres_url:
         parser.error("postgres needs --postgres-url or $CROWDSET_TEST_POSTGRES_URL")
+    if args.round_trips:
+        n = 500 if args.tiny else 5_000
+        print(f"One statement, {n} times (µs per statement; CPU of this process):\n")
+        print(table(["db", "statements", "serial wall µs", "serial CPU µs", "pipelined wall µs"],
+                    round_trips(backends, args.postgres_url, n)))
+        return 0
     protocols = args.protocols.split(",")
     if not protocols or set(protocols) - set(PROTOCOL_NAMES):
         parser.error(f"--protocols: a comma-separated list of {', '.join(PROTOCOL_NAMES)}")

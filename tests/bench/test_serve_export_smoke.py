@@ -78,3 +78,14 @@ def test_export_tiny_prints_every_step_at_both_sizes_with_files_written():
     # The COCO-a build's export: both stages' files.
     assert "cocoa.json" in by_step[("service: cocoa", "3,000")][6]
     assert "interactions.json" in by_step[("service: cocoa", "3,000")][6]
+
+
+def test_round_trips_prints_the_cost_of_one_statement_for_each_database():
+    out = run_tiny("bench/serve.py", "--round-trips")
+    rows = table_rows(out, "db", "statements")
+    backends = ["sqlite"] + (["postgres"] if os.environ.get("CROWDSET_TEST_POSTGRES_URL") else [])
+    assert [row[0] for row in rows] == backends
+    for row in rows:
+        assert row[1] == "500"
+        assert float(row[2]) > 0 and float(row[3]) >= 0
+        assert (row[4] == "-") == (row[0] == "sqlite")

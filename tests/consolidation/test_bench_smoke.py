@@ -14,3 +14,20 @@ def test_tiny_benchmark_runs_and_prints_its_table(script):
     assert proc.returncode == 0, proc.stderr
     assert "s4_dog" in proc.stdout
     assert "error" not in proc.stdout
+
+
+def test_iteration_timing_prints_one_row_per_crowd_in_the_given_order():
+    proc = subprocess.run([sys.executable, "bench/consolidate.py", "--iterations", "2e4:40,1e5:200", "--repeats", "2"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    rows = [line.split() for line in proc.stdout.splitlines() if line[:1].isdigit()]
+    assert [(r[0], r[1]) for r in rows] == [("20,000", "40"), ("100,000", "200")]
+    assert rows[1][-3:] == ["for", "x5", "votes"]  # growth against the first crowd
+
+
+@pytest.mark.parametrize("spec, message", [("1e6", "expected VOTES:WORKERS"), ("1e5:3", "at least 5 votes and 5 workers")])
+def test_iteration_timing_rejects_a_malformed_crowd(spec, message):
+    proc = subprocess.run([sys.executable, "bench/consolidate.py", "--iterations", spec],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert message in proc.stderr
