@@ -20,6 +20,9 @@ over uvicorn's `--workers`), or one `crowdset serve --workers N` (`--mode worker
     .venv/bin/python bench/serve.py --profile               # where the time of one lease+answer goes
     ./scripts/with-postgres.sh .venv/bin/python bench/serve.py --round-trips
                                                             # what one statement costs the server's process
+    CROWDSET_PG_SERVER_OPTIONS="-c shared_preload_libraries=pg_stat_statements" \
+      ./scripts/with-postgres.sh .venv/bin/python bench/serve.py --backends postgres --pg-statements
+                                                            # and what PostgreSQL spends on each statement
 """
 from __future__ import annotations
 
@@ -514,6 +517,44 @@ def round_trips(backends: list[str], postgres_url: str | None, n: int) -> list[l
     return rows
 
 
+@contextmanager
+def _admin(postgres_url: str):
+    import sqlalchemy as sa
+
+    engine = sa.create_engine(sa.engine.make_url(postgres_url).set(database="postgres"), isolation_level="AUTOCOMMIT",
+                              poolclass=sa.pool.NullPool)
+    try:
+        with engine.connect() as conn:
+            yield conn
+    finally:
+        engine.dispose()
+
+
+def reset_statement_stats(postgres_url: str) -> str | None:
+    """Start pg_stat_statements afresh; the reason it cannot be used, or None."""
+    import sqlalchemy as sa
+
+    try:
+        with _admin(postgres_url) as conn:
+            conn.exec_driver_sql("CREATE EXTENSION IF NOT EXISTS pg_stat_statements")
+            conn.exec_driver_sql("SELECT pg_stat_statements_reset()")
+    except sa.exc.DBAPIError as exc:
+        return str(exc.orig).strip().splitlines()[0]
+    return None
+
+
+def statement_stats(postgres_url: str, limit: int = 12, min_calls: int = 100) -> list[list]:
+    """The statements PostgreSQL spent most time executing since the reset (all databases: every
+    configuration ran in a database of its own, dropped since), of those run at least `min_calls`
+    times (which leaves out the setup's: databases created, tasks uploaded)."""
+    with _admin(postgres_url) as conn:
+        rows = conn.exec_driver_sql(
+            "SELECT calls, mean_exec_time, total_exec_time, regexp_replace(query, '\\s+', ' ', 'g') "
+            "FROM pg_stat_statements WHERE calls >= %(min_calls)s ORDER BY total_exec_time DESC LIMIT %(limit)s",
+            {"limit": limit, "min_calls": min_calls}).all()
+    return [[f"{calls:,}", f"{mean * 1e3:.1f}", f"{total:,.0f}", text[:110]] for calls, mean, total, text in rows]
+
+
 def _per_statement(run, n: int) -> tuple[float, float]:
     for i in range(min(n, 200)):  # warm: prepared statements, caches
         run(i)
@@ -546,6 +587,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--profile-pairs", type=int, default=500)
     parser.add_argument("--profile-sort", default="cumulative", help="pstats order: cumulative, tottime, ...")
     parser.add_argument("--profile-lines", type=int, default=25)
+    parser.add_argument("--pg-statements", action="store_true",
+                        help="after the runs, what PostgreSQL spent executing each statement (pg_stat_statements, "
+                             "which the server must preload: see scripts/with-postgres.sh)")
     parser.add_argument("--round-trips", action="store_true",
                         help="time one statement of each database, serial and (PostgreSQL) pipelined, instead")
     args = parser.parse_args(argv)
@@ -566,6 +610,12 @@ def main(argv: list[str] | None = None) -> int:
         print(table(["db", "statements", "serial wall µs", "serial CPU µs", "pipelined wall µs"],
                     round_trips(backends, args.postgres_url, n)))
         return 0
+    if args.pg_statements:
+        if "postgres" not in backends:
+            parser.error("--pg-statements needs PostgreSQL among --backends")
+        problem = reset_statement_stats(args.postgres_url)
+        if problem:
+            parser.error(f"--pg-statements: {problem}")
     protocols = args.protocols.split(",")
     if not protocols or set(protocols) - set(PROTOCOL_NAMES):
         parser.error(f"--protocols: a comma-separated list of {', '.join(PROTOCOL_NAMES)}")
@@ -585,6 +635,9 @@ def main(argv: list[str] | None = None) -> int:
                               f"{results[-1]['pairs_per_s']:.0f} pairs/s "
                               f"(tasks uploaded in {results[-1]['upload_s']:.1f} s)", flush=True)
     report(args, results, ceilings)
+    if args.pg_statements:
+        print("\nPostgreSQL's execution time per statement, all configurations (pg_stat_statements):\n")
+        print(table(["calls", "mean µs", "total ms", "statement"], statement_stats(args.postgres_url)))
     return 0
 
 

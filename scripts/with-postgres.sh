@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Run a command with a throw-away PostgreSQL 15 cluster (temp dir, free port, trust auth on loopback).
 # Exports CROWDSET_TEST_POSTGRES_URL for the command; stops and removes the cluster afterwards.
+# CROWDSET_PG_SERVER_OPTIONS adds server options (e.g. "-c shared_preload_libraries=pg_stat_statements").
 set -euo pipefail
 PGBIN=${PGBIN:-$(ls -d /usr/lib/postgresql/*/bin 2>/dev/null | sort -V | tail -n 1)}
 if [ -z "$PGBIN" ] || [ ! -x "$PGBIN/initdb" ]; then
@@ -22,7 +23,8 @@ trap cleanup EXIT
 "${as_pg[@]}" "$PGBIN/initdb" -D "$dir/data" -U postgres -A trust --no-sync >"$dir/initdb.log" 2>&1 \
   || { cat "$dir/initdb.log" >&2; exit 1; }
 "${as_pg[@]}" "$PGBIN/pg_ctl" -D "$dir/data" -l "$dir/server.log" -w \
-  -o "-p $port -k $dir -c listen_addresses=127.0.0.1 -c fsync=off -c max_connections=300" start >/dev/null \
+  -o "-p $port -k $dir -c listen_addresses=127.0.0.1 -c fsync=off -c max_connections=300 ${CROWDSET_PG_SERVER_OPTIONS:-}" \
+  start >/dev/null \
   || { cat "$dir/server.log" >&2; exit 1; }
 "${as_pg[@]}" "$PGBIN/createdb" -h 127.0.0.1 -p "$port" -U postgres crowdset_test
 export CROWDSET_TEST_POSTGRES_URL="postgresql+psycopg://postgres@127.0.0.1:$port/crowdset_test"

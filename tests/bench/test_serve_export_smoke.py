@@ -89,3 +89,21 @@ def test_round_trips_prints_the_cost_of_one_statement_for_each_database():
         assert row[1] == "500"
         assert float(row[2]) > 0 and float(row[3]) >= 0
         assert (row[4] == "-") == (row[0] == "sqlite")
+
+
+@pytest.mark.postgres
+def test_pg_statements_says_how_to_preload_the_extension_when_the_server_lacks_it():
+    # The suite's cluster is started without pg_stat_statements preloaded.
+    from conftest import postgres_base_url
+
+    proc = subprocess.run([sys.executable, "bench/serve.py", "--tiny", "--backends", "postgres", "--pg-statements",
+                           "--postgres-url", postgres_base_url()], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert "shared_preload_libraries" in proc.stderr
+
+
+def test_pg_statements_needs_postgresql_among_the_backends():
+    proc = subprocess.run([sys.executable, "bench/serve.py", "--tiny", "--backends", "sqlite", "--pg-statements"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert "needs PostgreSQL among --backends" in proc.stderr
