@@ -117,6 +117,21 @@ def _counting_reads(sizes: list[int]):
     return counted_votes, spy
 
 
+def _compute_in_ranges(engine, kind: str, run, method: str, params: dict | None, **ranges):
+    """Project 1 made a `kind` project: `(its counted votes for `run` in one plain read, then `compute`'s
+    results and skills with consolidate's range sizes patched to `ranges` (TASK_RANGE=..., VOTE_RANGE=...),
+    and the number of votes of each read `compute` made)`."""
+    read_sizes: list[int] = []
+    counted_votes, spy = _counting_reads(read_sizes)
+    with Session(engine) as session:
+        session.execute(update(Project).values(kind=kind))
+        everything = counted_votes(session, 1, run.reads(kind))
+        with mock.patch.multiple(consolidate, counted_votes=spy, **ranges):
+            _, results, skills = consolidate.compute(session, session.get(Project, 1), method, params)
+    engine.dispose()
+    return everything, results, skills, read_sizes
+
+
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(crowds(), st.integers(1, 45))
 def test_batched_reads_give_the_votes_of_one_plain_read_as_compact_columns(crowd, batch):
@@ -423,17 +438,9 @@ def test_per_task_methods_fitted_a_range_of_tasks_at_a_time_give_the_results_of_
     kind = {"set": "coco_a_interactions", "multilabel": "coco_a_actions", "ranking": "portrait_reorder",
             "binary": "pairwise_depth", "angle": "orientation"}[answer_type]
     run = consolidate.METHODS[answer_type][name]
-    read_sizes: list[int] = []
-    counted_votes, spy = _counting_reads(read_sizes)
-    with Session(engine) as session:
-        session.execute(update(Project).values(kind=kind))
-        everything = counted_votes(session, 1, run.reads(kind))
-        per_task = Counter(everything.task_ids.tolist())
-        with mock.patch.object(consolidate, "TASK_RANGE", max_tasks), \
-                mock.patch.object(consolidate, "VOTE_RANGE", max_votes), \
-                mock.patch.object(consolidate, "counted_votes", spy):
-            _, results, skills = consolidate.compute(session, session.get(Project, 1), name, None)
-    engine.dispose()
+    everything, results, skills, read_sizes = _compute_in_ranges(engine, kind, run, name, None,
+                                                                 TASK_RANGE=max_tasks, VOTE_RANGE=max_votes)
+    per_task = Counter(everything.task_ids.tolist())
     if not len(everything):
         assert results == {} and skills == {}
         return
@@ -461,14 +468,7 @@ def test_fits_with_an_estimate_shared_across_tasks_read_all_the_votes_at_once(ki
     answers = [(1, task, w, "submitted", _list_answer(answer_type, rng)) for task in range(1, 7) for w in range(3)]
     engine = _seeded(workers, answers, 6)
     run = consolidate.METHODS[answer_type][method]
-    read_sizes: list[int] = []
-    counted_votes, spy = _counting_reads(read_sizes)
-    with Session(engine) as session:
-        session.execute(update(Project).values(kind=kind))
-        everything = counted_votes(session, 1, run.reads(kind))
-        with mock.patch.object(consolidate, "TASK_RANGE", 1), mock.patch.object(consolidate, "counted_votes", spy):
-            _, results, skills = consolidate.compute(session, session.get(Project, 1), method, params)
-    engine.dispose()
+    everything, results, skills, read_sizes = _compute_in_ranges(engine, kind, run, method, params, TASK_RANGE=1)
     assert read_sizes == [18]  # one read of every vote
     expected, expected_skills = run(kind, everything, params)
     assert list(results.items()) == list(expected.items()) and skills == expected_skills
