@@ -118,7 +118,8 @@ class Assignment(Base):
         UniqueConstraint("task_id", "worker_id", name="uq_assignments_task_worker"),
         Index("ix_assignments_task_status", "task_id", "status"),
         Index("ix_assignments_project_status", "project_id", "status"),
-        Index("ix_assignments_worker", "worker_id", "project_id"),
+        # The lease a worker holds, found without visiting the worker's past assignments (migration 0004).
+        Index("ix_assignments_worker_status", "worker_id", "project_id", "status", "leased_at"),
     )
     id: Mapped[str] = mapped_column(String(32), primary_key=True)
     project_id: Mapped[int] = mapped_column(ForeignKey("projects.id"))

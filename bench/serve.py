@@ -460,16 +460,17 @@ def profile(args) -> None:
             async def measure():
                 await run(args.clients * 2)  # warm-up: caches, prepared statements, the thread pool
                 dispatcher = app.state.dispatcher
-                batches, calls = dispatcher.batches, dispatcher.calls
+                batches, calls, retries = dispatcher.batches, dispatcher.calls, dispatcher.retries
                 timed = await run(args.profile_pairs)
                 per_batch = (dispatcher.calls - calls) / max(1, dispatcher.batches - batches)
+                retried = (dispatcher.retries - retries) / max(1, dispatcher.calls - calls)
                 profiler = cProfile.Profile()
                 profiler.enable()
                 await run(args.profile_pairs)
                 profiler.disable()
-                return timed, per_batch, profiler
+                return timed, (per_batch, retried), profiler
 
-            (wall, cpu, loop_cpu), per_batch, profiler = asyncio.run(measure())
+            (wall, cpu, loop_cpu), (per_batch, retried), profiler = asyncio.run(measure())
             app.state.dispatcher.close()
             dialect = app.state.engine.dialect.name
             app.state.engine.dispose()
@@ -477,7 +478,7 @@ def profile(args) -> None:
           f"no sockets, {args.tasks} tasks, redundancy {args.redundancy} ({dialect}):")
     print(f"  {wall * 1000:.3f} ms wall, {cpu * 1000:.3f} ms CPU per pair ({1 / wall:.0f} pairs/s); "
           f"event loop thread {loop_cpu * 1000:.3f} ms, database thread(s) {(cpu - loop_cpu) * 1000:.3f} ms; "
-          f"{per_batch:.1f} requests per group commit")
+          f"{per_batch:.1f} requests per group commit, {retried:.2f} retries (RetryLater) per request")
     print("\ncProfile of the event loop's thread (one more round):")
     pstats.Stats(profiler).sort_stats(args.profile_sort).print_stats(args.profile_lines)
 
@@ -543,7 +544,7 @@ def reset_statement_stats(postgres_url: str) -> str | None:
     return None
 
 
-def statement_stats(postgres_url: str, limit: int = 12, min_calls: int = 100) -> list[list]:
+def statement_stats(postgres_url: str, limit: int = 24, min_calls: int = 100) -> list[list]:
     """The statements PostgreSQL spent most time executing since the reset (all databases: every
     configuration ran in a database of its own, dropped since), of those run at least `min_calls`
     times (which leaves out the setup's: databases created, tasks uploaded)."""

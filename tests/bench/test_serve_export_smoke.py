@@ -107,3 +107,17 @@ def test_pg_statements_needs_postgresql_among_the_backends():
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert "needs PostgreSQL among --backends" in proc.stderr
+
+
+def test_profile_prints_the_cost_of_a_pair_with_batches_and_retries_and_a_cprofile_table():
+    import re
+
+    out = run_tiny("bench/serve.py", "--profile", "--postgres-url", "")  # SQLite, also under `make test`
+    line = next(line for line in out.splitlines() if "ms CPU per pair" in line)
+    numbers = re.search(r"([\d.]+) ms wall, ([\d.]+) ms CPU per pair \((\d+) pairs/s\).* ([\d.]+) requests per group "
+                        r"commit, ([\d.]+) retries \(RetryLater\) per request", line)
+    assert numbers, line
+    wall, cpu, rate, per_batch, retries = map(float, numbers.groups())
+    assert wall > 0 and cpu > 0 and rate > 0
+    assert per_batch >= 1 and retries == 0  # SQLite's leases never wait for a row lock
+    assert "cProfile of the event loop's thread" in out and "ncalls" in out

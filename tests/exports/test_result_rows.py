@@ -199,27 +199,6 @@ def _seed_old(conn) -> None:
                  {"at": T0.replace(tzinfo=None)})
 
 
-@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
-def empty_database_url(request, tmp_path):
-    """An empty database (no migration run) of each kind."""
-    if request.param == "sqlite":
-        yield f"sqlite:///{tmp_path / 'old.db'}"
-        return
-    import uuid
-
-    from conftest import _pg_admin_engine, drop_postgres_database, postgres_base_url
-
-    base = postgres_base_url()
-    name = f"m_{uuid.uuid4().hex[:12]}"
-    admin = _pg_admin_engine(base)
-    with admin.connect() as conn:
-        conn.exec_driver_sql(f"CREATE DATABASE {name}")
-    admin.dispose()
-    url = sa.engine.make_url(base).set(database=name).render_as_string(hide_password=False)
-    yield url
-    drop_postgres_database(url)
-
-
 def _blob_columns(engine) -> list[str]:
     return [c["name"] for c in sa.inspect(engine).get_columns("consolidations")]
 
