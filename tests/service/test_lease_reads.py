@@ -31,10 +31,7 @@ def _seed(conn) -> str:
 def _plan(conn, postgres: bool, name: str, params: dict) -> str:
     sql = scheduling._DIALECTS[postgres].sql(_SQL[name])
     cursor = conn.connection.driver_connection.cursor()
-    if postgres:
-        cursor.execute("EXPLAIN " + sql, params)
-    else:
-        cursor.execute("EXPLAIN QUERY PLAN " + sql, params)
+    cursor.execute(("EXPLAIN " if postgres else "EXPLAIN QUERY PLAN ") + sql, params)
     return "\n".join(str(row[-1]) for row in cursor.fetchall())
 
 
