@@ -145,19 +145,14 @@ def fresh_database(backend: str, tmp: Path, postgres_url: str | None, label: str
         return
     import sqlalchemy as sa
 
-    base = sa.engine.make_url(postgres_url)
     name = f"crowdset_bench_{uuid.uuid4().hex[:10]}"
-    admin = sa.create_engine(base.set(database="postgres"), isolation_level="AUTOCOMMIT",
-                             poolclass=sa.pool.NullPool)
-    with admin.connect() as conn:
+    with _admin(postgres_url) as conn:
         conn.exec_driver_sql(f"CREATE DATABASE {name}")
-    url = base.set(database=name).render_as_string(hide_password=False)
     try:
-        yield url
+        yield sa.engine.make_url(postgres_url).set(database=name).render_as_string(hide_password=False)
     finally:
-        with admin.connect() as conn:
+        with _admin(postgres_url) as conn:
             conn.exec_driver_sql(f"DROP DATABASE IF EXISTS {name} WITH (FORCE)")
-        admin.dispose()
 
 
 def make_project(port: int, token: str, n_tasks: int, redundancy: int) -> tuple[int, float]:
@@ -520,6 +515,7 @@ def round_trips(backends: list[str], postgres_url: str | None, n: int) -> list[l
 
 @contextmanager
 def _admin(postgres_url: str):
+    """A connection to the server's `postgres` database, outside any transaction (CREATE / DROP DATABASE)."""
     import sqlalchemy as sa
 
     engine = sa.create_engine(sa.engine.make_url(postgres_url).set(database="postgres"), isolation_level="AUTOCOMMIT",

@@ -118,9 +118,9 @@ def _counting_reads(sizes: list[int]):
 
 
 def _compute_in_ranges(engine, kind: str, run, method: str, params: dict | None, **ranges):
-    """Project 1 made a `kind` project: `(its counted votes for `run` in one plain read, then `compute`'s
+    """Project 1 made a `kind` project: its counted votes for `run` in one plain read, then `compute`'s
     results and skills with consolidate's range sizes patched to `ranges` (TASK_RANGE=..., VOTE_RANGE=...),
-    and the number of votes of each read `compute` made)`."""
+    and the number of votes of each read `compute` made."""
     read_sizes: list[int] = []
     counted_votes, spy = _counting_reads(read_sizes)
     with Session(engine) as session:
