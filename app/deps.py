@@ -11,8 +11,8 @@ from sqlalchemy.orm import Session
 
 from app.clock import Clock
 from app.db import read_only_bind
-from app.models import AdminToken, Assignment
-from app.security import hash_token
+from app.models import AdminToken
+from app.security import SUBMIT_TOKEN_PREFIX, hash_token
 from app.settings import Settings
 
 
@@ -59,9 +59,9 @@ def require_admin(
         # digest's input, not a byte-by-byte comparison against the stored value.
         admin = session.scalars(select(AdminToken).where(AdminToken.token_hash == digest)).first()
         if admin is None or admin.revoked_at is not None:
-            if admin is None and session.scalars(
-                select(Assignment.id).where(Assignment.submit_token_hash == digest).limit(1)
-            ).first():
+            if admin is None and token.startswith(SUBMIT_TOKEN_PREFIX):
+                # Told by its prefix: submit tokens are not indexed (a random index key cost every lease a
+                # page write, migration 0005).
                 raise HTTPException(403, "a worker submit token cannot be used on admin routes")
             raise HTTPException(401, "admin token is invalid or revoked", headers={"WWW-Authenticate": "Bearer"})
         session.expunge(admin)

@@ -126,7 +126,7 @@ class Assignment(Base):
     task_id: Mapped[int] = mapped_column(ForeignKey("tasks.id"))
     worker_id: Mapped[int] = mapped_column(ForeignKey("workers.id"))
     status: Mapped[str] = mapped_column(String(20), default="leased")
-    submit_token_hash: Mapped[str] = mapped_column(String(64), index=True)
+    submit_token_hash: Mapped[str] = mapped_column(String(64))
     leased_at: Mapped[datetime]
     expires_at: Mapped[datetime]
     submitted_at: Mapped[datetime | None]

@@ -4,6 +4,9 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
+from datetime import datetime
+
+SUBMIT_TOKEN_PREFIX = "cst_"  # tells a worker's token from an admin's ("csa_") without a database read
 
 
 def new_admin_token() -> str:
@@ -11,11 +14,17 @@ def new_admin_token() -> str:
 
 
 def new_submit_token() -> str:
-    return secrets.token_urlsafe(24)
+    return SUBMIT_TOKEN_PREFIX + secrets.token_urlsafe(24)
 
 
-def new_assignment_id() -> str:
-    return secrets.token_hex(16)
+def new_assignment_id(now: datetime) -> str:
+    """32 hex digits: the lease's time in ms (12), then 80 random bits (20).
+
+    Why time first: ids that grow with time are inserted at the right edge of the primary-key and
+    answers' unique indexes, where a group commit's inserts share a page or two; random ids put each
+    insert on a page of its own, which the commit then writes out in full (on SQLite 1.4-1.9 of a pair's
+    5.7-7.9 WAL pages, docs/benchmarks.md). Unguessable still; the submit token is the credential."""
+    return f"{int(now.timestamp() * 1000):012x}{secrets.token_hex(10)}"
 
 
 def hash_token(token: str) -> str:

@@ -400,6 +400,16 @@ async def _asgi_post(app, path: str, body: bytes) -> tuple[int, bytes]:
     return status, b"".join(chunks)
 
 
+def bytes_written(engine) -> float:
+    """A counter of what the database writes: PostgreSQL's WAL position; for SQLite (in this process, no
+    sockets) the bytes this process passed to write(2), which are its WAL and checkpoints."""
+    if engine.dialect.name == "postgresql":
+        with engine.connect() as conn:
+            return float(conn.exec_driver_sql("SELECT pg_current_wal_insert_lsn() - '0/0'::pg_lsn").scalar())
+    with open("/proc/self/io") as io:
+        return float(next(line.split()[1] for line in io if line.startswith("wchar:")))
+
+
 def profile(args) -> None:
     """One process, no sockets: `clients` coroutines doing lease → answer through the ASGI app (routes,
     group commit and SQL as served), timed, then again under cProfile (the event loop's thread)."""
@@ -440,8 +450,11 @@ def profile(args) -> None:
                                                        "active_ms": 2500}))
                 assert status == 200, (status, body[:300])
 
+            def pairs_run(pairs: int) -> int:
+                return max(1, pairs // args.clients) * args.clients
+
             async def run(pairs: int) -> tuple[float, float, float]:
-                per_client = max(1, pairs // args.clients)
+                per_client = pairs_run(pairs) // args.clients
 
                 async def client():
                     for _ in range(per_client):
@@ -456,16 +469,18 @@ def profile(args) -> None:
                 await run(args.clients * 2)  # warm-up: caches, prepared statements, the thread pool
                 dispatcher = app.state.dispatcher
                 batches, calls, retries = dispatcher.batches, dispatcher.calls, dispatcher.retries
+                written = bytes_written(app.state.engine)
                 timed = await run(args.profile_pairs)
+                written = (bytes_written(app.state.engine) - written) / pairs_run(args.profile_pairs)
                 per_batch = (dispatcher.calls - calls) / max(1, dispatcher.batches - batches)
                 retried = (dispatcher.retries - retries) / max(1, dispatcher.calls - calls)
                 profiler = cProfile.Profile()
                 profiler.enable()
                 await run(args.profile_pairs)
                 profiler.disable()
-                return timed, (per_batch, retried), profiler
+                return timed, (per_batch, retried, written), profiler
 
-            (wall, cpu, loop_cpu), (per_batch, retried), profiler = asyncio.run(measure())
+            (wall, cpu, loop_cpu), (per_batch, retried, written), profiler = asyncio.run(measure())
             app.state.dispatcher.close()
             dialect = app.state.engine.dialect.name
             app.state.engine.dispose()
@@ -474,6 +489,8 @@ def profile(args) -> None:
     print(f"  {wall * 1000:.3f} ms wall, {cpu * 1000:.3f} ms CPU per pair ({1 / wall:.0f} pairs/s); "
           f"event loop thread {loop_cpu * 1000:.3f} ms, database thread(s) {(cpu - loop_cpu) * 1000:.3f} ms; "
           f"{per_batch:.1f} requests per group commit, {retried:.2f} retries (RetryLater) per request")
+    what = "WAL generated" if dialect == "postgresql" else "written by this process (WAL, checkpoints)"
+    print(f"  {written / 1024:.1f} KiB a pair {what}")
     print("\ncProfile of the event loop's thread (one more round):")
     pstats.Stats(profiler).sort_stats(args.profile_sort).print_stats(args.profile_lines)
 

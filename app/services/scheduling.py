@@ -315,7 +315,7 @@ def lease_in(tx: WorkerTx, project_id: int, source: str, external_id: str, now: 
         rows = tx.cursor.fetchall()
         for task_id, required, payload_json, task_external_id in rows:
             token = new_submit_token()
-            assignment_id = new_assignment_id()
+            assignment_id = new_assignment_id(now)
             tx.run("insert_assignment_if_room" if recount else "insert_assignment",
                    {"aid": assignment_id, "pid": project_id, "tid": task_id, "wid": worker_id,
                     "token_hash": hash_token(token), "now": now_db, "expires": when(expires_at), "required": required})

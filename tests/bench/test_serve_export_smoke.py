@@ -120,4 +120,6 @@ def test_profile_prints_the_cost_of_a_pair_with_batches_and_retries_and_a_cprofi
     wall, cpu, rate, per_batch, retries = map(float, numbers.groups())
     assert wall > 0 and cpu > 0 and rate > 0
     assert per_batch >= 1 and retries == 0  # SQLite's leases never wait for a row lock
+    written = re.search(r"([\d.]+) KiB a pair written by this process \(WAL, checkpoints\)", out)
+    assert written and float(written.group(1)) > 0, out  # every pair writes its lease and answer
     assert "cProfile of the event loop's thread" in out and "ncalls" in out

@@ -1,0 +1,82 @@
+"""What a lease writes: assignment ids that grow with time, and no index on the submit token's digest."""
+from __future__ import annotations
+
+import re
+from datetime import datetime, timedelta, timezone
+
+import sqlalchemy as sa
+from hypothesis import given
+from hypothesis import strategies as st
+
+from app.db import make_engine
+from app.security import SUBMIT_TOKEN_PREFIX, new_assignment_id
+from app.services import scheduling
+from app.services.scheduling import WorkerTx
+from support import insert_blank_tasks, insert_project_and_workers
+
+NOW = datetime(2026, 6, 1, tzinfo=timezone.utc)
+ID = re.compile(r"[0-9a-f]{32}")
+
+times = st.datetimes(min_value=datetime(2000, 1, 1), max_value=datetime(2400, 1, 1), timezones=st.just(timezone.utc))
+
+
+@given(times, st.integers(min_value=1, max_value=10**12))
+def test_an_assignment_id_sorts_after_every_id_of_an_earlier_millisecond(when, later_ms):
+    first, second = new_assignment_id(when), new_assignment_id(when + timedelta(milliseconds=later_ms))
+    assert ID.fullmatch(first) and ID.fullmatch(second)
+    assert first < second
+
+
+def test_ids_of_the_same_millisecond_differ():
+    ids = {new_assignment_id(NOW) for _ in range(10_000)}
+    assert len(ids) == 10_000
+    assert {i[:12] for i in ids} == {f"{int(NOW.timestamp() * 1000):012x}"}
+
+
+def test_leases_get_ids_in_the_order_they_were_taken_and_prefixed_tokens(database_url):
+    engine = make_engine(database_url)
+    try:
+        with engine.begin() as conn:
+            insert_project_and_workers(conn, kind="pairwise_depth", redundancy=3, n_workers=30, created_at=NOW)
+            insert_blank_tasks(conn, 30, NOW)
+        leases = []
+        for i in range(30):
+            with engine.begin() as conn:
+                at = NOW + timedelta(milliseconds=3 * i)
+                leases.append(scheduling.lease_in(WorkerTx(conn, orm=False), 1, "local", f"w{i}", at))
+        ids = [lease.assignment_id for lease in leases]
+        assert all(ID.fullmatch(i) for i in ids) and ids == sorted(ids)
+        assert all(lease.submit_token.startswith(SUBMIT_TOKEN_PREFIX) for lease in leases)
+        with engine.connect() as conn:
+            stored = conn.exec_driver_sql("SELECT id FROM assignments ORDER BY id").scalars().all()
+        assert stored == ids
+    finally:
+        engine.dispose()
+
+
+def test_the_migration_drops_the_submit_token_index_and_back(empty_database_url):
+    from alembic import command
+    from alembic.autogenerate import compare_metadata
+    from alembic.migration import MigrationContext
+
+    from app.migrate import alembic_config
+    from app.models import Base
+
+    cfg = alembic_config(empty_database_url)
+    command.upgrade(cfg, "head")
+    engine = make_engine(empty_database_url)
+
+    def indexes() -> set[str]:
+        return {ix["name"] for ix in sa.inspect(engine).get_indexes("assignments")}
+
+    try:
+        assert "ix_assignments_submit_token_hash" not in indexes()
+        with engine.connect() as conn:
+            diffs = compare_metadata(MigrationContext.configure(conn), Base.metadata)
+        assert [d for d in diffs if "assignments" in repr(d)] == []
+        command.downgrade(cfg, "0004")
+        assert "ix_assignments_submit_token_hash" in indexes()
+        command.upgrade(cfg, "head")
+        assert "ix_assignments_submit_token_hash" not in indexes()
+    finally:
+        engine.dispose()
