@@ -110,8 +110,19 @@ def peak_rss_bytes() -> int:
 
 
 # --------------------------------------------------------------------------- parent side --------
-def run_one(python: Path | str, impl: str, method: str, spec: str, timeout: float) -> dict | None:
+def back_memory(n_bytes: int) -> None:
+    """Write `n_bytes` in a throw-away process, so that the next run's allocations find memory the
+    host already backs. On this project's VMs (Firecracker) a guest page written for the first time
+    since boot costs the host a fault: measured 2–4 ms per MB, against 0.2 ms per MB for a page
+    freed by an earlier process, which made a fresh process's fit at 10^7 votes 2–4× slower and made
+    it depend on what ran before (docs/benchmarks.md, "Memory the VM has not backed yet")."""
+    if n_bytes > 0:
+        subprocess.run([sys.executable, "-c", f"import numpy; numpy.ones({n_bytes // 8})"], check=True)
+
+
+def run_one(python: Path | str, impl: str, method: str, spec: str, timeout: float, back: int = 0) -> dict | None:
     cmd = [str(python), str(Path(__file__).resolve()), "--child", impl, method, spec]
+    back_memory(back)
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
     except subprocess.TimeoutExpired:
@@ -231,6 +242,8 @@ def main(argv=None) -> int:
     parser.add_argument("--no-crowdkit", action="store_true", help="our models only")
     parser.add_argument("--methods", default=",".join(METHODS))
     parser.add_argument("--timeout", type=float, default=1800, help="seconds per run")
+    parser.add_argument("--back-memory", type=float, default=4.0, metavar="GB",
+                        help="before each run, write this much memory in a throw-away process (0: don't)")
     parser.add_argument("--setup-crowdkit", action="store_true", help="create bench/.venv-crowdkit and exit")
     parser.add_argument("--iterations", type=parse_iteration_specs, metavar="VOTES:WORKERS,...",
                         help="time one EM iteration on each crowd instead (ours only, in this process)")
@@ -272,8 +285,10 @@ def main(argv=None) -> int:
         for label, spec in datasets:
             for method in methods:
                 # --tiny runs in this process: its peak memory is the whole script's.
-                ours = child("ours", method, spec) if args.tiny else run_one(sys.executable, "ours", method, spec, args.timeout)
-                ck = run_one(CK_PYTHON, "crowdkit", method, spec, args.timeout) if use_ck and method != "online" else None
+                back = int(args.back_memory * 2**30)
+                ours = child("ours", method, spec) if args.tiny else run_one(sys.executable, "ours", method, spec,
+                                                                                args.timeout, back)
+                ck = run_one(CK_PYTHON, "crowdkit", method, spec, args.timeout, back) if use_ck and method != "online" else None
                 results.append({"data": label, "method": method, "ours": ours, "crowdkit": ck})
                 print(fmt_row((label, method, *_cells(ours), *_cells(ck), _speedup(ours, ck)), widths), flush=True)
     errors = [r for r in results if "error" in (r["ours"] or {})]

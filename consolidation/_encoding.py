@@ -26,7 +26,7 @@ def encode_ids(values: Sequence[Any] | np.ndarray, name: str = "ids") -> tuple[n
             # Ids that are already codes (0..n-1, all present) are returned as a read-only view:
             # no copy of what can be the largest array of the fit.
             shifted = arr.view() if low == 0 and arr.dtype == np.intp else np.subtract(arr, low, dtype=np.intp)
-            present = np.bincount(shifted, minlength=high - low + 1) > 0
+            present = bincount(shifted, minlength=high - low + 1) > 0
             uniques = np.flatnonzero(present).astype(arr.dtype) + low
             if len(uniques) == len(present):
                 shifted.flags.writeable = False
@@ -37,6 +37,25 @@ def encode_ids(values: Sequence[Any] | np.ndarray, name: str = "ids") -> tuple[n
         uniques, codes = np.unique(arr, return_inverse=True)
         return uniques, codes.astype(np.intp, copy=False).reshape(-1)
     return _encode_objects(arr)
+
+
+def bincount(codes: np.ndarray, minlength: int = 0, chunk: int = 1 << 18) -> np.ndarray:
+    """`np.bincount(codes, minlength)`, the same counts and dtype, without the copy of `codes` that
+    np.bincount makes of anything but a writeable, contiguous intp array (int32 codes; the read-only
+    codes `encode_ids` returns): counted in chunks, so the temporaries do not grow with the votes."""
+    codes = np.asarray(codes)
+    whole = codes.dtype == np.intp and codes.flags.writeable and codes.flags.c_contiguous
+    if whole or len(codes) <= chunk or codes.dtype.kind not in "iu":
+        return np.bincount(codes, minlength=minlength)
+    out = np.bincount(codes[:chunk], minlength=minlength)
+    for start in range(chunk, len(codes), chunk):
+        part = np.bincount(codes[start : start + chunk], minlength=len(out))
+        if len(part) > len(out):
+            part[: len(out)] += out
+            out = part
+        else:
+            out += part
+    return out
 
 
 def _as_1d(values: Sequence[Any] | np.ndarray, name: str) -> np.ndarray:

@@ -8,7 +8,7 @@ from typing import Any, Iterator, Mapping
 import numpy as np
 from scipy import sparse
 
-from consolidation._encoding import Votes, encode_ids, encode_votes
+from consolidation._encoding import Votes, bincount, encode_ids, encode_votes
 
 
 # Rows per E-step block: a block's (K, rows) scores stay in L2 cache (1.3 MB at K = 5, float32),
@@ -48,23 +48,6 @@ def vote_matrix(votes: Votes, dtype=np.float64) -> sparse.csr_matrix:
     del cols  # the matrix has its own indices now (the COO -> CSR path), or shares them
     matrix.sum_duplicates()
     return matrix
-
-
-def bincount(codes: np.ndarray, minlength: int = 0, chunk: int = 1 << 18) -> np.ndarray:
-    """`np.bincount(codes, minlength)`, the same counts and dtype, without its intp copy of codes
-    of a narrower type (int32): counted in chunks, so the temporaries do not grow with the votes."""
-    codes = np.asarray(codes)
-    if codes.dtype == np.intp or len(codes) <= chunk or codes.dtype.kind not in "iu":
-        return np.bincount(codes, minlength=minlength)
-    out = np.bincount(codes[:chunk], minlength=minlength)
-    for start in range(chunk, len(codes), chunk):
-        part = np.bincount(codes[start : start + chunk], minlength=len(out))
-        if len(part) > len(out):
-            part[: len(out)] += out
-            out = part
-        else:
-            out += part
-    return out
 
 
 def _is_sorted(values: np.ndarray, chunk: int = 1 << 20) -> bool:

@@ -3,13 +3,39 @@ from __future__ import annotations
 
 import numpy as np
 
-from consolidation._encoding import encode_votes
+from consolidation._encoding import bincount, encode_votes
+
+
+CHUNK = 1 << 18  # votes a pass: the per-vote temporaries (2 MB) are allocated once and stay in cache
+
+
+def _chunks(n: int):
+    for start in range(0, n, CHUNK):
+        yield start, min(start + CHUNK, n)
 
 
 def vote_counts(t: np.ndarray, y: np.ndarray, n_tasks: int, n_classes: int, weights=None) -> np.ndarray:
-    """`(n_tasks, n_classes)` table of (weighted) votes per task and label."""
-    flat = np.bincount(t * n_classes + y, weights=weights, minlength=n_tasks * n_classes)
-    return flat.reshape(n_tasks, n_classes).astype(float, copy=False)
+    """`(n_tasks, n_classes)` table of (weighted) votes per task and label.
+
+    A chunk of votes at a time: over the whole crowd, the flat key of every vote, bincount's integer
+    table and its float copy were 24 bytes a vote of fresh memory, which cost more than the counting at
+    10^7 votes (docs/benchmarks.md, "Majority vote")."""
+    flat = np.zeros(n_tasks * n_classes)
+    key = np.empty(min(CHUNK, len(t)), dtype=np.intp)
+    for start, stop in _chunks(len(t)):
+        k = key[:stop - start]
+        np.multiply(t[start:stop], n_classes, out=k)
+        k += y[start:stop]
+        np.add.at(flat, k, 1.0 if weights is None else weights[start:stop])
+    return flat.reshape(n_tasks, n_classes)
+
+
+def agreement_counts(best: np.ndarray, t: np.ndarray, w: np.ndarray, y: np.ndarray, n_workers: int) -> np.ndarray:
+    """Per worker, how many of their votes chose their task's `best` label (a chunk of votes at a time)."""
+    agree = np.zeros(n_workers)
+    for start, stop in _chunks(len(t)):
+        agree += np.bincount(w[start:stop], weights=best[t[start:stop]] == y[start:stop], minlength=n_workers)
+    return agree
 
 
 def break_ties(scores: np.ndarray, tie_break: str, random_state) -> np.ndarray:
@@ -62,10 +88,9 @@ class MajorityVote:
         self.proba_ = counts / np.where(totals > 0, totals, 1.0)
         self.label_index_ = best
         self.labels_ = votes.classes[best]
-        agree = (best[votes.t] == votes.y).astype(float)
         # The sums and counts behind `skills_`: fits on disjoint sets of tasks combine by adding them.
-        self.skill_sum_ = np.bincount(votes.w, agree, votes.n_workers)
-        self.skill_count_ = np.bincount(votes.w, minlength=votes.n_workers)
+        self.skill_sum_ = agreement_counts(best, votes.t, votes.w, votes.y, votes.n_workers)
+        self.skill_count_ = bincount(votes.w, minlength=votes.n_workers)
         self.skills_ = self.skill_sum_ / self.skill_count_
         return self
 

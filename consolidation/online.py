@@ -6,7 +6,8 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from consolidation._encoding import Votes, _as_1d, encode_ids
-from consolidation.dawid_skene import SpilledTaskVoteMatrix, TaskVoteMatrix, bincount, normalise_log
+from consolidation._encoding import bincount
+from consolidation.dawid_skene import SpilledTaskVoteMatrix, TaskVoteMatrix, normalise_log
 
 
 class OnlineMulticlass:

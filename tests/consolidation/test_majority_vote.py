@@ -1,3 +1,5 @@
+from contextlib import contextmanager
+
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
@@ -89,3 +91,39 @@ def test_skills_are_the_sums_over_the_counts_so_disjoint_fits_add_up():
         sums[index] += half.skill_sum_
         counts[index] += half.skill_count_
     np.testing.assert_allclose(sums / counts, whole.skills_, rtol=1e-12)
+
+
+votes = st.integers(1, 60).flatmap(lambda n: st.tuples(
+    st.lists(st.integers(0, 9), min_size=n, max_size=n),    # task
+    st.lists(st.integers(0, 4), min_size=n, max_size=n),    # worker
+    st.lists(st.integers(0, 2), min_size=n, max_size=n),    # label
+    st.lists(st.floats(0.0, 3.0), min_size=n, max_size=n),  # weight
+))
+
+
+@settings(max_examples=60, deadline=None)
+@given(votes, st.booleans())
+def test_counts_and_agreement_a_chunk_at_a_time_equal_the_whole_crowd_at_once(crowd, weighted):
+    """The fit counts the votes in chunks (no whole-crowd temporaries): whatever the chunks, the
+    counts, labels and skills are those of one pass over every vote."""
+    from consolidation import majority_vote
+
+    t, w, y, weights = (np.array(v) for v in crowd)
+    weights = weights if weighted else None
+    expected_counts = np.zeros((10, 3))
+    np.add.at(expected_counts, (t, y), 1.0 if weights is None else weights)
+    with _chunk_size(majority_vote, 7):
+        counts = majority_vote.vote_counts(t, y, 10, 3, weights)
+        best = counts.argmax(axis=1)
+        agree = majority_vote.agreement_counts(best, t, w, y, 5)
+    np.testing.assert_allclose(counts, expected_counts, rtol=1e-12, atol=1e-12)
+    assert agree.tolist() == np.bincount(w, weights=best[t] == y, minlength=5).tolist()
+
+
+@contextmanager
+def _chunk_size(module, size):
+    saved, module.CHUNK = module.CHUNK, size
+    try:
+        yield
+    finally:
+        module.CHUNK = saved

@@ -163,11 +163,33 @@ def test_partial_fits_keep_int32_codes_and_count_every_vote():
     assert model.worker_record(w[0])["n_votes"] == int(np.count_nonzero(w == w[0]))
 
 
-@given(st.lists(st.integers(0, 50), max_size=300), st.integers(0, 60), st.sampled_from([np.int32, np.int64, np.uint16]))
-def test_chunked_bincount_equals_numpy_bincount(values, minlength, dtype):
-    from consolidation.dawid_skene import bincount
+@given(st.lists(st.integers(0, 50), max_size=300), st.integers(0, 60), st.sampled_from([np.int32, np.int64, np.uint16]),
+       st.booleans())
+def test_chunked_bincount_equals_numpy_bincount(values, minlength, dtype, read_only):
+    from consolidation._encoding import bincount
 
     codes = np.array(values, dtype=dtype)
+    codes.flags.writeable = not read_only
     expected = np.bincount(codes, minlength=minlength)
     got = bincount(codes, minlength=minlength, chunk=7)
     assert got.dtype == expected.dtype and got.tolist() == expected.tolist()
+
+
+
+def test_counting_the_read_only_codes_of_an_encoding_copies_nothing():
+    """np.bincount copies any input that is not a writeable intp array, and `encode_ids` hands back
+    integer ids that are already codes as a read-only view: 8 bytes a vote of fresh memory per count."""
+    import tracemalloc
+
+    from consolidation._encoding import bincount, encode_ids
+
+    _, codes = encode_ids(np.arange(1_000_000) % 1_000)
+    assert not codes.flags.writeable
+    tracemalloc.start()
+    try:
+        counts = bincount(codes, minlength=1_000)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert counts.tolist() == [1_000] * 1_000
+    assert peak < codes.nbytes / 2, peak  # a copy of one chunk of 2^18 codes (2 MB) at a time, not of 8 MB
