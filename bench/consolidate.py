@@ -113,9 +113,10 @@ def peak_rss_bytes() -> int:
 def back_memory(n_bytes: int) -> None:
     """Write `n_bytes` in a throw-away process, so that the next run's allocations find memory the
     host already backs. On this project's VMs (Firecracker) a guest page written for the first time
-    since boot costs the host a fault: measured 2–4 ms per MB, against 0.2 ms per MB for a page
-    freed by an earlier process, which made a fresh process's fit at 10^7 votes 2–4× slower and made
-    it depend on what ran before (docs/benchmarks.md, "Memory the VM has not backed yet")."""
+    since boot costs the host a fault: measured 0.6–4.9 ms per MB, against 0.2 ms per MB for a page
+    an earlier process used and freed, which made a fresh process's MajorityVote fit at 10^7 votes up
+    to 5× slower and every fit depend on what ran before (docs/benchmarks.md, "Memory the VM has not
+    backed yet")."""
     if n_bytes > 0:
         subprocess.run([sys.executable, "-c", f"import numpy; numpy.ones({n_bytes // 8})"], check=True)
 
@@ -288,7 +289,8 @@ def main(argv=None) -> int:
                 back = int(args.back_memory * 2**30)
                 ours = child("ours", method, spec) if args.tiny else run_one(sys.executable, "ours", method, spec,
                                                                                 args.timeout, back)
-                ck = run_one(CK_PYTHON, "crowdkit", method, spec, args.timeout, back) if use_ck and method != "online" else None
+                ck = (run_one(CK_PYTHON, "crowdkit", method, spec, args.timeout, back)
+                      if use_ck and method != "online" else None)
                 results.append({"data": label, "method": method, "ours": ours, "crowdkit": ck})
                 print(fmt_row((label, method, *_cells(ours), *_cells(ck), _speedup(ours, ck)), widths), flush=True)
     errors = [r for r in results if "error" in (r["ours"] or {})]

@@ -19,7 +19,7 @@ def vote_counts(t: np.ndarray, y: np.ndarray, n_tasks: int, n_classes: int, weig
 
     A chunk of votes at a time: over the whole crowd, the flat key of every vote, bincount's integer
     table and its float copy were 24 bytes a vote of fresh memory, which cost more than the counting at
-    10^7 votes (docs/benchmarks.md, "Majority vote")."""
+    10^7 votes (docs/benchmarks.md, "Memory the VM has not backed yet")."""
     flat = np.zeros(n_tasks * n_classes)
     key = np.empty(min(CHUNK, len(t)), dtype=np.intp)
     for start, stop in _chunks(len(t)):

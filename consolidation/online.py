@@ -5,8 +5,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from consolidation._encoding import Votes, _as_1d, encode_ids
-from consolidation._encoding import bincount
+from consolidation._encoding import Votes, _as_1d, bincount, encode_ids
 from consolidation.dawid_skene import SpilledTaskVoteMatrix, TaskVoteMatrix, normalise_log
 
 

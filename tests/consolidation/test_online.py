@@ -175,8 +175,7 @@ def test_chunked_bincount_equals_numpy_bincount(values, minlength, dtype, read_o
     assert got.dtype == expected.dtype and got.tolist() == expected.tolist()
 
 
-
-def test_counting_the_read_only_codes_of_an_encoding_copies_nothing():
+def test_counting_the_read_only_codes_of_an_encoding_copies_a_chunk_at_most():
     """np.bincount copies any input that is not a writeable intp array, and `encode_ids` hands back
     integer ids that are already codes as a read-only view: 8 bytes a vote of fresh memory per count."""
     import tracemalloc
