@@ -113,3 +113,35 @@ def insert_blank_tasks(conn, n_tasks: int, created_at) -> None:
     conn.execute(insert(Task), [dict(id=t + 1, project_id=1, external_id=f"t{t}", status="open", required_answers=5,
                                      answers_count=0, is_gold=False, created_at=created_at, payload={})
                                 for t in range(n_tasks)])
+
+
+def assignments_indexes_down_and_up(url: str, down_to: str) -> tuple[dict, dict, dict]:
+    """Migrate an empty database to head, down to `down_to` and up again: the `assignments` indexes
+    ({name: columns}) at each step. Also checks that at head the migrated table matches the models."""
+    import sqlalchemy as sa
+    from alembic import command
+    from alembic.autogenerate import compare_metadata
+    from alembic.migration import MigrationContext
+
+    from app.db import make_engine
+    from app.migrate import alembic_config
+    from app.models import Base
+
+    cfg = alembic_config(url)
+    command.upgrade(cfg, "head")
+    engine = make_engine(url)
+
+    def indexes() -> dict[str, list[str]]:
+        return {ix["name"]: ix["column_names"] for ix in sa.inspect(engine).get_indexes("assignments")}
+
+    try:
+        head = indexes()
+        with engine.connect() as conn:
+            diffs = compare_metadata(MigrationContext.configure(conn), Base.metadata)
+        assert [d for d in diffs if "assignments" in repr(d)] == []
+        command.downgrade(cfg, down_to)
+        down = indexes()
+        command.upgrade(cfg, "head")
+        return head, down, indexes()
+    finally:
+        engine.dispose()

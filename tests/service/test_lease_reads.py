@@ -3,14 +3,13 @@ from __future__ import annotations
 
 from datetime import datetime, timedelta, timezone
 
-import sqlalchemy as sa
 from sqlalchemy import insert
 
 from app.db import make_engine
 from app.models import Assignment
 from app.services import scheduling
 from app.services.scheduling import _SQL, WorkerTx
-from support import insert_blank_tasks, insert_project_and_workers, insert_votes
+from support import assignments_indexes_down_and_up, insert_blank_tasks, insert_project_and_workers, insert_votes
 
 NOW = datetime(2026, 6, 1, tzinfo=timezone.utc)
 HISTORY = 3_000  # tasks worker 1 has answered in the project
@@ -62,30 +61,9 @@ def test_the_held_lease_read_goes_straight_to_the_workers_leased_rows(database_u
 
 
 def test_the_migration_replaces_the_worker_index_and_back(empty_database_url):
-    from alembic import command
-    from alembic.autogenerate import compare_metadata
-    from alembic.migration import MigrationContext
-
-    from app.migrate import alembic_config
-    from app.models import Base
-
-    cfg = alembic_config(empty_database_url)
-    command.upgrade(cfg, "head")
-    engine = make_engine(empty_database_url)
-
-    def indexes() -> dict[str, list[str]]:
-        return {ix["name"]: ix["column_names"] for ix in sa.inspect(engine).get_indexes("assignments")}
-
-    try:
-        assert indexes()["ix_assignments_worker_status"] == ["worker_id", "project_id", "status", "leased_at"]
-        assert "ix_assignments_worker" not in indexes()
-        with engine.connect() as conn:  # the models and the migrated schema agree on this table
-            diffs = compare_metadata(MigrationContext.configure(conn), Base.metadata)
-        assert [d for d in diffs if "assignments" in repr(d)] == []
-        command.downgrade(cfg, "0003")
-        assert indexes()["ix_assignments_worker"] == ["worker_id", "project_id"]
-        assert "ix_assignments_worker_status" not in indexes()
-        command.upgrade(cfg, "head")
-        assert "ix_assignments_worker_status" in indexes()
-    finally:
-        engine.dispose()
+    head, down, again = assignments_indexes_down_and_up(empty_database_url, "0003")
+    assert head["ix_assignments_worker_status"] == ["worker_id", "project_id", "status", "leased_at"]
+    assert "ix_assignments_worker" not in head
+    assert down["ix_assignments_worker"] == ["worker_id", "project_id"]
+    assert "ix_assignments_worker_status" not in down
+    assert again == head

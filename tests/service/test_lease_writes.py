@@ -4,7 +4,6 @@ from __future__ import annotations
 import re
 from datetime import datetime, timedelta, timezone
 
-import sqlalchemy as sa
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -12,7 +11,7 @@ from app.db import make_engine
 from app.security import SUBMIT_TOKEN_PREFIX, new_assignment_id
 from app.services import scheduling
 from app.services.scheduling import WorkerTx
-from support import insert_blank_tasks, insert_project_and_workers
+from support import assignments_indexes_down_and_up, insert_blank_tasks, insert_project_and_workers
 
 NOW = datetime(2026, 6, 1, tzinfo=timezone.utc)
 ID = re.compile(r"[0-9a-f]{32}")
@@ -55,28 +54,7 @@ def test_leases_get_ids_in_the_order_they_were_taken_and_prefixed_tokens(databas
 
 
 def test_the_migration_drops_the_submit_token_index_and_back(empty_database_url):
-    from alembic import command
-    from alembic.autogenerate import compare_metadata
-    from alembic.migration import MigrationContext
-
-    from app.migrate import alembic_config
-    from app.models import Base
-
-    cfg = alembic_config(empty_database_url)
-    command.upgrade(cfg, "head")
-    engine = make_engine(empty_database_url)
-
-    def indexes() -> set[str]:
-        return {ix["name"] for ix in sa.inspect(engine).get_indexes("assignments")}
-
-    try:
-        assert "ix_assignments_submit_token_hash" not in indexes()
-        with engine.connect() as conn:
-            diffs = compare_metadata(MigrationContext.configure(conn), Base.metadata)
-        assert [d for d in diffs if "assignments" in repr(d)] == []
-        command.downgrade(cfg, "0004")
-        assert "ix_assignments_submit_token_hash" in indexes()
-        command.upgrade(cfg, "head")
-        assert "ix_assignments_submit_token_hash" not in indexes()
-    finally:
-        engine.dispose()
+    head, down, again = assignments_indexes_down_and_up(empty_database_url, "0004")
+    assert "ix_assignments_submit_token_hash" not in head
+    assert down["ix_assignments_submit_token_hash"] == ["submit_token_hash"]
+    assert again == head
