@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from consolidation._encoding import bincount, encode_votes
+from consolidation._encoding import encode_votes
 
 
 CHUNK = 1 << 18  # votes a pass: the per-vote temporaries (2 MB) are allocated once and stay in cache
@@ -30,12 +30,21 @@ def vote_counts(t: np.ndarray, y: np.ndarray, n_tasks: int, n_classes: int, weig
     return flat.reshape(n_tasks, n_classes)
 
 
-def agreement_counts(best: np.ndarray, t: np.ndarray, w: np.ndarray, y: np.ndarray, n_workers: int) -> np.ndarray:
-    """Per worker, how many of their votes chose their task's `best` label (a chunk of votes at a time)."""
-    agree = np.zeros(n_workers)
+def agreement_counts(best: np.ndarray, t: np.ndarray, w: np.ndarray, y: np.ndarray,
+                     n_workers: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per worker, `(votes that chose their task's best label, votes)`: one integer count of
+    `2 * worker + agreed` a chunk of votes at a time (no float weights, no second pass for the votes)."""
+    both = np.zeros(2 * n_workers, dtype=np.intp)
+    n = min(CHUNK, len(t))
+    agreed, key = np.empty(n, dtype=bool), np.empty(n, dtype=np.intp)
     for start, stop in _chunks(len(t)):
-        agree += np.bincount(w[start:stop], weights=best[t[start:stop]] == y[start:stop], minlength=n_workers)
-    return agree
+        a, k = agreed[: stop - start], key[: stop - start]
+        np.equal(best[t[start:stop]], y[start:stop], out=a)
+        np.multiply(w[start:stop], 2, out=k)
+        k += a
+        both += np.bincount(k, minlength=2 * n_workers)
+    agree = both[1::2]
+    return agree.astype(float), both[0::2] + agree
 
 
 def break_ties(scores: np.ndarray, tie_break: str, random_state) -> np.ndarray:
@@ -80,7 +89,9 @@ class MajorityVote:
                 raise ValueError(f"weights must have one value per vote ({len(votes.t)}), got {weights.shape}")
         counts = vote_counts(votes.t, votes.y, votes.n_tasks, votes.n_classes, weights)
         best = break_ties(counts, self.tie_break, self.random_state)
-        totals = counts.sum(axis=1, keepdims=True)
+        # A product with ones rather than `sum(axis=1)`: numpy's reduction over a short axis costs
+        # 8x more (5.4 against 0.7 ms at 200,000 tasks by 5 classes).
+        totals = (counts @ np.ones(votes.n_classes))[:, None]
         self.tasks_ = votes.tasks
         self.workers_ = votes.workers
         self.classes_ = votes.classes
@@ -89,8 +100,7 @@ class MajorityVote:
         self.label_index_ = best
         self.labels_ = votes.classes[best]
         # The sums and counts behind `skills_`: fits on disjoint sets of tasks combine by adding them.
-        self.skill_sum_ = agreement_counts(best, votes.t, votes.w, votes.y, votes.n_workers)
-        self.skill_count_ = bincount(votes.w, minlength=votes.n_workers)
+        self.skill_sum_, self.skill_count_ = agreement_counts(best, votes.t, votes.w, votes.y, votes.n_workers)
         self.skills_ = self.skill_sum_ / self.skill_count_
         return self
 

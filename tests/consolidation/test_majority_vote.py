@@ -115,9 +115,10 @@ def test_counts_and_agreement_a_chunk_at_a_time_equal_the_whole_crowd_at_once(cr
     with _chunk_size(majority_vote, 7):
         counts = majority_vote.vote_counts(t, y, 10, 3, weights)
         best = counts.argmax(axis=1)
-        agree = majority_vote.agreement_counts(best, t, w, y, 5)
+        agree, cast = majority_vote.agreement_counts(best, t, w, y, 5)
     np.testing.assert_allclose(counts, expected_counts, rtol=1e-12, atol=1e-12)
     assert agree.tolist() == np.bincount(w, weights=best[t] == y, minlength=5).tolist()
+    assert cast.tolist() == np.bincount(w, minlength=5).tolist()
 
 
 @contextmanager
