@@ -35,6 +35,7 @@ from sqlalchemy import Engine
 
 from app.db import WAIT_FOR_WRITE_LOCK, WalCheckpointer, WriteLockBusy, is_sqlite
 from app.services.errors import Conflict, ServiceError
+from app.services import scheduling
 from app.services.scheduling import RetryLater, WorkerTx
 
 POSTGRES_THREADS = 4
@@ -241,8 +242,11 @@ class WorkerDispatcher:
                 with conn.begin():
                     tx = WorkerTx(conn)
                     try:
-                        for item in batch:
-                            self._run_one(tx, item)
+                        if tx.postgres and sum(item.operation in _LEASING for item in batch) > 1:
+                            self._run_leasing_batch(tx, batch)
+                        else:
+                            for item in batch:
+                                self._run_one(tx, item)
                     finally:
                         tx.close()
         except Exception as exc:  # an operation failed inside the batch, or BEGIN / COMMIT failed
@@ -268,9 +272,37 @@ class WorkerDispatcher:
             raw.execute("PRAGMA wal_autocheckpoint=1000")  # SQLite's default, for the pool's other users
         self._checkpointer.request()
 
-    def _run_one(self, tx: WorkerTx, item: _Call) -> None:
+    def _run_leasing_batch(self, tx: WorkerTx, batch: list[_Call]) -> None:
+        """PostgreSQL: the batch's answers and other work first, one at a time, then all its leases at once
+        (`scheduling.lease_many`: a few statements for the whole batch instead of three a lease); the leases
+        it could not place run one at a time, as without it. Any order of a batch's calls is one their
+        callers could have seen, since they were all in flight together."""
+        leasing: list[tuple[_Call, scheduling.LeaseRequest, scheduling.SubmitResult | None]] = []
+        for item in batch:
+            if item.operation is scheduling.lease_in and len(item.args) == 4:
+                leasing.append((item, scheduling.LeaseRequest(*item.args), None))
+            elif item.operation is scheduling.answer_and_lease_next:
+                self._run_one(tx, item, scheduling.answer_and_advance)
+                if not item.failed and item.outcome is not _RETRY:
+                    result = item.outcome
+                    leasing.append((item, scheduling.next_request(result, item.args[5]), result))
+            else:
+                self._run_one(tx, item)
+        placed = scheduling.lease_many(tx, [request for _, request, _ in leasing])
+        for (item, request, answered), lease in zip(leasing, placed):
+            if answered is None:
+                if lease is scheduling.LEASE_ALONE:
+                    self._run_one(tx, item)
+                else:
+                    item.outcome, item.failed = lease, False
+            else:
+                following = (scheduling.lease_after_answer(tx, answered, request.now)
+                             if lease is scheduling.LEASE_ALONE else scheduling.next_lease(lease))
+                item.outcome, item.failed = (answered, following), False
+
+    def _run_one(self, tx: WorkerTx, item: _Call, operation: Callable[..., Any] | None = None) -> None:
         try:
-            item.outcome, item.failed = item.operation(tx, *item.args), False
+            item.outcome, item.failed = (operation or item.operation)(tx, *item.args), False
         except ServiceError as exc:
             item.outcome, item.failed = exc, True
         except RetryLater:
@@ -297,6 +329,7 @@ class WorkerDispatcher:
 
 _RETRY = object()
 _DONE, _BUSY, _THREAD = object(), object(), object()
+_LEASING = (scheduling.lease_in, scheduling.answer_and_lease_next)  # what `_run_leasing_batch` batches
 
 
 def _resolve(calls: list[_Call]) -> None:

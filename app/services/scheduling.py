@@ -143,6 +143,38 @@ _SQL = {
         "{json:answer}, :csid, :started, :now, :active_ms, :flagged_fast)), "
         "submitted AS (UPDATE assignments SET status = 'submitted', submitted_at = :now WHERE id = :aid) "
         "UPDATE tasks SET answers_count = :count, status = :status, required_answers = :required WHERE id = :tid"),
+    # PostgreSQL, `lease_many`: each request's project, worker and whether it holds a lease, in one statement.
+    "many_project_worker_held": (
+        "SELECT p.kind, p.lease_seconds, p.status, p.config, w.id, w.blocked, h.id FROM unnest("
+        "CAST(:pids AS BIGINT[]), CAST(:sources AS TEXT[]), CAST(:eids AS TEXT[]), CAST(:nows AS TIMESTAMP[])) "
+        "WITH ORDINALITY AS q(pid, source, eid, now, i) "
+        "LEFT JOIN projects p ON p.id = q.pid "
+        "LEFT JOIN workers w ON w.source = q.source AND w.external_id = q.eid "
+        "LEFT JOIN LATERAL (SELECT a.id FROM assignments a WHERE a.project_id = p.id AND a.worker_id = w.id "
+        "AND a.status = 'leased' AND a.expires_at > q.now LIMIT 1) h ON TRUE ORDER BY q.i"),
+    # The lease order's first tasks with a free slot, not locked: how many slots are used and which of
+    # the batch's workers already hold or did each one.
+    "many_candidates": (
+        "SELECT t.id, t.required_answers, CAST(t.payload AS TEXT), t.external_id, t.answers_count + "
+        "(SELECT count(*) FROM assignments l WHERE l.task_id = t.id AND l.status = 'leased' AND l.expires_at > :now), "
+        "ARRAY(SELECT m.worker_id FROM assignments m WHERE m.task_id = t.id AND m.worker_id = ANY(CAST(:wids AS BIGINT[]))) "
+        "FROM tasks t WHERE t.project_id = :pid AND t.status = 'open' AND t.answers_count + "
+        "(SELECT count(*) FROM assignments l WHERE l.task_id = t.id AND l.status = 'leased' AND l.expires_at > :now) "
+        "< t.required_answers ORDER BY t.answers_count DESC, t.id LIMIT :limit"),
+    "lock_tasks": "SELECT id FROM tasks WHERE id = ANY(CAST(:ids AS BIGINT[])) FOR UPDATE SKIP LOCKED",
+    # Every lease of the batch in one insert. The slot count is read after the task rows were locked (a
+    # statement of its own, so a fresh snapshot), plus `k`, the leases of that task earlier in this insert,
+    # which its own snapshot does not show.
+    "insert_assignments_if_room": (
+        "INSERT INTO assignments (id, project_id, task_id, worker_id, status, submit_token_hash, leased_at, "
+        "expires_at) SELECT v.aid, v.pid, v.tid, v.wid, 'leased', v.token_hash, v.now, v.expires FROM unnest("
+        "CAST(:aids AS TEXT[]), CAST(:pids AS BIGINT[]), CAST(:tids AS BIGINT[]), CAST(:wids AS BIGINT[]), "
+        "CAST(:token_hashes AS TEXT[]), CAST(:nows AS TIMESTAMP[]), CAST(:expires AS TIMESTAMP[]), "
+        "CAST(:ks AS INTEGER[]), CAST(:required AS INTEGER[])) "
+        "AS v(aid, pid, tid, wid, token_hash, now, expires, k, required) "
+        "WHERE (SELECT count(*) FROM assignments a WHERE a.task_id = v.tid AND (a.status IN ('submitted', 'approved') "
+        "OR (a.status = 'leased' AND a.expires_at > v.now))) + v.k < v.required "
+        "ON CONFLICT (task_id, worker_id) DO NOTHING RETURNING id"),
 }
 
 
@@ -340,6 +372,95 @@ def lease_in(tx: WorkerTx, project_id: int, source: str, external_id: str, now: 
         raise RetryLater()
 
 
+@dataclass(frozen=True)
+class LeaseRequest:
+    """One worker asking for their next task of a project, as `lease_in` takes it."""
+    project_id: int
+    source: str
+    external_id: str
+    now: datetime
+
+
+LEASE_ALONE = object()  # `lease_many` did not place this request: lease it with `lease_in`
+SPARE_CANDIDATES = 8  # tasks read beyond one per request, for workers who did the first ones
+
+
+def lease_many(tx: WorkerTx, requests: list[LeaseRequest]) -> list[Lease | object]:
+    """PostgreSQL: the next lease of each request with a fixed number of statements (one read of every
+    project and worker, then per project one read of the lease order, one lock of the tasks chosen and one
+    insert), where `lease_in` takes three statements a request. The tasks are chosen in the requests'
+    order as `lease_in` one after the other would: the first task of the lease order with a free slot
+    that the worker has not had. Anything but that common case comes back as LEASE_ALONE (a worker seen
+    for the first time, one who holds a lease or is blocked, a project that is not active or mixes in gold,
+    a task locked by another transaction or filled meanwhile), for the caller to run through `lease_in`,
+    which has the rules for all of them."""
+    out: list[Lease | object] = [LEASE_ALONE] * len(requests)
+    if not tx.postgres or not requests:
+        return out
+    when = tx.dialect.when
+    rows = tx.run("many_project_worker_held", {
+        "pids": [r.project_id for r in requests], "sources": [r.source for r in requests],
+        "eids": [r.external_id for r in requests], "nows": [when(r.now) for r in requests]}).fetchall()
+    by_project: dict[int, list[tuple[int, str, int, int]]] = {}  # project -> (request index, kind, lease s, worker)
+    seen_workers: set[tuple[int, int]] = set()
+    for i, (request, row) in enumerate(zip(requests, rows)):
+        kind, lease_seconds, status, config, worker_id, blocked, held = row
+        if (kind is None or worker_id is None or blocked or held is not None or status != "active"
+                or not request.external_id or len(request.external_id) > 200
+                or float((tx.dialect.read_json(config) or {}).get("gold_rate", 0) or 0) > 0
+                or (request.project_id, worker_id) in seen_workers):  # the same worker twice: the second resumes
+            continue
+        seen_workers.add((request.project_id, worker_id))
+        by_project.setdefault(request.project_id, []).append((i, kind, lease_seconds, worker_id))
+    for project_id, wanted in by_project.items():
+        _place_leases(tx, project_id, wanted, requests, out)
+    return out
+
+
+def _place_leases(tx: WorkerTx, project_id: int, wanted: list[tuple[int, str, int, int]],
+                  requests: list[LeaseRequest], out: list) -> None:
+    when = tx.dialect.when
+    earliest = min(requests[i].now for i, *_ in wanted)  # the most leases still active: the fewest free slots
+    candidates = tx.run("many_candidates", {
+        "pid": project_id, "now": when(earliest), "wids": [w for *_, w in wanted],
+        "limit": len(wanted) + SPARE_CANDIDATES}).fetchall()
+    taken: dict[int, int] = {}  # task -> leases placed on it in this batch
+    chosen = []  # (request index, kind, lease seconds, worker, candidate row)
+    for i, kind, lease_seconds, worker_id in wanted:
+        for row in candidates:
+            task_id, required, _, _, used, had = row
+            if used + taken.get(task_id, 0) < required and worker_id not in had:
+                chosen.append((i, kind, lease_seconds, worker_id, row, taken.get(task_id, 0)))
+                taken[task_id] = taken.get(task_id, 0) + 1
+                break
+    if not chosen:
+        return
+    locked = {row[0] for row in tx.run("lock_tasks", {"ids": sorted(taken)}).fetchall()}
+    chosen = [c for c in chosen if c[4][0] in locked]  # another transaction holds the rest: lease_in waits for it
+    if not chosen:
+        return
+    tokens = [new_submit_token() for _ in chosen]
+    leases = []
+    for (i, kind, lease_seconds, worker_id, row, k), token in zip(chosen, tokens):
+        now = requests[i].now
+        task_id, _, payload_json, task_external_id, _, _ = row
+        leases.append((i, k, Lease(new_assignment_id(now), token, now + timedelta(seconds=lease_seconds), task_id,
+                                   kind, payload_json, project_id, task_external_id), worker_id, row[1]))
+    stored = {r[0] for r in tx.run("insert_assignments_if_room", {
+        "aids": [lease.assignment_id for _, _, lease, _, _ in leases],
+        "pids": [project_id] * len(leases),
+        "tids": [lease.task_id for _, _, lease, _, _ in leases],
+        "wids": [w for *_, w, _ in leases],
+        "token_hashes": [hash_token(lease.submit_token) for _, _, lease, _, _ in leases],
+        "nows": [when(requests[i].now) for i, *_ in leases],
+        "expires": [when(lease.expires_at) for _, _, lease, _, _ in leases],
+        "ks": [k for _, k, *_ in leases],
+        "required": [required for *_, required in leases]}).fetchall()}
+    for i, _, lease, _, _ in leases:
+        if lease.assignment_id in stored:
+            out[i] = lease
+
+
 def in_session(session: Session, operation, *args):
     """`operation(tx, *args)` in the session's own transaction, with the dispatcher's rules: committed
     also when it raises a ServiceError (what it wrote before is kept), run again a few ms later while it
@@ -499,13 +620,27 @@ def answer_and_lease_next(tx: WorkerTx, assignment_id: str, submit_token: str, a
     of the answer (403, 409, 422) is raised as without the lease, and no lease is taken."""
     result = answer_and_advance(tx, assignment_id, submit_token, answer, client_submission_id, active_ms, now,
                                 min_seconds_on_task)
-    source, external_id = result.worker
+    return result, lease_after_answer(tx, result, now)
+
+
+def next_request(result: SubmitResult, now: datetime) -> LeaseRequest:
+    """The lease an answer that asked for the worker's next task wants."""
+    return LeaseRequest(result.project_id, *result.worker, now)
+
+
+def lease_after_answer(tx: WorkerTx, result: SubmitResult, now: datetime) -> NextLease:
+    """The lease part of `answer_and_lease_next`, after its answer."""
+    request = next_request(result, now)
     try:
-        lease = lease_in(tx, result.project_id, source, external_id, now)
+        lease = lease_in(tx, request.project_id, request.source, request.external_id, now)
     except (RetryLater, ServiceError):
         # Not raised: a RetryLater would run the answer again, and the answer is already written.
-        return result, NextLease("retry")
-    return result, NextLease("leased", lease) if lease is not None else NextLease("nothing_left")
+        return NextLease("retry")
+    return next_lease(lease)
+
+
+def next_lease(lease: Lease | None) -> NextLease:
+    return NextLease("leased", lease) if lease is not None else NextLease("nothing_left")
 
 
 def submit_answer(session: Session, assignment_id: str, submit_token: str, answer: Any,

@@ -1,0 +1,225 @@
+"""PostgreSQL: a batch's leases placed all at once (`scheduling.lease_many`) are the leases `lease_in`
+one request after the other would give, and never more than a task's free slots."""
+from __future__ import annotations
+
+import asyncio
+import random
+from concurrent.futures import ThreadPoolExecutor
+from datetime import datetime, timedelta, timezone
+
+import pytest
+import sqlalchemy as sa
+from sqlalchemy import insert
+
+from app.db import make_engine
+from app.dispatch import WorkerDispatcher
+from app.models import Assignment, Project, Task
+from app.services import scheduling
+from app.services.scheduling import LEASE_ALONE, LeaseRequest, WorkerTx
+from conftest import drop_postgres_database, new_postgres_database
+from support import insert_depth_tasks, insert_project_and_workers
+
+NOW = datetime(2026, 6, 1, 12, tzinfo=timezone.utc)
+N_WORKERS = 12
+
+def _seed(conn, seed: int, n_tasks: int = 10) -> None:
+    """Project 1 with tasks of 2 or 3 slots, some answered, some leased: expired leases of any worker,
+    active ones of w11 only (it is never among the requests: a worker who holds a lease resumes it)."""
+    rng = random.Random(seed)
+    insert_project_and_workers(conn, kind="pairwise_depth", redundancy=3, n_workers=N_WORKERS, created_at=NOW)
+    tasks, assignments = [], []
+    for t in range(1, n_tasks + 1):
+        required = rng.choice([2, 3])
+        workers = rng.sample(range(1, N_WORKERS + 1), required + 1)
+        answered = rng.randint(0, required)
+        for w in workers[:answered]:
+            assignments.append(dict(status="submitted", task_id=t, worker_id=w, expires_at=NOW))
+        if rng.random() < 0.5:  # an expired lease: holds no slot
+            assignments.append(dict(status="leased", task_id=t, worker_id=workers[answered],
+                                    expires_at=NOW - timedelta(minutes=1)))
+        elif answered < required and N_WORKERS not in workers[:answered] and rng.random() < 0.5:
+            # an active lease of a worker outside the requests: it takes a slot
+            assignments.append(dict(status="leased", task_id=t, worker_id=N_WORKERS,
+                                    expires_at=NOW + timedelta(minutes=10)))
+        tasks.append(dict(id=t, project_id=1, external_id=f"t{t}", payload={"t": t}, required_answers=required,
+                          answers_count=answered, status="complete" if answered == required else "open",
+                          is_gold=False, created_at=NOW))
+    conn.execute(insert(Task), tasks)
+    for i, a in enumerate(assignments):
+        conn.execute(insert(Assignment).values(id=f"{i:032x}", project_id=1, submit_token_hash="0" * 64,
+                                               leased_at=NOW - timedelta(minutes=20), **a))
+
+
+def _slots_ok(conn) -> None:
+    """The invariant: active leases + counted answers <= required, one assignment per worker and task."""
+    over = conn.execute(sa.text(
+        "SELECT t.id FROM tasks t WHERE (SELECT count(*) FROM assignments a WHERE a.task_id = t.id AND "
+        "(a.status IN ('submitted', 'approved') OR (a.status = 'leased' AND a.expires_at > :now))) "
+        "> t.required_answers"), {"now": NOW.replace(tzinfo=None)}).all()
+    assert over == []
+
+
+def _requests(workers) -> list[LeaseRequest]:
+    return [LeaseRequest(1, "local", f"w{w}", NOW + timedelta(seconds=1)) for w in workers]
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.postgres
+def test_the_batch_gets_the_tasks_one_lease_after_the_other_would(seed):
+    """Two databases seeded alike: `lease_many` in one, `lease_in` request by request in the other."""
+    rng = random.Random(100 + seed)
+    workers = rng.sample(range(N_WORKERS - 1), rng.randint(2, N_WORKERS - 1))  # w0..w10 in a random order
+    urls = [new_postgres_database(), new_postgres_database()]
+    engines = [make_engine(url) for url in urls]
+    try:
+        for engine in engines:
+            with engine.begin() as conn:
+                _seed(conn, seed)
+        with engines[0].begin() as conn:
+            tx = WorkerTx(conn, orm=False)
+            batch = scheduling.lease_many(tx, _requests(workers))
+            # Those it leaves alone are the workers for whom no task is left: lease_in finds none either.
+            alone = [w for w, got in zip(workers, batch) if got is LEASE_ALONE]
+            assert [scheduling.lease_in(tx, 1, "local", f"w{w}", NOW + timedelta(seconds=1)) for w in alone] \
+                == [None] * len(alone)
+            _slots_ok(conn)
+        with engines[1].begin() as conn:
+            tx = WorkerTx(conn, orm=False)
+            one_by_one = [scheduling.lease_in(tx, 1, "local", f"w{w}", NOW + timedelta(seconds=1)) for w in workers]
+        got = [None if lease is LEASE_ALONE else lease.task_id for lease in batch]
+        assert got == [None if lease is None else lease.task_id for lease in one_by_one]
+        assert any(task is not None for task in got)
+        placed = [lease for lease in batch if lease is not LEASE_ALONE]
+        with engines[0].connect() as conn:
+            rows = {r.id: r for r in conn.execute(sa.select(Assignment)).all()}
+        for lease in placed:  # stored as `lease_in` stores them: the token's digest, the lease's times
+            row = rows[lease.assignment_id]
+            assert row.status == "leased" and row.task_id == lease.task_id
+            assert row.submit_token_hash == scheduling.hash_token(lease.submit_token)
+            assert row.expires_at == lease.expires_at and row.leased_at == NOW + timedelta(seconds=1)
+            assert lease.payload == {"t": lease.task_id} and lease.kind == "pairwise_depth"
+    finally:
+        for engine, url in zip(engines, urls):
+            engine.dispose()
+            drop_postgres_database(url)
+
+
+@pytest.mark.parametrize("database_url", ["postgres"], indirect=True)
+@pytest.mark.postgres
+def test_what_the_batch_leaves_to_lease_in(database_url):
+    """A new worker, a blocked one, one holding a lease, the same worker twice, an unknown project, a
+    project with gold, a paused project: each goes to `lease_in`, which has the rule for it."""
+    engine = make_engine(database_url)
+    try:
+        with engine.begin() as conn:
+            _seed(conn, seed=1)
+            conn.execute(sa.text("UPDATE workers SET blocked = true WHERE external_id = 'w3'"))
+            conn.execute(insert(Project).values(id=2, name="gold", kind="pairwise_depth", redundancy=3,
+                                                lease_seconds=900, adaptive=None, instructions="",
+                                                config={"gold_rate": 0.2}, status="active", created_at=NOW))
+            conn.execute(insert(Project).values(id=3, name="paused", kind="pairwise_depth", redundancy=3,
+                                                lease_seconds=900, adaptive=None, instructions="", config={},
+                                                status="paused", created_at=NOW))
+        with engine.begin() as conn:
+            tx = WorkerTx(conn, orm=False)
+            held = scheduling.lease_in(tx, 1, "local", "w4", NOW)
+        later = NOW + timedelta(seconds=1)
+        requests = [LeaseRequest(1, "local", "w0", later), LeaseRequest(1, "local", "newcomer", later),
+                    LeaseRequest(1, "local", "w3", later), LeaseRequest(1, "local", "w4", later),
+                    LeaseRequest(1, "local", "w0", later), LeaseRequest(99, "local", "w1", later),
+                    LeaseRequest(2, "local", "w1", later), LeaseRequest(3, "local", "w2", later),
+                    LeaseRequest(1, "local", "", later), LeaseRequest(1, "local", "w5", later)]
+        with engine.begin() as conn:
+            got = scheduling.lease_many(WorkerTx(conn, orm=False), requests)
+            placed = [g is not LEASE_ALONE for g in got]
+            assert placed == [True, False, False, False, False, False, False, False, False, True]
+            assert held is not None
+            _slots_ok(conn)
+    finally:
+        engine.dispose()
+
+
+@pytest.mark.parametrize("database_url", ["postgres"], indirect=True)
+@pytest.mark.postgres
+def test_a_task_another_transaction_holds_is_not_leased_by_the_batch(database_url):
+    """The batch reads the lease order without locks; a task another transaction holds (leasing it too)
+    is skipped, and its requests go to `lease_in`, which takes the next unlocked task."""
+    engine = make_engine(database_url)
+    try:
+        with engine.begin() as conn:
+            insert_project_and_workers(conn, kind="pairwise_depth", redundancy=3, n_workers=4, created_at=NOW)
+            conn.execute(insert(Task), [dict(id=t, project_id=1, external_id=f"t{t}", payload={}, required_answers=1,
+                                             answers_count=0, status="open", is_gold=False, created_at=NOW)
+                                        for t in (1, 2, 3)])
+        other = engine.connect()
+        try:
+            other.begin()
+            other.execute(sa.text("SELECT id FROM tasks WHERE id = 1 FOR UPDATE"))
+            with engine.begin() as conn:
+                tx = WorkerTx(conn, orm=False)
+                got = scheduling.lease_many(tx, _requests([0, 1]))
+                # w0 was given task 1, which is locked: left to lease_in; w1 got task 2.
+                assert got[0] is LEASE_ALONE and got[1].task_id == 2
+                assert scheduling.lease_in(tx, 1, "local", "w0", NOW + timedelta(seconds=1)).task_id == 3
+        finally:
+            other.rollback()
+            other.close()
+    finally:
+        engine.dispose()
+
+
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
+def test_sqlite_leases_one_at_a_time(database_url):
+    """On SQLite a batch runs alone under the write lock and its statements cost microseconds: nothing to
+    gain, so `lease_many` leaves every request to `lease_in`."""
+    engine = make_engine(database_url)
+    try:
+        with engine.begin() as conn:
+            _seed(conn, seed=0)
+            assert scheduling.lease_many(WorkerTx(conn, orm=False), _requests([0, 1])) == [LEASE_ALONE] * 2
+    finally:
+        engine.dispose()
+
+
+@pytest.mark.parametrize("database_url", ["postgres"], indirect=True)
+@pytest.mark.postgres
+def test_the_dispatcher_batches_leases_and_next_leases(database_url, monkeypatch):
+    """Leases and answers that ask for the next task, queued together on one PostgreSQL thread: one
+    `lease_many` for all of them, every caller gets their lease, no slot is given twice."""
+    engine = make_engine(database_url)
+    calls = []
+    real = scheduling.lease_many
+    monkeypatch.setattr(scheduling, "lease_many", lambda tx, requests: calls.append(len(requests)) or real(tx, requests))
+    try:
+        with engine.begin() as conn:
+            insert_project_and_workers(conn, kind="pairwise_depth", redundancy=2, n_workers=8, created_at=NOW)
+            insert_depth_tasks(conn, n_tasks=8, per_image=2, n_joints=4, answers=0, created_at=NOW)
+            conn.execute(sa.text("UPDATE tasks SET status = 'open', required_answers = 2"))
+        with engine.begin() as conn:
+            tx = WorkerTx(conn, orm=False)
+            first = [scheduling.lease_in(tx, 1, "local", f"w{w}", NOW) for w in range(4)]
+        dispatcher = WorkerDispatcher(engine, threads=1)
+        later = NOW + timedelta(seconds=5)
+        answer_calls = [(scheduling.answer_and_lease_next, lease.assignment_id, lease.submit_token, {"closer": 0},
+                         None, 4000, later, 0.0) for lease in first]
+        lease_calls = [(scheduling.lease_in, 1, "local", f"w{w}", later) for w in range(4, 8)]
+
+        async def gather():
+            return await asyncio.gather(*(dispatcher.call(op, *args) for op, *args in answer_calls + lease_calls))
+
+        with ThreadPoolExecutor(1) as pool:
+            results = pool.submit(asyncio.run, gather()).result()
+        dispatcher.close()
+        assert calls and max(calls) >= 2
+        answered = results[:4]
+        assert all(r.status == "submitted" and nxt.status == "leased" for r, nxt in answered)
+        new_leases = [nxt.lease for _, nxt in answered] + results[4:]
+        assert all(isinstance(lease, scheduling.Lease) for lease in new_leases)
+        # Nobody got the task they just answered; every task holds at most its two slots.
+        assert all(nxt.lease.task_id != old.task_id for (_, nxt), old in zip(answered, first))
+        with engine.connect() as conn:
+            _slots_ok(conn)
+            leased = conn.execute(sa.text("SELECT count(*) FROM assignments WHERE status = 'leased'")).scalar()
+            assert leased == 8
+    finally:
+        engine.dispose()
