@@ -160,7 +160,8 @@ _SQL = {
         "ARRAY(SELECT m.worker_id FROM assignments m WHERE m.task_id = t.id AND m.worker_id = ANY(CAST(:wids AS BIGINT[]))) "
         "FROM tasks t WHERE t.project_id = :pid AND t.status = 'open' AND t.answers_count + "
         "(SELECT count(*) FROM assignments l WHERE l.task_id = t.id AND l.status = 'leased' AND l.expires_at > :now) "
-        "< t.required_answers ORDER BY t.answers_count DESC, t.id LIMIT :limit"),
+        "< t.required_answers AND t.id <> ALL(CAST(:skip AS BIGINT[])) ORDER BY t.answers_count DESC, t.id "
+        "LIMIT :limit"),
     "lock_tasks": "SELECT id FROM tasks WHERE id = ANY(CAST(:ids AS BIGINT[])) FOR UPDATE SKIP LOCKED",
     # Every lease of the batch in one insert. The slot count is read after the task rows were locked (a
     # statement of its own, so a fresh snapshot), plus `k`, the leases of that task earlier in this insert,
@@ -382,7 +383,8 @@ class LeaseRequest:
 
 
 LEASE_ALONE = object()  # `lease_many` did not place this request: lease it with `lease_in`
-SPARE_CANDIDATES = 8  # tasks read beyond one per request, for workers who did the first ones
+MIN_BATCH = 4  # fewer leases than this go one at a time: a few are cheaper through `lease_in`'s own query
+PLACE_ROUNDS = 3  # reads of the lease order a batch makes, each without the tasks others held in the last
 
 
 def lease_many(tx: WorkerTx, requests: list[LeaseRequest]) -> list[Lease | object]:
@@ -395,7 +397,7 @@ def lease_many(tx: WorkerTx, requests: list[LeaseRequest]) -> list[Lease | objec
     a task locked by another transaction or filled meanwhile), for the caller to run through `lease_in`,
     which has the rules for all of them."""
     out: list[Lease | object] = [LEASE_ALONE] * len(requests)
-    if not tx.postgres or not requests:
+    if not tx.postgres or len(requests) < MIN_BATCH:
         return out
     when = tx.dialect.when
     rows = tx.run("many_project_worker_held", {
@@ -419,33 +421,48 @@ def lease_many(tx: WorkerTx, requests: list[LeaseRequest]) -> list[Lease | objec
 
 def _place_leases(tx: WorkerTx, project_id: int, wanted: list[tuple[int, str, int, int]],
                   requests: list[LeaseRequest], out: list) -> None:
+    """Choose, lock and insert one project's leases. A task another transaction holds is left out and its
+    requests choose again from the lease order without it, up to PLACE_ROUNDS times (concurrent batches
+    go for the same first tasks); one insert at the end."""
     when = tx.dialect.when
     earliest = min(requests[i].now for i, *_ in wanted)  # the most leases still active: the fewest free slots
-    candidates = tx.run("many_candidates", {
-        "pid": project_id, "now": when(earliest), "wids": [w for *_, w in wanted],
-        "limit": len(wanted) + SPARE_CANDIDATES}).fetchall()
     taken: dict[int, int] = {}  # task -> leases placed on it in this batch
-    chosen = []  # (request index, kind, lease seconds, worker, candidate row)
-    for i, kind, lease_seconds, worker_id in wanted:
-        for row in candidates:
-            task_id, required, _, _, used, had = row
-            if used + taken.get(task_id, 0) < required and worker_id not in had:
-                chosen.append((i, kind, lease_seconds, worker_id, row, taken.get(task_id, 0)))
-                taken[task_id] = taken.get(task_id, 0) + 1
-                break
-    if not chosen:
+    ours: set[int] = set()  # tasks this transaction has locked
+    held: set[int] = set()  # tasks another transaction holds
+    placed = []  # (request index, kind, lease seconds, worker, candidate row, leases of its task before it)
+    pending = wanted
+    for _ in range(PLACE_ROUNDS):
+        candidates = tx.run("many_candidates", {
+            "pid": project_id, "now": when(earliest), "wids": [w for *_, w in pending], "skip": sorted(held),
+            "limit": 2 * len(pending) + 2}).fetchall()  # spares, for the workers who did the first ones
+        chosen = []
+        for i, kind, lease_seconds, worker_id in pending:
+            for row in candidates:
+                task_id, required, _, _, used, had = row
+                if used + taken.get(task_id, 0) < required and worker_id not in had:
+                    chosen.append((i, kind, lease_seconds, worker_id, row, taken.get(task_id, 0)))
+                    taken[task_id] = taken.get(task_id, 0) + 1
+                    break
+        new = {c[4][0] for c in chosen} - ours
+        if new:
+            got = {row[0] for row in tx.run("lock_tasks", {"ids": sorted(new)}).fetchall()}
+            ours |= got
+            held |= new - got
+            for task_id in new - got:
+                del taken[task_id]  # all of its placements go, so the counts of the others stay right
+        placed += [c for c in chosen if c[4][0] in ours]
+        pending = [c[:4] for c in chosen if c[4][0] not in ours]
+        if not pending:
+            break
+    if not placed:
         return
-    locked = {row[0] for row in tx.run("lock_tasks", {"ids": sorted(taken)}).fetchall()}
-    chosen = [c for c in chosen if c[4][0] in locked]  # another transaction holds the rest: lease_in waits for it
-    if not chosen:
-        return
-    tokens = [new_submit_token() for _ in chosen]
     leases = []
-    for (i, kind, lease_seconds, worker_id, row, k), token in zip(chosen, tokens):
+    for i, kind, lease_seconds, worker_id, row, k in placed:
         now = requests[i].now
-        task_id, _, payload_json, task_external_id, _, _ = row
-        leases.append((i, k, Lease(new_assignment_id(now), token, now + timedelta(seconds=lease_seconds), task_id,
-                                   kind, payload_json, project_id, task_external_id), worker_id, row[1]))
+        task_id, required, payload_json, task_external_id, _, _ = row
+        lease = Lease(new_assignment_id(now), new_submit_token(), now + timedelta(seconds=lease_seconds), task_id,
+                      kind, payload_json, project_id, task_external_id)
+        leases.append((i, k, lease, worker_id, required))
     stored = {r[0] for r in tx.run("insert_assignments_if_room", {
         "aids": [lease.assignment_id for _, _, lease, _, _ in leases],
         "pids": [project_id] * len(leases),

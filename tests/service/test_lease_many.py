@@ -68,7 +68,7 @@ def _requests(workers) -> list[LeaseRequest]:
 def test_the_batch_gets_the_tasks_one_lease_after_the_other_would(seed):
     """Two databases seeded alike: `lease_many` in one, `lease_in` request by request in the other."""
     rng = random.Random(100 + seed)
-    workers = rng.sample(range(N_WORKERS - 1), rng.randint(2, N_WORKERS - 1))  # w0..w10 in a random order
+    workers = rng.sample(range(N_WORKERS - 1), rng.randint(scheduling.MIN_BATCH, N_WORKERS - 1))  # of w0..w10
     urls = [new_postgres_database(), new_postgres_database()]
     engines = [make_engine(url) for url in urls]
     try:
@@ -78,18 +78,18 @@ def test_the_batch_gets_the_tasks_one_lease_after_the_other_would(seed):
         with engines[0].begin() as conn:
             tx = WorkerTx(conn, orm=False)
             batch = scheduling.lease_many(tx, _requests(workers))
-            # Those it leaves alone are the workers for whom no task is left: lease_in finds none either.
-            alone = [w for w, got in zip(workers, batch) if got is LEASE_ALONE]
-            assert [scheduling.lease_in(tx, 1, "local", f"w{w}", NOW + timedelta(seconds=1)) for w in alone] \
-                == [None] * len(alone)
+            placed = [lease for lease in batch if lease is not LEASE_ALONE]
+            # Those it leaves alone (no task left among the candidates it read) go to lease_in after it, in
+            # their order, as the dispatcher runs them.
+            batch = [scheduling.lease_in(tx, 1, "local", f"w{w}", NOW + timedelta(seconds=1))
+                     if lease is LEASE_ALONE else lease for w, lease in zip(workers, batch)]
             _slots_ok(conn)
         with engines[1].begin() as conn:
             tx = WorkerTx(conn, orm=False)
             one_by_one = [scheduling.lease_in(tx, 1, "local", f"w{w}", NOW + timedelta(seconds=1)) for w in workers]
-        got = [None if lease is LEASE_ALONE else lease.task_id for lease in batch]
+        got = [None if lease is None else lease.task_id for lease in batch]
         assert got == [None if lease is None else lease.task_id for lease in one_by_one]
-        assert any(task is not None for task in got)
-        placed = [lease for lease in batch if lease is not LEASE_ALONE]
+        assert placed
         with engines[0].connect() as conn:
             rows = {r.id: r for r in conn.execute(sa.select(Assignment)).all()}
         for lease in placed:  # stored as `lease_in` stores them: the token's digest, the lease's times
@@ -141,26 +141,29 @@ def test_what_the_batch_leaves_to_lease_in(database_url):
 
 @pytest.mark.parametrize("database_url", ["postgres"], indirect=True)
 @pytest.mark.postgres
-def test_a_task_another_transaction_holds_is_not_leased_by_the_batch(database_url):
+def test_a_task_another_transaction_holds_is_skipped(database_url):
     """The batch reads the lease order without locks; a task another transaction holds (leasing it too)
-    is skipped, and its requests go to `lease_in`, which takes the next unlocked task."""
+    is skipped, and its requests choose again without it: the next unlocked task."""
     engine = make_engine(database_url)
     try:
         with engine.begin() as conn:
-            insert_project_and_workers(conn, kind="pairwise_depth", redundancy=3, n_workers=4, created_at=NOW)
+            insert_project_and_workers(conn, kind="pairwise_depth", redundancy=3, n_workers=8, created_at=NOW)
             conn.execute(insert(Task), [dict(id=t, project_id=1, external_id=f"t{t}", payload={}, required_answers=1,
                                              answers_count=0, status="open", is_gold=False, created_at=NOW)
-                                        for t in (1, 2, 3)])
+                                        for t in range(1, 6)])
         other = engine.connect()
         try:
             other.begin()
             other.execute(sa.text("SELECT id FROM tasks WHERE id = 1 FOR UPDATE"))
             with engine.begin() as conn:
                 tx = WorkerTx(conn, orm=False)
-                got = scheduling.lease_many(tx, _requests([0, 1]))
-                # w0 was given task 1, which is locked: left to lease_in; w1 got task 2.
-                assert got[0] is LEASE_ALONE and got[1].task_id == 2
-                assert scheduling.lease_in(tx, 1, "local", "w0", NOW + timedelta(seconds=1)).task_id == 3
+                got = scheduling.lease_many(tx, _requests([0, 1, 2, 3]))
+                # w0 was given task 1, which is locked, and then task 5; the others got tasks 2, 3 and 4.
+                assert [lease.task_id for lease in got] == [5, 2, 3, 4]
+                _slots_ok(conn)
+            with engine.begin() as conn:
+                # the only free slot left is on the held task: the requests go to lease_in (which retries)
+                assert scheduling.lease_many(WorkerTx(conn, orm=False), _requests([4, 5, 6, 7])) == [LEASE_ALONE] * 4
         finally:
             other.rollback()
             other.close()
@@ -176,7 +179,22 @@ def test_sqlite_leases_one_at_a_time(database_url):
     try:
         with engine.begin() as conn:
             _seed(conn, seed=0)
-            assert scheduling.lease_many(WorkerTx(conn, orm=False), _requests([0, 1])) == [LEASE_ALONE] * 2
+            assert scheduling.lease_many(WorkerTx(conn, orm=False), _requests(range(8))) == [LEASE_ALONE] * 8
+    finally:
+        engine.dispose()
+
+
+@pytest.mark.parametrize("database_url", ["postgres"], indirect=True)
+@pytest.mark.postgres
+def test_a_few_leases_are_left_to_lease_in(database_url):
+    """Below MIN_BATCH leases `lease_in`'s own query, which stops at the first free task, costs less than
+    the batch's fixed statements (measured: docs/benchmarks.md, step 12)."""
+    engine = make_engine(database_url)
+    try:
+        with engine.begin() as conn:
+            _seed(conn, seed=0)
+            few = scheduling.MIN_BATCH - 1
+            assert scheduling.lease_many(WorkerTx(conn, orm=False), _requests(range(few))) == [LEASE_ALONE] * few
     finally:
         engine.dispose()
 
