@@ -388,14 +388,15 @@ PLACE_ROUNDS = 3  # reads of the lease order a batch makes, each without the tas
 
 
 def lease_many(tx: WorkerTx, requests: list[LeaseRequest]) -> list[Lease | object]:
-    """PostgreSQL: the next lease of each request with a fixed number of statements (one read of every
-    project and worker, then per project one read of the lease order, one lock of the tasks chosen and one
-    insert), where `lease_in` takes three statements a request. The tasks are chosen in the requests'
-    order as `lease_in` one after the other would: the first task of the lease order with a free slot
-    that the worker has not had. Anything but that common case comes back as LEASE_ALONE (a worker seen
-    for the first time, one who holds a lease or is blocked, a project that is not active or mixes in gold,
-    a task locked by another transaction or filled meanwhile), for the caller to run through `lease_in`,
-    which has the rules for all of them."""
+    """PostgreSQL: the next lease of each request with a few statements for all of them (one read of every
+    project and worker, then per project a read of the lease order and a lock of the tasks chosen, again
+    without the tasks other transactions hold, and one insert), where `lease_in` takes three statements a
+    request. The tasks are chosen in the requests' order as `lease_in` one after the other would: the
+    first task of the lease order with a free slot that the worker has not had. Anything but that common
+    case comes back as LEASE_ALONE (a worker seen for the first time, one who holds a lease or is blocked,
+    a project that is not active or mixes in gold, a task filled meanwhile, no candidate left, fewer than
+    MIN_BATCH requests), for the caller to run through `lease_in` afterwards, in order: it has the rules
+    for all of them."""
     out: list[Lease | object] = [LEASE_ALONE] * len(requests)
     if not tx.postgres or len(requests) < MIN_BATCH:
         return out
