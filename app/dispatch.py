@@ -35,8 +35,8 @@ from typing import Any, Callable
 from sqlalchemy import Engine
 
 from app.db import WAIT_FOR_WRITE_LOCK, WalCheckpointer, WriteLockBusy, is_sqlite
-from app.services.errors import Conflict, ServiceError
 from app.services import scheduling
+from app.services.errors import Conflict, ServiceError
 from app.services.scheduling import RetryLater, WorkerTx
 
 POSTGRES_THREADS = 4
