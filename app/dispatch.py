@@ -243,7 +243,7 @@ class WorkerDispatcher:
                 with conn.begin():
                     tx = WorkerTx(conn)
                     try:
-                        if tx.postgres and sum(item.operation in _LEASING for item in batch) > 1:
+                        if tx.postgres and sum(item.operation in _LEASING for item in batch) >= scheduling.MIN_BATCH:
                             self._run_leasing_batch(tx, batch)
                         else:
                             for item in batch:

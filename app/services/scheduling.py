@@ -78,6 +78,17 @@ class NeedsThread(Exception):
 # of requests per second SQLAlchemy's per-statement machinery (about 0.1 ms) costs more than SQLite's
 # own work, and the ORM far more. The text is written once for both databases; `WorkerTx` adapts
 # parameter style, row locks, JSON and datetimes to what SQLAlchemy's column types store.
+# A task's slots as every lease counts them, written once: its active leases (with `t` the task), and
+# its active leases plus counted answers (the recount after the lock, of the task id and time given).
+_ACTIVE_LEASES = ("(SELECT count(*) FROM assignments l WHERE l.task_id = t.id AND l.status = 'leased' "
+                  "AND l.expires_at > :now)")
+
+
+def _used_slots(task_id: str, now: str) -> str:
+    return (f"(SELECT count(*) FROM assignments u WHERE u.task_id = {task_id} AND (u.status IN ('submitted', "
+            f"'approved') OR (u.status = 'leased' AND u.expires_at > {now})))")
+
+
 _SQL = {
     "project_and_worker": (
         "SELECT p.kind, p.lease_seconds, p.status, p.config, w.id, w.blocked FROM projects p "
@@ -111,9 +122,7 @@ _SQL = {
     "insert_assignment_if_room": (
         "INSERT INTO assignments (id, project_id, task_id, worker_id, status, submit_token_hash, leased_at, "
         "expires_at) SELECT :aid, :pid, :tid, :wid, 'leased', :token_hash, :now, :expires "
-        "WHERE (SELECT count(*) FROM assignments WHERE task_id = :tid AND (status IN ('submitted', 'approved') "
-        "OR (status = 'leased' AND expires_at > :now))) < :required "
-        "ON CONFLICT (task_id, worker_id) DO NOTHING"),
+        f"WHERE {_used_slots(':tid', ':now')} < :required ON CONFLICT (task_id, worker_id) DO NOTHING"),
     # PostgreSQL: SKIP LOCKED, and the caller retries after its batch commits: a batch never waits for a
     # row lock while it holds others, so two processes' batches cannot deadlock on each other's tasks.
     "answer_context": (
@@ -155,11 +164,9 @@ _SQL = {
     # The lease order's first tasks with a free slot, not locked: how many slots are used and which of
     # the batch's workers already hold or did each one.
     "many_candidates": (
-        "SELECT t.id, t.required_answers, CAST(t.payload AS TEXT), t.external_id, t.answers_count + "
-        "(SELECT count(*) FROM assignments l WHERE l.task_id = t.id AND l.status = 'leased' AND l.expires_at > :now), "
+        f"SELECT t.id, t.required_answers, CAST(t.payload AS TEXT), t.external_id, t.answers_count + {_ACTIVE_LEASES}, "
         "ARRAY(SELECT m.worker_id FROM assignments m WHERE m.task_id = t.id AND m.worker_id = ANY(CAST(:wids AS BIGINT[]))) "
-        "FROM tasks t WHERE t.project_id = :pid AND t.status = 'open' AND t.answers_count + "
-        "(SELECT count(*) FROM assignments l WHERE l.task_id = t.id AND l.status = 'leased' AND l.expires_at > :now) "
+        f"FROM tasks t WHERE t.project_id = :pid AND t.status = 'open' AND t.answers_count + {_ACTIVE_LEASES} "
         "< t.required_answers AND t.id <> ALL(CAST(:skip AS BIGINT[])) ORDER BY t.answers_count DESC, t.id "
         "LIMIT :limit"),
     "lock_tasks": "SELECT id FROM tasks WHERE id = ANY(CAST(:ids AS BIGINT[])) FOR UPDATE SKIP LOCKED",
@@ -173,9 +180,8 @@ _SQL = {
         "CAST(:token_hashes AS TEXT[]), CAST(:nows AS TIMESTAMP[]), CAST(:expires AS TIMESTAMP[]), "
         "CAST(:ks AS INTEGER[]), CAST(:required AS INTEGER[])) "
         "AS v(aid, pid, tid, wid, token_hash, now, expires, k, required) "
-        "WHERE (SELECT count(*) FROM assignments a WHERE a.task_id = v.tid AND (a.status IN ('submitted', 'approved') "
-        "OR (a.status = 'leased' AND a.expires_at > v.now))) + v.k < v.required "
-        "ON CONFLICT (task_id, worker_id) DO NOTHING RETURNING id"),
+        f"WHERE {_used_slots('v.tid', 'v.now')} + v.k < v.required ON CONFLICT (task_id, worker_id) DO NOTHING "
+        "RETURNING id"),
 }
 
 
@@ -187,8 +193,7 @@ def _candidates_sql(orders_key: str, n_skip: int) -> str:
         "SELECT t.id, t.required_answers, CAST(t.payload AS TEXT), t.external_id FROM tasks t "
         "WHERE t.project_id = :pid AND t.status = 'open' "
         "AND NOT EXISTS (SELECT 1 FROM assignments m WHERE m.task_id = t.id AND m.worker_id = :wid) "
-        "AND t.answers_count + (SELECT count(*) FROM assignments l WHERE l.task_id = t.id "
-        "AND l.status = 'leased' AND l.expires_at > :now) < t.required_answers"
+        f"AND t.answers_count + {_ACTIVE_LEASES} < t.required_answers"
         f"{skip} ORDER BY {orders}t.answers_count DESC, t.id LIMIT {CANDIDATES_PER_ROUND}{{skip_locked}}")
 
 
