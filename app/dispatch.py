@@ -39,7 +39,10 @@ from app.services import scheduling
 from app.services.errors import Conflict, ServiceError
 from app.services.scheduling import RetryLater, WorkerTx
 
-POSTGRES_THREADS = 4
+# One on PostgreSQL too: a batch's answers and leases are a few statements for all of them (answer_many,
+# lease_many), and a second thread's batches competed for the same rows and the one GIL: 4 threads gave
+# 0.6-0.75 of one thread's pairs/s (docs/benchmarks.md, step 13).
+POSTGRES_THREADS = 1
 LOCK_POLL_SECONDS = 0.001  # how soon the loop tries a busy SQLite write lock again
 MAX_RETRIES = 200  # RetryLater rounds of one lease, a few ms apart (about 2 s in all)
 
@@ -60,9 +63,10 @@ class WorkerDispatcher:
     """`await dispatcher.call(operation, *args)` runs `operation(tx, *args)` in a shared transaction.
 
     On SQLite (`on_loop`) it runs on the event loop when it can, on a connection the dispatcher keeps.
-    Threads start on demand, up to `threads` (SQLite has one writer at a time, so one; PostgreSQL
-    spends most of a statement on the round trip, so several, each with its own connection), and stop
-    after `idle_seconds` without work; a thread holds a database connection only while it runs a batch."""
+    Threads start on demand, up to `threads` (one by default: SQLite has one writer at a time, and a
+    PostgreSQL batch's answers and leases take a few statements for all of them; more threads, each with
+    its own connection, overlap long batches), and stop after `idle_seconds` without work; a thread holds a
+    database connection only while it runs a batch."""
 
     def __init__(self, engine: Engine, *, max_batch: int = 64, threads: int | None = None,
                  idle_seconds: float = 5.0, on_loop: bool | None = None, lock_poll_limit: float = 1.0):
@@ -243,8 +247,8 @@ class WorkerDispatcher:
                 with conn.begin():
                     tx = WorkerTx(conn)
                     try:
-                        if tx.postgres and sum(item.operation in _LEASING for item in batch) >= scheduling.MIN_BATCH:
-                            self._run_leasing_batch(tx, batch)
+                        if tx.postgres and len(batch) >= scheduling.MIN_BATCH:
+                            self._run_postgres_batch(tx, batch)
                         else:
                             for item in batch:
                                 self._run_one(tx, item)
@@ -273,22 +277,31 @@ class WorkerDispatcher:
             raw.execute("PRAGMA wal_autocheckpoint=1000")  # SQLite's default, for the pool's other users
         self._checkpointer.request()
 
-    def _run_leasing_batch(self, tx: WorkerTx, batch: list[_Call]) -> None:
-        """PostgreSQL: the batch's answers and other work first, one at a time, then all its leases at once
-        (`scheduling.lease_many`: a few statements for the whole batch instead of three a lease); the leases
-        it could not place run one at a time, as without it. Any order of a batch's calls is one their
-        callers could have seen, since they were all in flight together."""
+    def _run_postgres_batch(self, tx: WorkerTx, batch: list[_Call]) -> None:
+        """PostgreSQL: the batch's answers stored at once (`scheduling.answer_many`: two statements for all of
+        them instead of two an answer), then its other work one at a time as before, then all its leases at
+        once (`scheduling.lease_many`: a few statements for the whole batch instead of three a lease). What
+        either leaves alone runs one at a time, as without them, after them. Any order of a batch's calls is
+        one their callers could have seen, since they were all in flight together."""
+        answering = [item for item in batch if item.operation in _ANSWERING]
+        stored = dict(zip(map(id, answering), scheduling.answer_many(
+            tx, [scheduling.AnswerRequest(*item.args) for item in answering])))
         leasing: list[tuple[_Call, scheduling.LeaseRequest, scheduling.SubmitResult | None]] = []
         for item in batch:
             if item.operation is scheduling.lease_in and len(item.args) == 4:
                 leasing.append((item, scheduling.LeaseRequest(*item.args), None))
-            elif item.operation is scheduling.answer_and_lease_next:
-                self._run_one(tx, item, scheduling.answer_and_advance)
-                if not item.failed and item.outcome is not _RETRY:
-                    result = item.outcome
-                    leasing.append((item, scheduling.next_request(result, item.args[5]), result))
-            else:
+                continue
+            if item.operation not in _ANSWERING:
                 self._run_one(tx, item)
+                continue
+            answered = stored[id(item)]
+            if answered is scheduling.ANSWER_ALONE:
+                self._run_one(tx, item, scheduling.answer_and_advance)
+            else:  # stored: the rest of `answer_and_advance`
+                self._run_one(tx, item, lambda tx, *args: scheduling.after_stored(tx, answered, args[5]))
+            if item.operation is scheduling.answer_and_lease_next and not item.failed and item.outcome is not _RETRY:
+                result = item.outcome
+                leasing.append((item, scheduling.next_request(result, item.args[5]), result))
         placed = scheduling.lease_many(tx, [request for _, request, _ in leasing])
         for (item, request, answered), lease in zip(leasing, placed):
             if answered is None:
@@ -330,7 +343,7 @@ class WorkerDispatcher:
 
 _RETRY = object()
 _DONE, _BUSY, _THREAD = object(), object(), object()
-_LEASING = (scheduling.lease_in, scheduling.answer_and_lease_next)  # what `_run_leasing_batch` batches
+_ANSWERING = (scheduling.answer_and_advance, scheduling.answer_and_lease_next)  # what `answer_many` takes
 
 
 def _resolve(calls: list[_Call]) -> None:

@@ -35,7 +35,7 @@ class Settings(BaseSettings):
     freeze_gc: bool = False
     # Most leases and answers one transaction of the worker routes' group commit takes (app/dispatch.py).
     dispatch_batch: int = Field(64, ge=1, le=10_000)
-    # Threads (and connections) of that group commit; 0: one on SQLite, four on PostgreSQL.
+    # Threads (and connections) of that group commit; 0: one (app/dispatch.py says why).
     dispatch_threads: int = Field(0, ge=0, le=64)
     secure_cookies: bool = True
     check_schema: bool = True

@@ -89,6 +89,14 @@ def _used_slots(task_id: str, now: str) -> str:
             f"'approved') OR (u.status = 'leased' AND u.expires_at > {now})))")
 
 
+# What an answer needs to know of its assignment, worker, task and project.
+_ANSWER_CONTEXT = (
+    "SELECT a.id, a.status, a.submit_token_hash, a.task_id, a.worker_id, a.project_id, a.leased_at, "
+    "a.expires_at, w.blocked, w.flagged, t.payload, t.status, t.required_answers, t.answers_count, "
+    "t.is_gold, p.kind, p.adaptive, p.build_id, w.source, w.external_id "
+    "FROM assignments a JOIN workers w ON w.id = a.worker_id "
+    "JOIN tasks t ON t.id = a.task_id JOIN projects p ON p.id = a.project_id")
+
 _SQL = {
     "project_and_worker": (
         "SELECT p.kind, p.lease_seconds, p.status, p.config, w.id, w.blocked FROM projects p "
@@ -125,13 +133,9 @@ _SQL = {
         f"WHERE {_used_slots(':tid', ':now')} < :required ON CONFLICT (task_id, worker_id) DO NOTHING"),
     # PostgreSQL: SKIP LOCKED, and the caller retries after its batch commits: a batch never waits for a
     # row lock while it holds others, so two processes' batches cannot deadlock on each other's tasks.
-    "answer_context": (
-        "SELECT a.id, a.status, a.submit_token_hash, a.task_id, a.worker_id, a.project_id, a.leased_at, "
-        "a.expires_at, w.blocked, w.flagged, t.payload, t.status, t.required_answers, t.answers_count, "
-        "t.is_gold, p.kind, p.adaptive, p.build_id, w.source, w.external_id "
-        "FROM assignments a JOIN workers w ON w.id = a.worker_id "
-        "JOIN tasks t ON t.id = a.task_id JOIN projects p ON p.id = a.project_id "
-        "WHERE a.id = :aid{lock:OF a, t SKIP LOCKED}"),
+    "answer_context": f"{_ANSWER_CONTEXT} WHERE a.id = :aid{{lock:OF a, t SKIP LOCKED}}",
+    # PostgreSQL, `answer_many`: the contexts of a batch's answers, each row locked or left out.
+    "many_answer_contexts": f"{_ANSWER_CONTEXT} WHERE a.id = ANY(CAST(:aids AS TEXT[])) FOR UPDATE OF a, t SKIP LOCKED",
     "assignment_exists": "SELECT 1 FROM assignments WHERE id = :aid",
     "stored_answer": (
         "SELECT an.client_submission_id, t.status FROM answers an JOIN tasks t ON t.id = an.task_id "
@@ -152,6 +156,19 @@ _SQL = {
         "{json:answer}, :csid, :started, :now, :active_ms, :flagged_fast)), "
         "submitted AS (UPDATE assignments SET status = 'submitted', submitted_at = :now WHERE id = :aid) "
         "UPDATE tasks SET answers_count = :count, status = :status, required_answers = :required WHERE id = :tid"),
+    # PostgreSQL, `answer_many`: `record_answer` for many answers at once; a task answered more than once in
+    # them is updated once, to its last count.
+    "record_answers": (
+        "WITH v AS (SELECT * FROM unnest(CAST(:aids AS TEXT[]), CAST(:pids AS BIGINT[]), CAST(:tids AS BIGINT[]), "
+        "CAST(:wids AS BIGINT[]), CAST(:answers AS JSONB[]), CAST(:csids AS TEXT[]), CAST(:starts AS TIMESTAMP[]), "
+        "CAST(:nows AS TIMESTAMP[]), CAST(:active AS INTEGER[]), CAST(:fast AS BOOLEAN[])) "
+        "AS v(aid, pid, tid, wid, answer, csid, started, now, active_ms, flagged_fast)), "
+        "stored AS (INSERT INTO answers (assignment_id, project_id, task_id, worker_id, answer, client_submission_id, "
+        "started_at, submitted_at, active_ms, flagged_fast) SELECT aid, pid, tid, wid, answer, csid, started, now, "
+        "active_ms, flagged_fast FROM v), "
+        "submitted AS (UPDATE assignments a SET status = 'submitted', submitted_at = v.now FROM v WHERE a.id = v.aid) "
+        "UPDATE tasks t SET answers_count = c.count, status = c.status FROM unnest(CAST(:task_ids AS BIGINT[]), "
+        "CAST(:counts AS INTEGER[]), CAST(:statuses AS TEXT[])) AS c(tid, count, status) WHERE t.id = c.tid"),
     # PostgreSQL, `lease_many`: each request's project, worker and whether it holds a lease, in one statement.
     "many_project_worker_held": (
         "SELECT p.kind, p.lease_seconds, p.status, p.config, w.id, w.blocked, h.id FROM unnest("
@@ -183,6 +200,16 @@ _SQL = {
         f"WHERE {_used_slots('v.tid', 'v.now')} + v.k < v.required ON CONFLICT (task_id, worker_id) DO NOTHING "
         "RETURNING id"),
 }
+
+
+# PostgreSQL: the statements over a batch's arrays are planned at each run, never from a prepared plan.
+# psycopg prepares a statement on its fifth run, and PostgreSQL keeps that plan until the table's statistics
+# change: planned while a young database's tables were small, the read of a batch's answer contexts kept a
+# sequential scan of `assignments` (its cost growing with every lease: 4-10 ms a batch after a few thousand
+# pairs, against 0.5 ms through the primary key). Planned each time, the plan sees the array's length and
+# the tables' current size; the planning costs ~0.1 ms a batch, not a statement an answer.
+_PLANNED_EACH_TIME = frozenset({"many_answer_contexts", "record_answers", "many_project_worker_held",
+                                "many_candidates", "lock_tasks", "insert_assignments_if_room"})
 
 
 @functools.lru_cache(maxsize=None)  # the text of a lease's query, built once per ordering and skip count
@@ -252,7 +279,10 @@ class WorkerTx:
         self._owns_session = session is None
 
     def run(self, name: str, params: dict, exclude: str = ""):
-        self.cursor.execute(self.dialect.sql(_SQL[name], exclude), params)
+        if name in _PLANNED_EACH_TIME:
+            self.cursor.execute(self.dialect.sql(_SQL[name], exclude), params, prepare=False)
+        else:
+            self.cursor.execute(self.dialect.sql(_SQL[name], exclude), params)
         return self.cursor
 
     def first(self, name: str, params: dict):
@@ -593,6 +623,84 @@ def answer_in(tx: WorkerTx, assignment_id: str, submit_token: str, answer: Any, 
                         worker=worker)
 
 
+@dataclass(frozen=True)
+class AnswerRequest:
+    """One answer as `answer_in` takes it."""
+    assignment_id: str
+    submit_token: str
+    answer: Any
+    client_submission_id: str | None
+    active_ms: int | None
+    now: datetime
+    min_seconds_on_task: float = 0.0
+
+
+ANSWER_ALONE = object()  # `answer_many` did not store this answer: run it through `answer_in`
+
+
+def answer_many(tx: WorkerTx, requests: list[AnswerRequest]) -> list[SubmitResult | object]:
+    """PostgreSQL: store many answers with two statements for all of them (their contexts read and locked
+    in one, their writes in one), where `answer_in` takes two an answer. Only the common case is stored
+    here: a live lease, answered once in the batch with its token and a valid answer, by a worker neither
+    blocked nor newly too fast, of a task that is not gold and that this answer does not complete under
+    adaptive redundancy, and no earlier answer of that task in the batch left alone. A task's answers in
+    the batch count up from its stored count, in the batch's order. Everything else comes back as ANSWER_ALONE, for the caller to run through `answer_in`
+    afterwards (which has the rules and the errors for all of it, and then sees these answers stored); so
+    do batches of fewer than MIN_BATCH answers."""
+    out: list[SubmitResult | object] = [ANSWER_ALONE] * len(requests)
+    if not tx.postgres or len(requests) < MIN_BATCH:
+        return out
+    ids = [r.assignment_id for r in requests if len(r.assignment_id) <= 64]
+    contexts = {row[0]: row for row in tx.run("many_answer_contexts", {"aids": ids}).fetchall()}
+    seen: set[str] = set()
+    alone: set[int] = set()  # tasks with an answer left to `answer_in`: their later answers go there too
+    counted: dict[int, tuple[int, str]] = {}  # task -> (its count after this batch's answers, its status)
+    answers = []  # (request index, the answer's row, the result)
+    for i, request in enumerate(requests):
+        row = contexts.get(request.assignment_id)
+        if row is None:
+            continue  # not found, or locked by another transaction: `answer_in` says which
+        (aid, status, token_hash, task_id, worker_id, project_id, leased_at, expires_at, blocked, flagged,
+         payload, _, required, answers_count, is_gold, kind, adaptive, build_id, worker_source,
+         worker_external_id) = row
+        flagged_fast = bool(request.min_seconds_on_task and request.active_ms is not None
+                            and request.active_ms < request.min_seconds_on_task * 1000)
+        count = counted.get(task_id, (answers_count, ""))[0] + 1
+        stored_answer = None
+        if not (aid in seen or task_id in alone or status != "leased" or blocked or is_gold
+                or not request.submit_token or not token_matches(request.submit_token, token_hash)
+                or tx.dialect.read_when(expires_at) <= request.now or (flagged_fast and not flagged)
+                or (count >= required and tx.dialect.read_json(adaptive))):
+            try:
+                stored_answer = validate_answer(kind, tx.dialect.read_json(payload), request.answer)
+            except Invalid:
+                pass
+        seen.add(aid)
+        if stored_answer is None:
+            # So that each task's answers count up in the requests' order, as `answer_in` one after the
+            # other counts them (which answer completes the task is in its reply).
+            alone.add(task_id)
+            continue
+        new_status = "open" if count < required else "complete"
+        counted[task_id] = (count, new_status)
+        result = SubmitResult("submitted", receipt_for(aid, token_hash), new_status == "complete",
+                              project_id=project_id, build_id=build_id, worker=(worker_source, worker_external_id))
+        answers.append((i, (aid, project_id, task_id, worker_id, json.dumps(stored_answer),
+                            request.client_submission_id, leased_at, tx.dialect.when(request.now), request.active_ms,
+                            flagged_fast), result))
+    if not answers:
+        return out
+    columns = [list(column) for column in zip(*(values for _, values, _ in answers))]
+    params = dict(zip(("aids", "pids", "tids", "wids", "answers", "csids", "starts", "nows", "active", "fast"),
+                      columns))
+    params.update(task_ids=list(counted), counts=[c for c, _ in counted.values()],
+                  statuses=[s for _, s in counted.values()])
+    tx.run("record_answers", params)
+    for i, _, result in answers:
+        out[i] = result
+    return out
+
+
 def _next_state(tx: WorkerTx, project_id: int, task_id: int, answers_count: int, required: int,
                 adaptive: bool) -> tuple[str, int]:
     if answers_count < required:
@@ -614,6 +722,12 @@ def after_answer(tx: WorkerTx, result: SubmitResult, now: datetime) -> None:
 
         builds.advance_for_project(tx.session(), result.project_id, now)
         tx.settle()
+
+
+def after_stored(tx: WorkerTx, result: SubmitResult, now: datetime) -> SubmitResult:
+    """The rest of `answer_and_advance` for an answer `answer_many` stored."""
+    after_answer(tx, result, now)
+    return result
 
 
 def answer_and_advance(tx: WorkerTx, assignment_id: str, submit_token: str, answer: Any,
