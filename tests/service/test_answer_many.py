@@ -250,3 +250,26 @@ def test_the_dispatcher_stores_a_batch_of_answers_at_once(database_url, monkeypa
             assert complete == {task_id for task_id, *_ in rows}
     finally:
         engine.dispose()
+
+
+@pytest.mark.parametrize("database_url", ["postgres"], indirect=True)
+@pytest.mark.postgres
+def test_the_batch_statements_are_never_run_from_a_prepared_plan(database_url):
+    """psycopg prepares a statement on its fifth run and PostgreSQL keeps the plan: made while a young
+    database's `assignments` was small, the batch's read of its answer contexts kept a sequential scan that
+    grew with every lease. The batch statements are planned at each run; the single-row ones stay prepared."""
+    engine = make_engine(database_url)
+    try:
+        with engine.begin() as conn:
+            leases = _seed(conn, seed=2)
+        requests = [AnswerRequest(aid, "tok-wrong", {"closer": 0}, None, 5000, NOW, 0.0) for aid, _, _ in leases]
+        with engine.begin() as conn:
+            tx = WorkerTx(conn, orm=False)
+            for _ in range(8):
+                scheduling.answer_many(tx, requests)  # nothing stored (wrong tokens): the read alone
+                tx.first("answer_context", {"aid": leases[0][0]})
+            prepared = [text for (text,) in conn.execute(sa.text("SELECT statement FROM pg_prepared_statements"))]
+        assert any("WHERE a.id = $1" in text for text in prepared)
+        assert not any("ANY(CAST($1 AS TEXT[]))" in text for text in prepared)
+    finally:
+        engine.dispose()
