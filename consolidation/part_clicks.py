@@ -89,6 +89,11 @@ class PartClicks:
         self.workers_, w_code = encode_ids(workers, "workers")
         n_t, n_w, k = len(self.tasks_), len(self.workers_), clicks.shape[1]
         n = clicks.shape[0]
+        # The answers in one fixed order (task, worker, clicks), whatever order they came in: every sum of the
+        # fit, the iteration its EM stops at and a tie between two visibilities are then the same for any
+        # order of the same answers (hypothesis found orders that flipped a tied visibility).
+        order = np.lexsort((*clicks.reshape(n, -1).T[::-1], w_code, t_code))
+        t_code, w_code, clicks = t_code[order], w_code[order], clicks[order]
         vis = clicks[:, :, 2].astype(int)
 
         # -- the clicks that carry a location, flattened: answer a, part j, group g = (task, part)
@@ -100,7 +105,7 @@ class PartClicks:
 
         # image area for the uniform component, and person scale
         if image_sizes is not None:
-            sizes = np.asarray(image_sizes, dtype=float).reshape(n, 2)
+            sizes = np.asarray(image_sizes, dtype=float).reshape(n, 2)[order]
             area_t = np.ones(n_t)
             area_t[t_code] = sizes[:, 0] * sizes[:, 1]
         else:
@@ -113,7 +118,7 @@ class PartClicks:
         mu = self._medians(xy, g_idx, n_g)
         if scales is not None:
             scale_t = np.ones(n_t)
-            scale_t[t_code] = np.asarray(scales, dtype=float).reshape(n)
+            scale_t[t_code] = np.asarray(scales, dtype=float).reshape(n)[order]
         else:
             scale_t = np.ones(n_t)
             grid = mu.reshape(n_t, k, 2)
@@ -215,7 +220,11 @@ class PartClicks:
         self.person_spread_ = sigma_t
         self.worker_spread_ = tau_w
         self.worker_mistake_ = eps_w
-        self.click_inlier_proba_ = resp
+        # per click, in the order of the answers as given (answer, then part)
+        by_answer, clicked = np.zeros((n, k)), np.zeros((n, k), dtype=bool)
+        by_answer[order[a_idx], j_idx] = resp
+        clicked[order[a_idx], j_idx] = True
+        self.click_inlier_proba_ = by_answer[clicked]
         self.n_votes_ = np.bincount(t_code, minlength=n_t)
         return self
 

@@ -130,11 +130,23 @@ def test_the_order_of_answers_does_not_matter(seed, order):
     workers = ["x", "y", "z", "x", "y", "z"]
     base = PartClicks().fit(tasks, workers, clicks)
     perm = PartClicks().fit([tasks[i] for i in order], [workers[i] for i in order], clicks[order])
-    # EM stops at a relative log-likelihood change of 1e-6: sums in another order may stop it one
-    # iteration earlier or later, a difference far below a thousandth of a pixel.
-    np.testing.assert_allclose(base.risk_, perm.risk_, atol=1e-5)
-    np.testing.assert_allclose(base.keypoints_, perm.keypoints_, atol=1e-3)
+    # The fit sorts the answers first, so every sum, the EM's last iteration and a tie between two
+    # visibilities are the same: equal to the bit (before, seed 658 moved a part 0.01 px and other
+    # orders flipped a tied visibility).
+    np.testing.assert_array_equal(base.risk_, perm.risk_)
+    np.testing.assert_array_equal(base.keypoints_, perm.keypoints_)
     assert np.all((base.risk_ >= 0) & (base.risk_ <= 1))
+    # per click, in the order the answers were given
+    clicked = clicks[:, :, 2] > 0
+    per_answer = np.zeros(clicked.shape)
+    per_answer[clicked] = base.click_inlier_proba_
+    np.testing.assert_array_equal(per_answer[order][clicked[order]], perm.click_inlier_proba_)
+
+
+@pytest.mark.parametrize("seed, order", [(519, [1, 5, 0, 4, 3, 2]), (658, [4, 1, 2, 3, 5, 0]),
+                                         (1223, [0, 4, 3, 1, 2, 5])])
+def test_orders_that_once_flipped_a_tied_visibility_give_the_same_fit(seed, order):
+    test_the_order_of_answers_does_not_matter.hypothesis.inner_test(seed, order)
 
 
 def test_answers_from_the_service_become_json_results():
