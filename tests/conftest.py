@@ -76,6 +76,20 @@ def database_url(request, tmp_path):
         drop_postgres_database(url)
 
 
+@pytest.fixture
+def twin_postgres_engines():
+    """Engines on two migrated, empty PostgreSQL databases: seeded alike, one runs a batch path and the
+    other the one-at-a-time path it must equal."""
+    from app.db import make_engine
+
+    urls = [new_postgres_database(), new_postgres_database()]
+    engines = [make_engine(url) for url in urls]
+    yield engines
+    for engine, url in zip(engines, urls):
+        engine.dispose()
+        drop_postgres_database(url)
+
+
 @pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
 def empty_database_url(request, tmp_path):
     """An empty database (no migration run) of each kind, for migration tests."""

@@ -3,6 +3,7 @@ leaves alone) end as `answer_in` one answer after the other ends: the same repli
 from __future__ import annotations
 
 import asyncio
+import collections
 import random
 from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime, timedelta, timezone
@@ -18,7 +19,6 @@ from app.services import scheduling
 from app.services.errors import ServiceError
 from app.services.scheduling import ANSWER_ALONE, AnswerRequest, WorkerTx
 from app.security import hash_token
-from conftest import drop_postgres_database, new_postgres_database
 from support import insert_project_and_workers
 
 NOW = datetime(2026, 6, 1, 12, tzinfo=timezone.utc)
@@ -98,44 +98,38 @@ def _state(conn) -> dict:
 
 @pytest.mark.parametrize("seed", range(6))
 @pytest.mark.postgres
-def test_the_batch_ends_as_answer_in_one_after_the_other(seed):
+def test_the_batch_ends_as_answer_in_one_after_the_other(seed, twin_postgres_engines):
     """Two databases seeded alike: `answer_many` (then `answer_in` for what it left) in one, `answer_in`
     answer by answer in the other. Same reply to every request, same rows, and each task's count is its
     answers."""
-    urls = [new_postgres_database(), new_postgres_database()]
-    engines = [make_engine(url) for url in urls]
-    try:
-        for engine in engines:
-            with engine.begin() as conn:
-                leases = _seed(conn, seed)
-        requests = _requests(leases, seed)
-        with engines[0].connect() as conn:
-            seeded = dict(conn.execute(sa.text("SELECT id, answers_count FROM tasks")).all())
-        with engines[0].begin() as conn:
-            tx = WorkerTx(conn, orm=False)
-            stored = scheduling.answer_many(tx, requests)
-            batch = [_answer_alone(tx, r) if s is ANSWER_ALONE else s for r, s in zip(requests, stored)]
-        with engines[1].begin() as conn:
-            tx = WorkerTx(conn, orm=False)
-            one_by_one = [_answer_alone(tx, r) for r in requests]
-        assert batch == one_by_one
-        # Most of the batch was stored by the two statements, and a task often had several answers in it.
-        in_bulk = [requests[i] for i, s in enumerate(stored) if s is not ANSWER_ALONE]
-        assert len(in_bulk) >= len(requests) // 3
-        tasks_in_bulk = [dict((aid, t) for aid, t, _ in leases)[r.assignment_id] for r in in_bulk]
-        assert len(set(tasks_in_bulk)) < len(tasks_in_bulk)
-        with engines[0].connect() as conn0, engines[1].connect() as conn1:
-            state = _state(conn0)
-            assert state == _state(conn1)
-            answers_per_task = dict(conn0.execute(sa.text(
-                "SELECT task_id, count(*) FROM answers GROUP BY task_id")).all())
-        for task_id, count, required, status in state["tasks"]:
-            assert count == seeded[task_id] + answers_per_task.get(task_id, 0) <= required
-            assert status == ("complete" if count == required else "open")
-    finally:
-        for engine, url in zip(engines, urls):
-            engine.dispose()
-            drop_postgres_database(url)
+    engines = twin_postgres_engines
+    for engine in engines:
+        with engine.begin() as conn:
+            leases = _seed(conn, seed)
+    requests = _requests(leases, seed)
+    with engines[0].connect() as conn:
+        seeded = dict(conn.execute(sa.text("SELECT id, answers_count FROM tasks")).all())
+    with engines[0].begin() as conn:
+        tx = WorkerTx(conn, orm=False)
+        stored = scheduling.answer_many(tx, requests)
+        batch = [_answer_alone(tx, r) if s is ANSWER_ALONE else s for r, s in zip(requests, stored)]
+    with engines[1].begin() as conn:
+        tx = WorkerTx(conn, orm=False)
+        one_by_one = [_answer_alone(tx, r) for r in requests]
+    assert batch == one_by_one
+    # Most of the batch was stored by the two statements, and a task often had several answers in it.
+    in_bulk = [requests[i] for i, s in enumerate(stored) if s is not ANSWER_ALONE]
+    assert len(in_bulk) >= len(requests) // 3
+    tasks_in_bulk = [dict((aid, t) for aid, t, _ in leases)[r.assignment_id] for r in in_bulk]
+    assert len(set(tasks_in_bulk)) < len(tasks_in_bulk)
+    with engines[0].connect() as conn0, engines[1].connect() as conn1:
+        state = _state(conn0)
+        assert state == _state(conn1)
+        answers_per_task = dict(conn0.execute(sa.text(
+            "SELECT task_id, count(*) FROM answers GROUP BY task_id")).all())
+    for task_id, count, required, status in state["tasks"]:
+        assert count == seeded[task_id] + answers_per_task.get(task_id, 0) <= required
+        assert status == ("complete" if count == required else "open")
 
 
 @pytest.mark.parametrize("database_url", ["postgres"], indirect=True)
@@ -224,8 +218,12 @@ def test_the_dispatcher_stores_a_batch_of_answers_at_once(database_url, monkeypa
             conn.execute(sa.text("UPDATE assignments SET expires_at = :e"), {"e": NOW + timedelta(minutes=10)})
         dispatcher = WorkerDispatcher(engine, threads=1)
         later = NOW + timedelta(seconds=5)
-        ops = [(scheduling.answer_and_lease_next if i % 2 else scheduling.answer_and_advance, aid, f"tok-{aid}",
-                {"closer": 1}, f"c-{aid}", 4000, later, 0.0) for i, (aid, _, _) in enumerate(leases)]
+        # Only a worker who holds no other lease asks for the next task: one who does would resume that lease
+        # under a new token, and their own answer to it, in flight with the old token, would be refused.
+        holds = collections.Counter(w for *_, w in leases)
+        asks = [i % 2 == 1 and holds[w] == 1 for i, (*_, w) in enumerate(leases)]
+        ops = [(scheduling.answer_and_lease_next if ask else scheduling.answer_and_advance, aid, f"tok-{aid}",
+                {"closer": 1}, f"c-{aid}", 4000, later, 0.0) for ask, (aid, _, _) in zip(asks, leases)]
 
         async def gather():
             return await asyncio.gather(*(dispatcher.call(op, *args) for op, *args in ops))
@@ -234,11 +232,12 @@ def test_the_dispatcher_stores_a_batch_of_answers_at_once(database_url, monkeypa
             results = pool.submit(asyncio.run, gather()).result()
         dispatcher.close()
         assert calls and max(calls) >= scheduling.MIN_BATCH
-        replies = [r[0] if i % 2 else r for i, r in enumerate(results)]
+        assert any(asks)
+        replies = [r[0] if ask else r for ask, r in zip(asks, results)]
         assert all(r.status == "submitted" and not r.duplicate for r in replies)
         task_of = {aid: t for aid, t, _ in leases}
         for i, (_, task_id, _) in enumerate(leases):
-            if i % 2:  # the next lease is of another task, or there is none left for that worker
+            if asks[i]:  # the next lease is of another task, or there is none left for that worker
                 following = results[i][1]
                 assert following.status in ("leased", "nothing_left")
                 assert following.lease is None or following.lease.task_id != task_id

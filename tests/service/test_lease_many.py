@@ -16,7 +16,6 @@ from app.dispatch import WorkerDispatcher
 from app.models import Assignment, Project, Task
 from app.services import scheduling
 from app.services.scheduling import LEASE_ALONE, LeaseRequest, WorkerTx
-from conftest import drop_postgres_database, new_postgres_database
 from support import insert_depth_tasks, insert_project_and_workers
 
 NOW = datetime(2026, 6, 1, 12, tzinfo=timezone.utc)
@@ -65,43 +64,37 @@ def _requests(workers) -> list[LeaseRequest]:
 
 @pytest.mark.parametrize("seed", range(6))
 @pytest.mark.postgres
-def test_the_batch_gets_the_tasks_one_lease_after_the_other_would(seed):
+def test_the_batch_gets_the_tasks_one_lease_after_the_other_would(seed, twin_postgres_engines):
     """Two databases seeded alike: `lease_many` in one, `lease_in` request by request in the other."""
     rng = random.Random(100 + seed)
     workers = rng.sample(range(N_WORKERS - 1), rng.randint(scheduling.MIN_BATCH, N_WORKERS - 1))  # of w0..w10
-    urls = [new_postgres_database(), new_postgres_database()]
-    engines = [make_engine(url) for url in urls]
-    try:
-        for engine in engines:
-            with engine.begin() as conn:
-                _seed(conn, seed)
-        with engines[0].begin() as conn:
-            tx = WorkerTx(conn, orm=False)
-            batch = scheduling.lease_many(tx, _requests(workers))
-            placed = [lease for lease in batch if lease is not LEASE_ALONE]
-            # Those it leaves alone (no task left among the candidates it read) go to lease_in after it, in
-            # their order, as the dispatcher runs them.
-            batch = [scheduling.lease_in(tx, 1, "local", f"w{w}", NOW + timedelta(seconds=1))
-                     if lease is LEASE_ALONE else lease for w, lease in zip(workers, batch)]
-            _slots_ok(conn)
-        with engines[1].begin() as conn:
-            tx = WorkerTx(conn, orm=False)
-            one_by_one = [scheduling.lease_in(tx, 1, "local", f"w{w}", NOW + timedelta(seconds=1)) for w in workers]
-        got = [None if lease is None else lease.task_id for lease in batch]
-        assert got == [None if lease is None else lease.task_id for lease in one_by_one]
-        assert placed
-        with engines[0].connect() as conn:
-            rows = {r.id: r for r in conn.execute(sa.select(Assignment)).all()}
-        for lease in placed:  # stored as `lease_in` stores them: the token's digest, the lease's times
-            row = rows[lease.assignment_id]
-            assert row.status == "leased" and row.task_id == lease.task_id
-            assert row.submit_token_hash == scheduling.hash_token(lease.submit_token)
-            assert row.expires_at == lease.expires_at and row.leased_at == NOW + timedelta(seconds=1)
-            assert lease.payload == {"t": lease.task_id} and lease.kind == "pairwise_depth"
-    finally:
-        for engine, url in zip(engines, urls):
-            engine.dispose()
-            drop_postgres_database(url)
+    engines = twin_postgres_engines
+    for engine in engines:
+        with engine.begin() as conn:
+            _seed(conn, seed)
+    with engines[0].begin() as conn:
+        tx = WorkerTx(conn, orm=False)
+        batch = scheduling.lease_many(tx, _requests(workers))
+        placed = [lease for lease in batch if lease is not LEASE_ALONE]
+        # Those it leaves alone (no task left among the candidates it read) go to lease_in after it, in
+        # their order, as the dispatcher runs them.
+        batch = [scheduling.lease_in(tx, 1, "local", f"w{w}", NOW + timedelta(seconds=1))
+                 if lease is LEASE_ALONE else lease for w, lease in zip(workers, batch)]
+        _slots_ok(conn)
+    with engines[1].begin() as conn:
+        tx = WorkerTx(conn, orm=False)
+        one_by_one = [scheduling.lease_in(tx, 1, "local", f"w{w}", NOW + timedelta(seconds=1)) for w in workers]
+    got = [None if lease is None else lease.task_id for lease in batch]
+    assert got == [None if lease is None else lease.task_id for lease in one_by_one]
+    assert placed
+    with engines[0].connect() as conn:
+        rows = {r.id: r for r in conn.execute(sa.select(Assignment)).all()}
+    for lease in placed:  # stored as `lease_in` stores them: the token's digest, the lease's times
+        row = rows[lease.assignment_id]
+        assert row.status == "leased" and row.task_id == lease.task_id
+        assert row.submit_token_hash == scheduling.hash_token(lease.submit_token)
+        assert row.expires_at == lease.expires_at and row.leased_at == NOW + timedelta(seconds=1)
+        assert lease.payload == {"t": lease.task_id} and lease.kind == "pairwise_depth"
 
 
 @pytest.mark.parametrize("database_url", ["postgres"], indirect=True)
