@@ -593,7 +593,7 @@ def answer_in(tx: WorkerTx, assignment_id: str, submit_token: str, answer: Any, 
             tx.run("expire", {"aid": aid})
             raise Conflict("the lease expired and its slot was given to another worker")
 
-    flagged_fast = bool(min_seconds_on_task and active_ms is not None and active_ms < min_seconds_on_task * 1000)
+    flagged_fast = _too_fast(active_ms, min_seconds_on_task)
     if flagged_fast and not flagged:
         tx.run("flag_worker", {"wid": worker_id, "yes": True,
                                "reason": f"answered in {active_ms} ms (minimum {min_seconds_on_task:g} s)"})
@@ -623,6 +623,10 @@ def answer_in(tx: WorkerTx, assignment_id: str, submit_token: str, answer: Any, 
                         worker=worker)
 
 
+def _too_fast(active_ms: int | None, min_seconds_on_task: float) -> bool:
+    return bool(min_seconds_on_task and active_ms is not None and active_ms < min_seconds_on_task * 1000)
+
+
 @dataclass(frozen=True)
 class AnswerRequest:
     """One answer as `answer_in` takes it."""
@@ -644,9 +648,9 @@ def answer_many(tx: WorkerTx, requests: list[AnswerRequest]) -> list[SubmitResul
     here: a live lease, answered once in the batch with its token and a valid answer, by a worker neither
     blocked nor newly too fast, of a task that is not gold and that this answer does not complete under
     adaptive redundancy, and no earlier answer of that task in the batch left alone. A task's answers in
-    the batch count up from its stored count, in the batch's order. Everything else comes back as ANSWER_ALONE, for the caller to run through `answer_in`
-    afterwards (which has the rules and the errors for all of it, and then sees these answers stored); so
-    do batches of fewer than MIN_BATCH answers."""
+    the batch count up from its stored count, in the batch's order. Everything else comes back as
+    ANSWER_ALONE, for the caller to run through `answer_in` afterwards (which has the rules and the errors
+    for all of it, and then sees these answers stored); so do batches of fewer than MIN_BATCH answers."""
     out: list[SubmitResult | object] = [ANSWER_ALONE] * len(requests)
     if not tx.postgres or len(requests) < MIN_BATCH:
         return out
@@ -663,8 +667,7 @@ def answer_many(tx: WorkerTx, requests: list[AnswerRequest]) -> list[SubmitResul
         (aid, status, token_hash, task_id, worker_id, project_id, leased_at, expires_at, blocked, flagged,
          payload, _, required, answers_count, is_gold, kind, adaptive, build_id, worker_source,
          worker_external_id) = row
-        flagged_fast = bool(request.min_seconds_on_task and request.active_ms is not None
-                            and request.active_ms < request.min_seconds_on_task * 1000)
+        flagged_fast = _too_fast(request.active_ms, request.min_seconds_on_task)
         count = counted.get(task_id, (answers_count, ""))[0] + 1
         stored_answer = None
         if not (aid in seen or task_id in alone or status != "leased" or blocked or is_gold
