@@ -221,10 +221,10 @@ class PartClicks:
         self.worker_spread_ = tau_w
         self.worker_mistake_ = eps_w
         # per click, in the order of the answers as given (answer, then part)
-        by_answer, clicked = np.zeros((n, k)), np.zeros((n, k), dtype=bool)
-        by_answer[order[a_idx], j_idx] = resp
-        clicked[order[a_idx], j_idx] = True
-        self.click_inlier_proba_ = by_answer[clicked]
+        by_answer = np.zeros((n, k))
+        by_answer[a_idx, j_idx] = resp
+        given = np.argsort(order)
+        self.click_inlier_proba_ = by_answer[given][vis[given] > 0]
         self.n_votes_ = np.bincount(t_code, minlength=n_t)
         return self
 

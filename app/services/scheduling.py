@@ -279,10 +279,11 @@ class WorkerTx:
         self._owns_session = session is None
 
     def run(self, name: str, params: dict, exclude: str = ""):
+        sql = self.dialect.sql(_SQL[name], exclude)
         if name in _PLANNED_EACH_TIME:
-            self.cursor.execute(self.dialect.sql(_SQL[name], exclude), params, prepare=False)
+            self.cursor.execute(sql, params, prepare=False)  # psycopg only; SQLite never runs these
         else:
-            self.cursor.execute(self.dialect.sql(_SQL[name], exclude), params)
+            self.cursor.execute(sql, params)
         return self.cursor
 
     def first(self, name: str, params: dict):
