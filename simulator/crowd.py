@@ -42,7 +42,7 @@ class CrowdConfig:
     worker_prefix: str = "sim"
     profile_jitter: float = 0.15
     request_timeout_s: float = 30.0
-    idle_checks: int = 3  # after a 204, come back this many times (leases of others may expire)
+    idle_checks: int = 3  # after a 204, come back this many times after the crowd's last lease (it may expire)
     idle_wait_s: float = 0.25
 
 
@@ -87,6 +87,7 @@ class Crowd:
                                                           self.config.profile_jitter)
         self.worker_ids = [f"{self.config.worker_prefix}-{self.config.seed}-{i:03d}" for i in range(self.config.n_workers)]
         self._lock = threading.Lock()
+        self._leases_granted = 0  # by the whole crowd; restarts the idle streaks of the others
 
     def close(self) -> None:
         self.client.close()
@@ -134,6 +135,7 @@ class Crowd:
         with self._lock:
             run.workers[worker_id] = profile.name
         done = server_errors = idle = 0
+        leases_seen = -1
         while not stop.is_set() and time.monotonic() < deadline:
             if cfg.max_tasks_per_worker is not None and done >= cfg.max_tasks_per_worker:
                 return
@@ -149,7 +151,12 @@ class Crowd:
                 time.sleep(0.1)
                 continue
             if lease.status_code == 204:
-                idle += 1
+                # A lease granted to anyone since this worker's last look may be abandoned and expire,
+                # freeing a slot only this worker can still fill: the streak counts from there.
+                with self._lock:
+                    granted = self._leases_granted
+                idle = 1 if granted != leases_seen else idle + 1
+                leases_seen = granted
                 if idle > cfg.idle_checks:
                     return
                 time.sleep(min(cfg.idle_wait_s, max(deadline - time.monotonic(), 0)))
@@ -164,6 +171,8 @@ class Crowd:
             body = lease.json()
             assignment_id, token, task = body["assignment_id"], body["submit_token"], body["task"]
             self._count(run, "leased")
+            with self._lock:
+                self._leases_granted += 1
             truth = self.truth_of(task)
             if truth is None:
                 self._count(run, "no_truth", f"no truth for task {task.get('id')} ({task.get('kind')})")

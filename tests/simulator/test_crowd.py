@@ -103,6 +103,23 @@ def test_an_empty_project_ends_at_once_and_limits_bound_the_run(tmp_path, serve,
     assert 7 <= run.counts["submitted"] <= 7 + 4
 
 
+def test_idle_workers_wait_out_every_lease_the_crowd_takes(tmp_path, serve, fake_service):
+    # One slot; every lease is left to expire (0.3 s). Each idle worker began its 204 streak when the
+    # first lease went out, long before the later leases: had the streak not restarted at each new
+    # lease, the workers left ~0.75 s in, while a lease still held the slot (CI once saw a task end a
+    # vote short this way).
+    write_pose_set(tmp_path / "lsp", 1, seed=5)
+    task = next(t for t in _pose_tasks(tmp_path / "lsp") if t["kind"] == "orientation")
+    service = fake_service([task], redundancy=1, lease_seconds=0.3)
+    url = serve(service)
+    config = CrowdConfig(n_workers=5, abandon_rate=1.0, abandon_return_fraction=0.0, idle_checks=3,
+                         idle_wait_s=0.25, max_seconds=20)
+    with Crowd(url, TruthIndex.from_sources(tmp_path / "lsp"), config) as crowd:
+        run = crowd.run_project(1)
+    assert run.counts["abandoned"] == 5
+    assert sorted(a["worker_id"] for a in service.assignments.values()) == sorted(crowd.worker_ids)
+
+
 def test_cli_simulate_reports_figures(tmp_path, serve, fake_service, capsys):
     write_pose_set(tmp_path / "lsp", 2, seed=4)
     url = serve(fake_service(_pose_tasks(tmp_path / "lsp"), redundancy=3))
