@@ -87,7 +87,6 @@ class Crowd:
                                                           self.config.profile_jitter)
         self.worker_ids = [f"{self.config.worker_prefix}-{self.config.seed}-{i:03d}" for i in range(self.config.n_workers)]
         self._lock = threading.Lock()
-        self._leases_granted = 0  # by the whole crowd; restarts the idle streaks of the others
 
     def close(self) -> None:
         self.client.close()
@@ -154,7 +153,7 @@ class Crowd:
                 # A lease granted to anyone since this worker's last look may be abandoned and expire,
                 # freeing a slot only this worker can still fill: the streak counts from there.
                 with self._lock:
-                    granted = self._leases_granted
+                    granted = run.counts["leased"]
                 idle = 1 if granted != leases_seen else idle + 1
                 leases_seen = granted
                 if idle > cfg.idle_checks:
@@ -171,8 +170,6 @@ class Crowd:
             body = lease.json()
             assignment_id, token, task = body["assignment_id"], body["submit_token"], body["task"]
             self._count(run, "leased")
-            with self._lock:
-                self._leases_granted += 1
             truth = self.truth_of(task)
             if truth is None:
                 self._count(run, "no_truth", f"no truth for task {task.get('id')} ({task.get('kind')})")
