@@ -43,6 +43,8 @@ def cmd_serve(args) -> int:
     if args.exports_root:
         os.environ["CROWDSET_EXPORTS_ROOT"] = args.exports_root
     os.environ.setdefault("CROWDSET_FREEZE_GC", "true")
+    # PostgreSQL: each serving process's batches in a database process of its own, where a core is left for it.
+    os.environ.setdefault("CROWDSET_DISPATCH_PROCESS", "true" if args.workers < (os.cpu_count() or 1) else "false")
     try:
         from app.main import create_app
 

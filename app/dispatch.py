@@ -25,6 +25,9 @@ cannot lose the others' work; alone, the failing one rolls back and its error re
 from __future__ import annotations
 
 import asyncio
+import multiprocessing
+import pickle
+import signal
 import threading
 import time
 from collections import deque
@@ -36,7 +39,7 @@ from sqlalchemy import Engine
 
 from app.db import WAIT_FOR_WRITE_LOCK, WalCheckpointer, WriteLockBusy, is_sqlite
 from app.services import scheduling
-from app.services.errors import Conflict, ServiceError
+from app.services.errors import Conflict, ServiceError, Unavailable
 from app.services.scheduling import RetryLater, WorkerTx
 
 # One on PostgreSQL too: a batch's answers and leases are a few statements for all of them (answer_many,
@@ -51,8 +54,9 @@ MAX_RETRIES = 200  # RetryLater rounds of one lease, a few ms apart (about 2 s i
 class _Call:
     operation: Callable[..., Any]
     args: tuple
-    loop: asyncio.AbstractEventLoop
-    future: asyncio.Future
+    loop: asyncio.AbstractEventLoop | None  # None in the database process: its results go back by pipe
+    future: asyncio.Future | None
+    key: int = 0  # which call a database process's result is for
     retries: int = 0
     outcome: Any = None
     failed: bool = False
@@ -65,12 +69,16 @@ class WorkerDispatcher:
     On SQLite (`on_loop`) it runs on the event loop when it can, on a connection the dispatcher keeps.
     Threads start on demand, up to `threads` (one by default: SQLite has one writer at a time, and a
     PostgreSQL batch's answers and leases take a few statements for all of them; more threads, each with
-    its own connection, overlap long batches), and stop after `idle_seconds` without work; a thread holds a
-    database connection only while it runs a batch."""
+    its own connection, overlap long batches), and stop after `idle_seconds` without work. On SQLite a thread
+    holds a database connection only while it runs a batch; on PostgreSQL it keeps one until it stops."""
 
     def __init__(self, engine: Engine, *, max_batch: int = 64, threads: int | None = None,
-                 idle_seconds: float = 5.0, on_loop: bool | None = None, lock_poll_limit: float = 1.0):
+                 idle_seconds: float = 5.0, on_loop: bool | None = None, lock_poll_limit: float = 1.0,
+                 process: bool = False):
         self._engine = engine
+        # PostgreSQL: the batches run in a child process (`DatabaseProcess`), not on this process's threads.
+        self._process_mode = process and not is_sqlite(engine)
+        self._process: DatabaseProcess | None = None
         self._lock_poll_limit = lock_poll_limit  # a lock busy longer than this: the batch waits on a thread
         self._busy_since: float | None = None
         # SQLite only: a PostgreSQL statement is a round trip, which the event loop must not wait for.
@@ -96,7 +104,9 @@ class WorkerDispatcher:
     async def call(self, operation: Callable[..., Any], *args) -> Any:
         loop = asyncio.get_running_loop()
         item = _Call(operation, args, loop, loop.create_future())
-        if self._on_loop:
+        if self._process_mode:
+            self._database_process().submit(item, loop)
+        elif self._on_loop:
             self._loop_queue.append(item)
             if not self._drain_scheduled:
                 self._drain_scheduled = True
@@ -119,12 +129,24 @@ class WorkerDispatcher:
             self._threads.add(thread)
             thread.start()
 
+    def _database_process(self) -> "DatabaseProcess":
+        """The child process, started on first use and again after it died (its calls then failed with 503)."""
+        if self._process is None or not self._process.alive:
+            if self._process is not None:
+                self._process.close()
+            self._process = DatabaseProcess(self._engine.url.render_as_string(hide_password=False),
+                                            max_batch=self._max_batch, threads=self._max_threads)
+        return self._process
+
     @property
     def running(self) -> int:
         return len(self._threads)
 
     def close(self, timeout: float = 10.0) -> None:
         """Finish what is queued and stop the threads (at shutdown); a later call starts them again."""
+        if self._process is not None:
+            self._process.close(timeout)
+            self._process = None
         if self._loop_queue:
             self._enqueue([self._loop_queue.popleft() for _ in range(len(self._loop_queue))])
         self._close_loop_connection()
@@ -216,34 +238,48 @@ class WorkerDispatcher:
     # ------------------------------------------------------------------ the threads ----------------
     def _serve(self) -> None:
         me = threading.current_thread()
-        while True:
-            with self._wake:
-                while not self._queue:
-                    if self._closing:
-                        self._threads.discard(me)
-                        return
-                    self._idle += 1
-                    woken = self._wake.wait(self._idle_seconds)
-                    self._idle -= 1
-                    if not woken and not self._queue:
-                        self._threads.discard(me)
-                        return
-                batch = [self._queue.popleft() for _ in range(min(self._max_batch, len(self._queue)))]
-                if self._queue:
-                    self._dispatch()  # more than one batch waits: another thread takes the rest
-            wait = min(item.not_before for item in batch) - time.monotonic()
-            if wait > 0:
-                time.sleep(wait)
-            self._run_batch(batch)
-            retry = [item for item in batch if item.outcome is _RETRY]
-            if retry:
-                with self._wake:
-                    self._queue.extendleft(reversed(retry))
-            self._deliver([item for item in batch if item.outcome is not _RETRY])
-
-    def _run_batch(self, batch: list[_Call]) -> None:
+        # PostgreSQL: the thread keeps its connection from batch to batch, so a batch pays no pool checkout
+        # and no pre-ping (a round trip each, and the thread waits for the GIL after every round trip).
+        kept: list | None = None if is_sqlite(self._engine) else [None]
         try:
-            with self._engine.connect() as conn, self._checkpoints_elsewhere(conn):
+            while True:
+                with self._wake:
+                    while not self._queue:
+                        if self._closing:
+                            self._threads.discard(me)
+                            return
+                        self._idle += 1
+                        woken = self._wake.wait(self._idle_seconds)
+                        self._idle -= 1
+                        if not woken and not self._queue:
+                            self._threads.discard(me)
+                            return
+                    batch = [self._queue.popleft() for _ in range(min(self._max_batch, len(self._queue)))]
+                    if self._queue:
+                        self._dispatch()  # more than one batch waits: another thread takes the rest
+                wait = min(item.not_before for item in batch) - time.monotonic()
+                if wait > 0:
+                    time.sleep(wait)
+                self._run_batch(batch, kept)
+                retry = [item for item in batch if item.outcome is _RETRY]
+                if retry:
+                    with self._wake:
+                        self._queue.extendleft(reversed(retry))
+                self._deliver([item for item in batch if item.outcome is not _RETRY])
+        finally:
+            if kept and kept[0] is not None:
+                kept[0].close()
+
+    def _run_batch(self, batch: list[_Call], kept: list | None = None) -> None:
+        """`kept`: a one-item list holding the connection to run on (None: take one from the pool), where the
+        connection stays for the next batch; after a failure it is closed and the slot emptied, so the next
+        batch takes a fresh (pinged) one from the pool."""
+        conn = kept[0] if kept else None
+        reused = conn is not None
+        try:
+            if conn is None:
+                conn = self._engine.connect()
+            with self._checkpoints_elsewhere(conn):
                 with conn.begin():
                     tx = WorkerTx(conn)
                     try:
@@ -255,11 +291,27 @@ class WorkerDispatcher:
                     finally:
                         tx.close()
         except Exception as exc:  # an operation failed inside the batch, or BEGIN / COMMIT failed
+            # A kept connection can have died since its last batch (the server restarted, the backend was
+            # ended), which a pool checkout's ping would have caught: nothing of the batch ran, so it runs
+            # again, whole, on a fresh connection from the pool.
+            stale = reused and conn.invalidated
+            if conn is not None:
+                conn.close()
+            if kept:
+                kept[0] = None
+            if stale:
+                self._run_batch(batch, kept)
+                return
             if len(batch) > 1:  # nothing of it was stored: one per transaction, only the failing one fails
                 for item in batch:
                     self._run_batch([item])
                 return
             batch[0].outcome, batch[0].failed = exc, True
+        else:
+            if kept is None:
+                conn.close()
+            else:
+                kept[0] = conn
         self.batches += 1
         self.calls += len(batch)
 
@@ -331,14 +383,187 @@ class WorkerDispatcher:
             raise  # rolls the transaction back (a shared one is then run again one per transaction)
 
     def _deliver(self, items: list[_Call]) -> None:
-        by_loop: dict[asyncio.AbstractEventLoop, list[_Call]] = {}
-        for item in items:
-            by_loop.setdefault(item.loop, []).append(item)
-        for loop, calls in by_loop.items():
+        _deliver_to_loops(items)
+
+
+class DatabaseProcess:
+    """A child process that runs the worker routes' batches (PostgreSQL), so that neither the database
+    client's CPU nor its waits hold this process's GIL: on one process a batch's every round trip made the
+    database thread wait for the event loop to give the GIL back (up to the 5 ms switch interval each), so
+    the loop and the batch ran in turn instead of side by side (docs/benchmarks.md, step 14).
+
+    Calls queued in a turn of the event loop go to the child as one message; the child runs them with a
+    `WorkerDispatcher` of its own (same batches, failure rules and retries) and sends each batch's results
+    back, which a reader thread here hands to the waiting requests. If the child dies, its pending calls
+    fail with 503 and the next call starts a new one."""
+
+    def __init__(self, database_url: str, *, max_batch: int, threads: int):
+        context = multiprocessing.get_context("spawn")  # not fork: this process has threads
+        self._pipe, child_end = context.Pipe(duplex=True)
+        self._child = context.Process(target=_database_process_main, name="crowdset-db", daemon=True,
+                                      args=(child_end, database_url, max_batch, threads))
+        self._child.start()
+        child_end.close()
+        self._lock = threading.Lock()  # guards the two below and the pipe's sending side
+        self._pending: dict[int, _Call] = {}
+        self._outbox: list[tuple] = []
+        self._next_key = 0
+        self._flush_scheduled = False
+        self.alive = True
+        self._reader = threading.Thread(target=self._read, name="crowdset-db-results", daemon=True)
+        self._reader.start()
+
+    def submit(self, item: _Call, loop: asyncio.AbstractEventLoop) -> None:
+        with self._lock:
+            if not self.alive:
+                _fail([item])
+                return
+            self._next_key += 1
+            item.key = self._next_key
+            self._pending[item.key] = item
+            self._outbox.append((item.key, item.operation, item.args))
+            if self._flush_scheduled:
+                return
+            self._flush_scheduled = True
+        loop.call_soon(self._flush)
+
+    def _flush(self) -> None:
+        """What this turn of the loop queued, as one message."""
+        with self._lock:
+            calls, self._outbox, self._flush_scheduled = self._outbox, [], False
+            if not calls:
+                return
             try:
-                loop.call_soon_threadsafe(_resolve, calls)
-            except RuntimeError:
-                pass  # that loop has closed: nobody is waiting any more
+                message = pickle.dumps(calls, pickle.HIGHEST_PROTOCOL)
+            except Exception:  # an argument that does not pickle: that call fails, the others go
+                message, calls = self._without_unpicklable(calls)
+            try:
+                self._pipe.send_bytes(message)
+            except (OSError, ValueError):  # the child is gone
+                self._stopped()
+
+    def _without_unpicklable(self, calls: list[tuple]) -> tuple[bytes, list[tuple]]:
+        """(the message of the calls that pickle, those calls); the others fail now (the caller holds `_lock`)."""
+        kept, failed = [], []
+        for call in calls:
+            try:
+                pickle.dumps(call, pickle.HIGHEST_PROTOCOL)
+                kept.append(call)
+            except Exception as exc:
+                item = self._pending.pop(call[0])
+                item.outcome, item.failed = TypeError(f"cannot send this call to the database process: {exc}"), True
+                failed.append(item)
+        _deliver_to_loops(failed)
+        return pickle.dumps(kept, pickle.HIGHEST_PROTOCOL), kept
+
+    def _read(self) -> None:
+        try:
+            while True:
+                results = pickle.loads(self._pipe.recv_bytes())
+                done = []
+                with self._lock:
+                    for key, failed, outcome in results:
+                        item = self._pending.pop(key, None)
+                        if item is not None:  # else failed already: the child was stopped and this came late
+                            item.outcome, item.failed = outcome, failed
+                            done.append(item)
+                _deliver_to_loops(done)
+        except (EOFError, OSError):
+            pass
+        with self._lock:
+            self._stopped()
+
+    def _stopped(self) -> None:
+        """The child is gone (the caller holds `_lock`): whatever it had not answered fails with 503."""
+        self.alive = False
+        left, self._pending = list(self._pending.values()), {}
+        _fail(left)
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Let the child finish what it was sent, then stop it."""
+        with self._lock:
+            try:
+                if self._outbox:
+                    self._pipe.send_bytes(pickle.dumps(self._outbox, pickle.HIGHEST_PROTOCOL))
+                    self._outbox = []
+                self._pipe.send_bytes(b"")  # the end
+            except (OSError, ValueError):
+                pass
+        self._child.join(timeout)
+        if self._child.is_alive():
+            self._child.kill()
+            self._child.join()
+        self._reader.join(timeout)
+        self._pipe.close()
+
+
+class _ChildDispatcher(WorkerDispatcher):
+    """The database process's dispatcher: results go back through the pipe instead of to a loop."""
+
+    def __init__(self, engine: Engine, pipe, **kwargs):
+        super().__init__(engine, on_loop=False, **kwargs)
+        self._pipe, self._send_lock = pipe, threading.Lock()
+
+    def _deliver(self, items: list[_Call]) -> None:
+        message = _dump_results(items)
+        with self._send_lock:
+            self._pipe.send_bytes(message)
+
+
+def _dump_results(items: list[_Call]) -> bytes:
+    results = [(item.key, item.failed, item.outcome) for item in items]
+    try:
+        return pickle.dumps(results, pickle.HIGHEST_PROTOCOL)
+    except Exception:  # an error that does not pickle (a driver's): its text, as a 500 would log it
+        return pickle.dumps([(key, failed, outcome if _pickles(outcome) else RuntimeError(repr(outcome)))
+                             for key, failed, outcome in results], pickle.HIGHEST_PROTOCOL)
+
+
+def _pickles(value: Any) -> bool:
+    try:
+        pickle.dumps(value)
+        return True
+    except Exception:
+        return False
+
+
+def _database_process_main(pipe, database_url: str, max_batch: int, threads: int) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent says when to stop
+    from app.db import make_engine
+
+    engine = make_engine(database_url)
+    dispatcher = _ChildDispatcher(engine, pipe, max_batch=max_batch, threads=threads)
+    try:
+        while True:
+            try:
+                message = pipe.recv_bytes()
+            except (EOFError, OSError):
+                break  # the parent is gone
+            if not message:
+                break
+            dispatcher._enqueue([_Call(operation, args, None, None, key=key)
+                                 for key, operation, args in pickle.loads(message)])
+    finally:
+        dispatcher.close()
+        engine.dispose()
+        pipe.close()
+
+
+def _fail(items: list[_Call]) -> None:
+    for item in items:
+        item.outcome, item.failed = Unavailable("the database process stopped: try again"), True
+    _deliver_to_loops(items)
+
+
+def _deliver_to_loops(items: list[_Call]) -> None:
+    by_loop: dict[asyncio.AbstractEventLoop, list[_Call]] = {}
+    for item in items:
+        by_loop.setdefault(item.loop, []).append(item)
+    for loop, calls in by_loop.items():
+        try:
+            loop.call_soon_threadsafe(_resolve, calls)
+        except RuntimeError:
+            pass  # that loop has closed: nobody is waiting any more
 
 
 _RETRY = object()

@@ -59,7 +59,8 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
     app.state.rate_limiter = RateLimiter(settings.rate_limit_per_minute)
     # The worker routes' database work: many leases and answers per transaction.
     app.state.dispatcher = WorkerDispatcher(engine, max_batch=settings.dispatch_batch,
-                                            threads=settings.dispatch_threads or None)
+                                            threads=settings.dispatch_threads or None,
+                                            process=settings.dispatch_process)
     from app.console_auth import read_console_token
 
     # The console's session cookie also authorises the JSON API (writes need its CSRF header).

@@ -37,5 +37,8 @@ class Settings(BaseSettings):
     dispatch_batch: int = Field(64, ge=1, le=10_000)
     # Threads (and connections) of that group commit; 0: one (app/dispatch.py says why).
     dispatch_threads: int = Field(0, ge=0, le=64)
+    # PostgreSQL: run that group commit in a child process instead of threads of the serving process
+    # (`crowdset serve` sets it; app/dispatch.py, DatabaseProcess, says why).
+    dispatch_process: bool = False
     secure_cookies: bool = True
     check_schema: bool = True

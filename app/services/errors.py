@@ -11,6 +11,9 @@ class ServiceError(Exception):
         super().__init__(detail if isinstance(detail, str) else repr(detail))
         self.detail = detail
 
+    def __reduce__(self):  # pickled with its detail (a database process sends errors back), not its text
+        return type(self), (self.detail,)
+
 
 class NotFound(ServiceError):
     status_code = 404
@@ -26,3 +29,7 @@ class Conflict(ServiceError):
 
 class Invalid(ServiceError):
     status_code = 422
+
+
+class Unavailable(ServiceError):
+    status_code = 503

@@ -283,3 +283,144 @@ def test_fast_path_answers_exactly_as_the_fastapi_routes(tmp_path, monkeypatch):
     assert [s for s, _ in fast_exchange] == [201, 422, 422, 422, 404, 403, 422, 200, 200, 409, 404, 201, 201, 201, 201, 200]
     assert _scrub(fast_exchange) == _scrub(routed_exchange)
     assert fast_exchange[-1][1]["next_status"] == "nothing_left" and fast_exchange[-1][1]["next"] is None
+
+
+# ---------------------------------------------------------------- PostgreSQL: the database process -----
+@pytest.fixture
+def pg_notes():
+    from conftest import drop_postgres_database, new_postgres_database
+
+    url = new_postgres_database()
+    engine = make_engine(url)
+    with engine.begin() as conn:
+        conn.exec_driver_sql("CREATE TABLE notes (id INTEGER PRIMARY KEY, text VARCHAR(20) NOT NULL)")
+    yield engine
+    engine.dispose()
+    drop_postgres_database(url)
+
+
+def _sleep_then_insert(tx, note_id: int, seconds: float):
+    time.sleep(seconds)
+    return _insert(tx, note_id, "slept")
+
+
+@pytest.mark.postgres
+def test_a_database_process_keeps_the_failure_rules(pg_notes):
+    dispatcher = WorkerDispatcher(pg_notes, max_batch=64, process=True)
+    calls = [(_insert, i, f"n{i}") for i in range(30)]
+    calls.insert(10, (_insert_then_crash, 100))
+    calls.insert(20, (_insert_then_conflict, 200))
+    calls.insert(25, (_insert, 300, None))  # NOT NULL violated: a database error
+    results = _gather(dispatcher, calls)
+    child = dispatcher._process._child
+    dispatcher.close()
+
+    assert isinstance(results[10], RuntimeError) and "a bug in one operation" in str(results[10])
+    assert isinstance(results[20], Conflict) and results[20].detail == "refused, but what was written stays"
+    assert isinstance(results[25], sa.exc.IntegrityError)
+    assert [r for r in results if isinstance(r, int)] == list(range(30))
+    assert _notes(pg_notes) == {**{i: f"n{i}" for i in range(30)}, 200: "kept"}
+    assert not child.is_alive() and child.exitcode == 0  # close() let it finish and stop
+
+
+@pytest.mark.postgres
+def test_a_dead_database_process_fails_its_calls_with_503_and_the_next_call_starts_another(pg_notes):
+    import os
+    import signal
+
+    from app.services.errors import Unavailable
+
+    dispatcher = WorkerDispatcher(pg_notes, process=True)
+
+    async def scenario():
+        pending = asyncio.ensure_future(dispatcher.call(_sleep_then_insert, 1, 30.0))
+        await asyncio.sleep(0.2)
+        os.kill(dispatcher._process._child.pid, signal.SIGKILL)
+        try:
+            await asyncio.wait_for(pending, 20)
+        except Unavailable as exc:
+            first = exc
+        return first, await dispatcher.call(_insert, 2, "after")
+
+    with ThreadPoolExecutor(1) as pool:
+        failed, after = pool.submit(asyncio.run, scenario()).result()
+    dispatcher.close()
+    assert failed.status_code == 503 and "try again" in failed.detail
+    assert after == 2
+    assert _notes(pg_notes) == {2: "after"}  # the killed batch never committed
+
+
+@pytest.mark.postgres
+def test_a_kept_connection_that_died_costs_no_call(pg_notes):
+    """The PostgreSQL thread keeps its connection between batches (no pool ping); when the server ends it,
+    the next batch runs again on a fresh connection instead of failing."""
+    from conftest import _pg_admin_engine, postgres_base_url
+
+    dispatcher = WorkerDispatcher(pg_notes)
+    assert _gather(dispatcher, [(_insert, 1, "a")]) == [1]
+    admin = _pg_admin_engine(postgres_base_url())
+    with admin.connect() as conn:
+        ended = conn.execute(sa.text("SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                                     "WHERE datname = :db AND pid <> pg_backend_pid()"),
+                             {"db": pg_notes.url.database}).scalars().all()
+    admin.dispose()
+    assert ended and all(ended)
+    assert _gather(dispatcher, [(_insert, 2, "b")]) == [2]
+    assert _gather(dispatcher, [(_insert, i, "c") for i in range(3, 10)]) == list(range(3, 10))
+    dispatcher.close()
+    assert len(_notes(pg_notes)) == 9
+
+
+def test_service_errors_cross_a_process_with_their_detail():
+    import pickle
+
+    from app.dispatch import _Call, _dump_results
+    from app.services.errors import Invalid, Unavailable
+
+    detail = [{"loc": ["answer", "closer"], "msg": "must be 0 or 1"}]
+    again = pickle.loads(pickle.dumps(Invalid(detail)))
+    assert type(again) is Invalid and again.detail == detail and again.status_code == 422
+    assert pickle.loads(pickle.dumps(Unavailable("x"))).status_code == 503
+
+    class Local(Exception):  # defined in a function: pickle cannot find it by name
+        pass
+
+    items = [_Call(_insert, (), None, None, key=7), _Call(_insert, (), None, None, key=8)]
+    items[0].outcome, items[0].failed = 3, False
+    items[1].outcome, items[1].failed = Local("driver state"), True
+    (k1, f1, o1), (k2, f2, o2) = pickle.loads(_dump_results(items))
+    assert (k1, f1, o1) == (7, False, 3)
+    assert (k2, f2) == (8, True) and isinstance(o2, RuntimeError) and "driver state" in str(o2)
+
+
+@pytest.mark.postgres
+def test_the_worker_api_answers_alike_from_a_database_process(tmp_path):
+    """Every status and message of the worker routes (good and bad requests) equal with the batches in a
+    database process and on this process's thread."""
+    from conftest import _service, drop_postgres_database, new_postgres_database
+
+    exchanges = {}
+    for process in (False, True):
+        url = new_postgres_database()
+        (tmp_path / str(process)).mkdir()
+        gen = _service(url, tmp_path / str(process), dispatch_process=process)
+        svc = next(gen)
+        try:
+            exchanges[process] = _exchange(svc, make_project(svc, n_tasks=3, redundancy=1))
+            if process:
+                assert svc.app.state.dispatcher._process._child.is_alive()
+        finally:
+            gen.close()
+            drop_postgres_database(url)
+    assert [s for s, _ in exchanges[True]] == [201, 422, 422, 422, 404, 403, 422, 200, 200, 409, 404, 201, 201, 201,
+                                                201, 200]
+    assert _scrub(exchanges[True]) == _scrub(exchanges[False])
+
+
+@pytest.mark.postgres
+def test_a_call_that_cannot_reach_the_database_process_fails_alone(pg_notes):
+    dispatcher = WorkerDispatcher(pg_notes, process=True)
+    results = _gather(dispatcher, [(_insert, 1, "a"), (lambda tx: 1,), (_insert, 2, "b")])
+    dispatcher.close()
+    assert results[0] == 1 and results[2] == 2
+    assert isinstance(results[1], TypeError) and "database process" in str(results[1])
