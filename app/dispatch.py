@@ -10,8 +10,11 @@ stage: `NeedsThread`), any batch that failed, and one whose write lock another p
 has held for longer than `lock_poll_limit` (until then the loop tries the lock again every
 millisecond, without waiting for it, and the batch grows meanwhile).
 On PostgreSQL every batch runs on a thread (a statement is a round trip), one per process and more
-on demand, and wakes the event loop once per batch; a batch's leases are placed together, in a few
-statements for the whole batch (`scheduling.lease_many`), after its answers.
+on demand, which keeps its connection from batch to batch and wakes the event loop once per batch; a
+batch's answers are stored together and its leases placed together, in a few statements for the whole
+batch (`scheduling.answer_many`, `scheduling.lease_many`). Under `crowdset serve` that thread lives in a
+child process (`DatabaseProcess`), so that the batches and the event loop run side by side instead of
+taking turns on one GIL.
 
 Why: per request, a transaction of its own cost a commit (on PostgreSQL an fsync), a thread hop there
 and back, and, on SQLite, a turn on the write lock; under 64 annotators those, not the SQL, set the
