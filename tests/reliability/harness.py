@@ -72,6 +72,19 @@ class ServerProcess:
             time.sleep(0.1)
         raise AssertionError(f"server on port {self.port} did not start:\n{self.log()}")
 
+    def child_pids(self) -> list[int]:
+        """The server's child processes (on PostgreSQL: its database process, and multiprocessing's resource
+        tracker that came with it)."""
+        assert self.proc is not None
+        pids = []
+        for task in Path(f"/proc/{self.proc.pid}/task").iterdir():
+            pids += [int(p) for p in (task / "children").read_text().split()]
+        return pids
+
+    def database_process_pids(self) -> list[int]:
+        return [pid for pid in self.child_pids()
+                if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+
     def kill9(self) -> None:
         assert self.proc is not None
         os.kill(self.proc.pid, signal.SIGKILL)

@@ -38,6 +38,8 @@ def test_two_server_processes_on_one_postgres_never_over_assign(database_url, se
         log, threads = run_crowd([first.url, second.url], pid, N_WORKERS)
         join_all(threads, timeout=180)
         _assert_clean_run(log, database_url, pid, admin)
+    # Each server ran its batches in a database process of its own (`crowdset serve`'s default on PostgreSQL).
+    assert len(first.database_process_pids()) == len(second.database_process_pids()) == 1
     assert first.proc.poll() is None and second.proc.poll() is None
 
 

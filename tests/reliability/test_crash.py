@@ -3,6 +3,7 @@ the dead process's leases expire and their tasks are served again."""
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import httpx
 import pytest
@@ -34,6 +35,8 @@ def test_kill_9_mid_load_then_restart(database_url, servers):
     deadline = time.monotonic() + 60
     while len(log.acked) < 60 and time.monotonic() < deadline:
         time.sleep(0.01)
+    assert len(server.database_process_pids()) == (0 if database_url.startswith("sqlite") else 1)
+    database_processes = server.child_pids()
     server.kill9()
     killed_at = time.monotonic()
     join_all(threads, timeout=60)
@@ -42,6 +45,12 @@ def test_kill_9_mid_load_then_restart(database_url, servers):
     assert log.transport_errors > 0, "no request was cut off by the kill"
     assert not log.server_errors
 
+    # The dead server's database process finishes what it was sent and exits (and so does multiprocessing's
+    # resource tracker): no orphan holds connections.
+    deadline = time.monotonic() + 15
+    while any(Path(f"/proc/{p}").exists() for p in database_processes) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(Path(f"/proc/{p}").exists() for p in database_processes), "the database process outlived its server"
     check_store(database_url, pid, acked_before_kill)
     engine = sa.create_engine(database_url, poolclass=sa.pool.NullPool)
     with engine.connect() as conn:
