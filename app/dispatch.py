@@ -510,7 +510,10 @@ class _ChildDispatcher(WorkerDispatcher):
     def _deliver(self, items: list[_Call]) -> None:
         message = _dump_results(items)
         with self._send_lock:
-            self._pipe.send_bytes(message)
+            try:
+                self._pipe.send_bytes(message)
+            except (OSError, ValueError):
+                pass  # the serving process is gone: nobody waits for these (what they wrote is committed)
 
 
 def _dump_results(items: list[_Call]) -> bytes:
