@@ -132,6 +132,12 @@ class WorkerDispatcher:
             self._threads.add(thread)
             thread.start()
 
+    def start(self) -> None:
+        """At startup: the database process now (a new interpreter takes a second or more to import the
+        service), not at the first request, which would wait for it. Threads still start on demand."""
+        if self._process_mode:
+            self._database_process()
+
     def _database_process(self) -> "DatabaseProcess":
         """The child process, started on first use and again after it died (its calls then failed with 503)."""
         if self._process is None or not self._process.alive:

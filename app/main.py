@@ -45,6 +45,7 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
             # flight). Frozen, a full collection sees only what requests created.
             gc.collect()
             gc.freeze()
+        app.state.dispatcher.start()
         yield
         app.state.dispatcher.close()
         engine.dispose()

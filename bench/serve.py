@@ -342,7 +342,7 @@ def report(args, results: list[dict], ceilings: dict[tuple[int, int], dict]) -> 
         ceiling = ceilings[(r["round"], r["processes"])]["rps"]
         r["ratio"] = r["pairs_per_s"] / ceiling if ceiling else float("nan")
         # answer+next leases only at a client's start (or after "retry"): often no lease in the window.
-        r["worst_p99"] = max(v for v in (r["lease"][2], r["answer"][2]) if v == v)
+        r["worst_p99"] = max((v for v in (r["lease"][2], r["answer"][2]) if v == v), default=float("nan"))
         rows.append([r["round"] + 1, r["backend"], r["processes"], PROTOCOL_NAMES[r["protocol"]],
                      f"{r['pairs_per_s']:.0f}", f"{r['requests_per_s']:.0f}", f"{r['ratio']:.2f}", "/".join(ms(v) for v in r["lease"]),
                      "/".join(ms(v) for v in r["answer"]), f"{r['client_cpu']:.2f}", f"{r['server_cpu']:.2f}",
