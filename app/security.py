@@ -4,7 +4,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
-from datetime import datetime
+from datetime import datetime, timedelta, timezone
 
 SUBMIT_TOKEN_PREFIX = "cst_"  # tells a worker's token from an admin's ("csa_") without a database read
 
@@ -24,7 +24,14 @@ def new_assignment_id(now: datetime) -> str:
     answers' unique indexes, where a group commit's inserts share a page or two; random ids put each
     insert on a page of its own, which the commit then writes out in full (on SQLite 1.4-1.9 of a pair's
     5.7-7.9 WAL pages, docs/benchmarks.md). Unguessable still; the submit token is the credential."""
-    return f"{int(now.timestamp() * 1000):012x}{secrets.token_hex(10)}"
+    if now.tzinfo is None:
+        now = now.astimezone()  # a naive time is local time, as `datetime.timestamp` takes it
+    # Integer arithmetic: `timestamp() * 1000` rounds, and put 2243-01-01 00:00:00.001 in the millisecond before.
+    return f"{(now - _EPOCH) // _MILLISECOND:012x}{secrets.token_hex(10)}"
+
+
+_EPOCH = datetime(1970, 1, 1, tzinfo=timezone.utc)
+_MILLISECOND = timedelta(milliseconds=1)
 
 
 def hash_token(token: str) -> str:

@@ -26,6 +26,19 @@ def test_an_assignment_id_sorts_after_every_id_of_an_earlier_millisecond(when, l
     assert first < second
 
 
+def test_an_assignment_id_counts_whole_milliseconds_exactly():
+    """`timestamp() * 1000` rounded 2243-01-01 00:00:00.001 down into the millisecond before (hypothesis found
+    it: the two ids then compared by their random part)."""
+    when = datetime(2243, 1, 1, tzinfo=timezone.utc)
+    def ms(at: datetime) -> int:
+        return int(new_assignment_id(at)[:12], 16)
+
+    for later in (timedelta(milliseconds=1), timedelta(microseconds=1999), timedelta(days=1, milliseconds=1)):
+        assert ms(when + later) - ms(when) == later // timedelta(milliseconds=1)
+    naive = datetime(2026, 6, 1, 12)  # local time, as `datetime.timestamp` reads it (whole seconds: exact)
+    assert ms(naive) == int(naive.timestamp()) * 1000
+
+
 def test_ids_of_the_same_millisecond_differ():
     ids = {new_assignment_id(NOW) for _ in range(10_000)}
     assert len(ids) == 10_000
