@@ -61,9 +61,8 @@ def _notes(engine) -> dict[int, str]:
         return dict(conn.execute(sa.text("SELECT id, text FROM notes")).all())
 
 
-@pytest.mark.parametrize("on_loop", [True, False], ids=["on the loop", "on a thread"])
-def test_one_failing_operation_loses_nothing_of_the_others(notes_engine, on_loop):
-    dispatcher = WorkerDispatcher(notes_engine, max_batch=64, on_loop=on_loop)
+def _check_failure_rules(dispatcher, engine) -> None:
+    """33 calls in one batch: a bug, a 409 after writing and a database error among 30 good writes."""
     calls = [(_insert, i, f"n{i}") for i in range(30)]
     calls.insert(10, (_insert_then_crash, 100))
     calls.insert(20, (_insert_then_conflict, 200))
@@ -71,11 +70,16 @@ def test_one_failing_operation_loses_nothing_of_the_others(notes_engine, on_loop
     results = _gather(dispatcher, calls)
     dispatcher.close()
 
-    assert isinstance(results[10], RuntimeError)
-    assert isinstance(results[20], Conflict)
+    assert isinstance(results[10], RuntimeError) and "a bug in one operation" in str(results[10])
+    assert isinstance(results[20], Conflict) and results[20].detail == "refused, but what was written stays"
     assert isinstance(results[25], sa.exc.IntegrityError)
     assert [r for r in results if isinstance(r, int)] == list(range(30))
-    assert _notes(notes_engine) == {**{i: f"n{i}" for i in range(30)}, 200: "kept"}
+    assert _notes(engine) == {**{i: f"n{i}" for i in range(30)}, 200: "kept"}
+
+
+@pytest.mark.parametrize("on_loop", [True, False], ids=["on the loop", "on a thread"])
+def test_one_failing_operation_loses_nothing_of_the_others(notes_engine, on_loop):
+    _check_failure_rules(WorkerDispatcher(notes_engine, max_batch=64, on_loop=on_loop), notes_engine)
 
 
 @pytest.mark.parametrize("threads", [1, 4])
@@ -307,19 +311,9 @@ def _sleep_then_insert(tx, note_id: int, seconds: float):
 @pytest.mark.postgres
 def test_a_database_process_keeps_the_failure_rules(pg_notes):
     dispatcher = WorkerDispatcher(pg_notes, max_batch=64, process=True)
-    calls = [(_insert, i, f"n{i}") for i in range(30)]
-    calls.insert(10, (_insert_then_crash, 100))
-    calls.insert(20, (_insert_then_conflict, 200))
-    calls.insert(25, (_insert, 300, None))  # NOT NULL violated: a database error
-    results = _gather(dispatcher, calls)
+    dispatcher.start()
     child = dispatcher._process._child
-    dispatcher.close()
-
-    assert isinstance(results[10], RuntimeError) and "a bug in one operation" in str(results[10])
-    assert isinstance(results[20], Conflict) and results[20].detail == "refused, but what was written stays"
-    assert isinstance(results[25], sa.exc.IntegrityError)
-    assert [r for r in results if isinstance(r, int)] == list(range(30))
-    assert _notes(pg_notes) == {**{i: f"n{i}" for i in range(30)}, 200: "kept"}
+    _check_failure_rules(dispatcher, pg_notes)
     assert not child.is_alive() and child.exitcode == 0  # close() let it finish and stop
 
 
