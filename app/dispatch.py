@@ -526,14 +526,14 @@ def _dump_results(items: list[_Call]) -> bytes:
     results = [(item.key, item.failed, item.outcome) for item in items]
     try:
         return pickle.dumps(results, pickle.HIGHEST_PROTOCOL)
-    except Exception:  # an error that does not pickle (a driver's): its text, as a 500 would log it
-        return pickle.dumps([(key, failed, outcome if _pickles(outcome) else RuntimeError(repr(outcome)))
+    except Exception:  # something that does not pickle (a driver's error): its text, as a failure (a 500)
+        return pickle.dumps([(key, failed, outcome) if _pickles(outcome) else (key, True, RuntimeError(repr(outcome)))
                              for key, failed, outcome in results], pickle.HIGHEST_PROTOCOL)
 
 
 def _pickles(value: Any) -> bool:
     try:
-        pickle.dumps(value)
+        pickle.dumps(value, pickle.HIGHEST_PROTOCOL)
         return True
     except Exception:
         return False

@@ -379,12 +379,14 @@ def test_service_errors_cross_a_process_with_their_detail():
     class Local(Exception):  # defined in a function: pickle cannot find it by name
         pass
 
-    items = [_Call(_insert, (), None, None, key=7), _Call(_insert, (), None, None, key=8)]
+    items = [_Call(_insert, (), None, None, key=key) for key in (7, 8, 9)]
     items[0].outcome, items[0].failed = 3, False
     items[1].outcome, items[1].failed = Local("driver state"), True
-    (k1, f1, o1), (k2, f2, o2) = pickle.loads(_dump_results(items))
+    items[2].outcome, items[2].failed = Local("a result"), False  # a result that cannot go back is a failure
+    (k1, f1, o1), (k2, f2, o2), (k3, f3, o3) = pickle.loads(_dump_results(items))
     assert (k1, f1, o1) == (7, False, 3)
     assert (k2, f2) == (8, True) and isinstance(o2, RuntimeError) and "driver state" in str(o2)
+    assert (k3, f3) == (9, True) and isinstance(o3, RuntimeError) and "a result" in str(o3)
 
 
 @pytest.mark.postgres
