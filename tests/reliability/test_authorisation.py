@@ -194,8 +194,10 @@ def test_tokens_are_stored_as_hashes_and_checked_in_constant_time(make_service, 
     compared = []
     real = security.hmac.compare_digest
     monkeypatch.setattr(security.hmac, "compare_digest", lambda a, b: compared.append((a, b)) or real(a, b))
+    token = lease["submit_token"]
+    wrong = token[:-1] + ("B" if token.endswith("A") else "A")  # one character off (a random token can end in "A")
     r = svc.anon.post(f"/api/v1/assignments/{lease['assignment_id']}/answer",
-                      json={"submit_token": lease["submit_token"][:-1] + "A", "answer": {"closer": 1}})
+                      json={"submit_token": wrong, "answer": {"closer": 1}})
     assert r.status_code == 403
     assert compared, "submit tokens must be compared with hmac.compare_digest"
     # Admin tokens are looked up by their digest: the secret itself is never compared byte by byte.
