@@ -26,17 +26,31 @@ def encode_ids(values: Sequence[Any] | np.ndarray, name: str = "ids") -> tuple[n
             # Ids that are already codes (0..n-1, all present) are returned as a read-only view:
             # no copy of what can be the largest array of the fit.
             shifted = arr.view() if low == 0 and arr.dtype == np.intp else np.subtract(arr, low, dtype=np.intp)
-            present = bincount(shifted, minlength=high - low + 1) > 0
-            uniques = np.flatnonzero(present).astype(arr.dtype) + low
-            if len(uniques) == len(present):
+            # A flag per id rather than a count: a byte a slot, and 3-4x faster than np.bincount at 10^7.
+            present = np.zeros(high - low + 1, dtype=bool)
+            present[shifted] = True
+            if present.all():
                 shifted.flags.writeable = False
-                return uniques, shifted
+                return np.arange(low, high + 1, dtype=arr.dtype), shifted
+            uniques = np.flatnonzero(present).astype(arr.dtype, copy=False)
+            uniques += low
             rank = np.cumsum(present) - 1
             return uniques, rank[shifted]
     if arr.dtype.kind in "biufUSM":
         uniques, codes = np.unique(arr, return_inverse=True)
         return uniques, codes.astype(np.intp, copy=False).reshape(-1)
     return _encode_objects(arr)
+
+
+def written_zeros(shape, dtype=float) -> np.ndarray:
+    """`np.zeros` for an array every page of which is about to be added into: written now.
+
+    np.zeros takes pages the kernel maps lazily to its zero page, so a read-modify-write pass
+    (`np.add.at`, `+=`) faults twice on each page, once to read and once to copy it on write: 391
+    faults of ~4 µs each for an 800 KB table, where writing the zeros first costs one a page."""
+    out = np.empty(shape, dtype)
+    out.fill(0)
+    return out
 
 
 def bincount(codes: np.ndarray, minlength: int = 0, chunk: int = 1 << 18) -> np.ndarray:

@@ -3,26 +3,37 @@ from __future__ import annotations
 
 import numpy as np
 
-from consolidation._encoding import encode_votes
+from consolidation._encoding import encode_votes, written_zeros
 
 
-CHUNK = 1 << 18  # votes a pass: the per-vote temporaries (2 MB) are allocated once and stay in cache
+CHUNK = 1 << 18  # most votes a pass: the per-vote temporaries (2 MB) are allocated once and stay in cache
+SMALL_CHUNK = 1 << 14  # fewest: a smaller crowd's buffers are mostly memory the process has not touched yet
 
 
-def _chunks(n: int):
-    for start in range(0, n, CHUNK):
-        yield start, min(start + CHUNK, n)
+def chunk_size(n: int) -> int:
+    """Votes a pass, for `n` votes. A buffer first touched costs ~1 ms per MB in page faults here
+    (10^5 votes: a 2^18-vote buffer of intp cost more than the counting in a fresh process), while
+    every chunk costs a few numpy calls: 1/32 of the votes bounds both, between the two limits."""
+    return max(1, min(CHUNK, max(SMALL_CHUNK, n // 32)))
 
 
-def vote_counts(t: np.ndarray, y: np.ndarray, n_tasks: int, n_classes: int, weights=None) -> np.ndarray:
+def _chunks(n: int, chunk: int):
+    for start in range(0, n, chunk):
+        yield start, min(start + chunk, n)
+
+
+def vote_counts(t: np.ndarray, y: np.ndarray, n_tasks: int, n_classes: int, weights=None,
+                key: np.ndarray | None = None) -> np.ndarray:
     """`(n_tasks, n_classes)` table of (weighted) votes per task and label.
 
     A chunk of votes at a time: over the whole crowd, the flat key of every vote, bincount's integer
     table and its float copy were 24 bytes a vote of fresh memory, which cost more than the counting at
-    10^7 votes (docs/benchmarks.md, "Memory the VM has not backed yet")."""
-    flat = np.zeros(n_tasks * n_classes)
-    key = np.empty(min(CHUNK, len(t)), dtype=np.intp)
-    for start, stop in _chunks(len(t)):
+    10^7 votes (docs/benchmarks.md, "Memory the VM has not backed yet"). `key`: an intp buffer of
+    `chunk_size(len(t))` to use (and fill) instead of a new one."""
+    flat = written_zeros(n_tasks * n_classes)
+    chunk = chunk_size(len(t))
+    key = np.empty(min(chunk, len(t)), dtype=np.intp) if key is None else key
+    for start, stop in _chunks(len(t), chunk):
         k = key[:stop - start]
         np.multiply(t[start:stop], n_classes, out=k)
         k += y[start:stop]
@@ -31,15 +42,19 @@ def vote_counts(t: np.ndarray, y: np.ndarray, n_tasks: int, n_classes: int, weig
 
 
 def agreement_counts(best: np.ndarray, t: np.ndarray, w: np.ndarray, y: np.ndarray,
-                     n_workers: int) -> tuple[np.ndarray, np.ndarray]:
+                     n_workers: int, key: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per worker, `(votes that chose their task's best label, votes)`: one integer count of
-    `2 * worker + agreed` a chunk of votes at a time (no float weights, no second pass for the votes)."""
+    `2 * worker + agreed` a chunk of votes at a time (no float weights, no second pass for the votes).
+    `key`: as in `vote_counts`."""
     both = np.zeros(2 * n_workers, dtype=np.intp)
-    n = min(CHUNK, len(t))
-    agreed, key = np.empty(n, dtype=bool), np.empty(n, dtype=np.intp)
-    for start, stop in _chunks(len(t)):
-        a, k = agreed[: stop - start], key[: stop - start]
-        np.equal(best[t[start:stop]], y[start:stop], out=a)
+    chunk = chunk_size(len(t))
+    n = min(chunk, len(t))
+    key = np.empty(n, dtype=np.intp) if key is None else key
+    agreed, chosen = np.empty(n, dtype=bool), np.empty(n, dtype=best.dtype)
+    for start, stop in _chunks(len(t), chunk):
+        a, c, k = agreed[: stop - start], chosen[: stop - start], key[: stop - start]
+        np.take(best, t[start:stop], out=c, mode="clip")  # valid codes; "raise" would copy through a buffer
+        np.equal(c, y[start:stop], out=a)
         np.multiply(w[start:stop], 2, out=k)
         k += a
         both += np.bincount(k, minlength=2 * n_workers)
@@ -87,20 +102,24 @@ class MajorityVote:
             weights = np.asarray(weights, dtype=float)
             if weights.shape != votes.t.shape:
                 raise ValueError(f"weights must have one value per vote ({len(votes.t)}), got {weights.shape}")
-        counts = vote_counts(votes.t, votes.y, votes.n_tasks, votes.n_classes, weights)
+        key = np.empty(min(chunk_size(len(votes.t)), len(votes.t)), dtype=np.intp)  # both passes' buffer
+        counts = vote_counts(votes.t, votes.y, votes.n_tasks, votes.n_classes, weights, key=key)
         best = break_ties(counts, self.tie_break, self.random_state)
         # A product with ones rather than `sum(axis=1)`: numpy's reduction over a short axis costs
         # 8x more (5.4 against 0.7 ms at 200,000 tasks by 5 classes).
         totals = (counts @ np.ones(votes.n_classes))[:, None]
+        if weights is not None:  # without weights every task has at least one vote
+            np.copyto(totals, 1.0, where=~(totals > 0))
         self.tasks_ = votes.tasks
         self.workers_ = votes.workers
         self.classes_ = votes.classes
         self.counts_ = counts
-        self.proba_ = counts / np.where(totals > 0, totals, 1.0)
+        self.proba_ = counts / totals
         self.label_index_ = best
         self.labels_ = votes.classes[best]
         # The sums and counts behind `skills_`: fits on disjoint sets of tasks combine by adding them.
-        self.skill_sum_, self.skill_count_ = agreement_counts(best, votes.t, votes.w, votes.y, votes.n_workers)
+        self.skill_sum_, self.skill_count_ = agreement_counts(best, votes.t, votes.w, votes.y, votes.n_workers,
+                                                              key=key)
         self.skills_ = self.skill_sum_ / self.skill_count_
         return self
 
