@@ -50,11 +50,11 @@ def agreement_counts(best: np.ndarray, t: np.ndarray, w: np.ndarray, y: np.ndarr
     chunk = chunk_size(len(t))
     n = min(chunk, len(t))
     key = np.empty(n, dtype=np.intp) if key is None else key
-    agreed, chosen = np.empty(n, dtype=bool), np.empty(n, dtype=best.dtype)
+    agreed = np.empty(n, dtype=bool)
     for start, stop in _chunks(len(t), chunk):
-        a, c, k = agreed[: stop - start], chosen[: stop - start], key[: stop - start]
-        np.take(best, t[start:stop], out=c, mode="clip")  # valid codes; "raise" would copy through a buffer
-        np.equal(c, y[start:stop], out=a)
+        a, k = agreed[: stop - start], key[: stop - start]
+        np.take(best, t[start:stop], out=k, mode="clip")  # valid codes; "raise" would copy through a buffer
+        np.equal(k, y[start:stop], out=a)  # the buffer holds each vote's best label, then its key
         np.multiply(w[start:stop], 2, out=k)
         k += a
         both += np.bincount(k, minlength=2 * n_workers)
