@@ -9,6 +9,7 @@ the script prints our figures alone and says so.
 
     python bench/consolidate.py                      # real crowds + 10^5, 10^6, 10^7 votes
     python bench/consolidate.py --sizes 1e5,1e6      # fewer sizes
+    python bench/consolidate.py --fits 5             # the median of 5 fits a side (default 3)
     python bench/consolidate.py --tiny               # a few seconds, a smoke test
     python bench/consolidate.py --iterations 1e6:2000,1e7:2000,1e7:20000
                                                      # one EM iteration per crowd, interleaved in one process
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -249,6 +251,10 @@ def main(argv=None) -> int:
     parser.add_argument("--iterations", type=parse_iteration_specs, metavar="VOTES:WORKERS,...",
                         help="time one EM iteration on each crowd instead (ours only, in this process)")
     parser.add_argument("--repeats", type=int, default=12, help="with --iterations: times each crowd is timed")
+    parser.add_argument("--fits", type=int, default=3,
+                        help="fresh-process fits of each side per method and crowd, in turn; the table gives the median")
+    parser.add_argument("--long-fit", type=float, default=60, metavar="S",
+                        help="no more fits of a method and crowd once one took longer than this")
     parser.add_argument("--make-data", nargs=2, metavar=("VOTES", "PATH"), help=argparse.SUPPRESS)
     parser.add_argument("--child", nargs=3, metavar=("IMPL", "METHOD", "DATA"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -260,6 +266,8 @@ def main(argv=None) -> int:
         return 0
     if args.setup_crowdkit:
         return setup_crowdkit()
+    if args.fits < 1:
+        parser.error("--fits must be at least 1")
     if args.iterations:
         if args.repeats < 1:
             parser.error("--repeats must be at least 1")
@@ -274,6 +282,9 @@ def main(argv=None) -> int:
         print(f"crowd-kit: {reason}; printing our models alone")
     else:
         print("crowd-kit 1.4.2 from bench/.venv-crowdkit")
+    if not args.tiny:
+        print(f"time: the median of {args.fits} fits a side (fewer once a fit takes over {args.long_fit:g} s), "
+              "each in a fresh process, the two sides in turn")
     real = ["s4_dog"] if args.tiny else ["d_sentiment", "s4_dog"]
     widths = (22, 6, 9, 9, 9, 9, 9, 9, 8)
     header = ("data (votes)", "method", "acc", "time s", "peak MB", "ck acc", "ck s", "ck MB", "speedup")
@@ -287,16 +298,35 @@ def main(argv=None) -> int:
             for method in methods:
                 # --tiny runs in this process: its peak memory is the whole script's.
                 back = int(args.back_memory * 2**30)
-                ours = child("ours", method, spec) if args.tiny else run_one(sys.executable, "ours", method, spec,
-                                                                                args.timeout, back)
-                ck = (run_one(CK_PYTHON, "crowdkit", method, spec, args.timeout, back)
-                      if use_ck and method != "online" else None)
+                runs = {"ours": [], "crowdkit": []}
+                for _ in range(1 if args.tiny else args.fits):  # the two sides in turn: drift hits both alike
+                    runs["ours"].append(child("ours", method, spec) if args.tiny else
+                                        run_one(sys.executable, "ours", method, spec, args.timeout, back))
+                    if use_ck and method != "online":
+                        runs["crowdkit"].append(run_one(CK_PYTHON, "crowdkit", method, spec, args.timeout, back))
+                    if any(r.get("seconds", r.get("timeout", 0)) > args.long_fit or "error" in r
+                           for side in runs.values() for r in side[-1:]):
+                        break  # one long fit is figure enough, and repeats of it would take the run's hours
+                ours, ck = summarise(runs["ours"]), summarise(runs["crowdkit"])
                 results.append({"data": label, "method": method, "ours": ours, "crowdkit": ck})
                 print(fmt_row((label, method, *_cells(ours), *_cells(ck), _speedup(ours, ck)), widths), flush=True)
     errors = [r for r in results if "error" in (r["ours"] or {})]
     for r in errors:
         print(f"error in {r['data']} {r['method']}: {r['ours']['error']}", file=sys.stderr)
     return 1 if errors else 0
+
+
+def summarise(runs: list[dict]) -> dict | None:
+    """One side's fits of one method on one crowd: the median time, the highest peak; a failed or
+    timed-out fit stands for all of them. Every fit's accuracy is the same (the models are seeded)."""
+    if not runs:
+        return None
+    for r in runs:
+        if "error" in r:
+            return r
+    seconds = sorted(r["seconds"] for r in runs)
+    return {"accuracy": runs[0]["accuracy"], "seconds": statistics.median(seconds), "all_seconds": seconds,
+            "peak_bytes": max(r["peak_bytes"] for r in runs)}
 
 
 def _cells(res):

@@ -31,3 +31,21 @@ def test_iteration_timing_rejects_a_malformed_crowd(spec, message):
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert message in proc.stderr
+
+
+def _bench_module():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_consolidate", ROOT / "bench" / "consolidate.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_side_s_fits_summarise_to_the_median_time_and_the_highest_peak():
+    summarise = _bench_module().summarise
+    fits = [{"accuracy": 0.9, "seconds": s, "peak_bytes": p} for s, p in [(3.0, 5), (1.0, 7), (2.0, 6)]]
+    assert summarise(fits) == {"accuracy": 0.9, "seconds": 2.0, "all_seconds": [1.0, 2.0, 3.0], "peak_bytes": 7}
+    timed_out = {"error": "timed out after 60 s", "timeout": 60}
+    assert summarise(fits[:1] + [timed_out]) == timed_out  # a failed fit is not hidden by a good one
+    assert summarise([]) is None  # a side that did not run (crowd-kit has no online model)
