@@ -36,10 +36,47 @@ def encode_ids(values: Sequence[Any] | np.ndarray, name: str = "ids") -> tuple[n
             uniques += low
             rank = np.cumsum(present) - 1
             return uniques, rank[shifted]
+    if arr.dtype.kind in "US" and len(arr) >= _HASHED_STRINGS and arr.dtype.itemsize:
+        factorized = _factorize_strings(arr)
+        if factorized is not None:
+            return factorized
     if arr.dtype.kind in "biufUSM":
         uniques, codes = np.unique(arr, return_inverse=True)
         return uniques, codes.astype(np.intp, copy=False).reshape(-1)
     return _encode_objects(arr)
+
+
+_HASHED_STRINGS = 1024  # fewer strings than this: np.unique's sort is as fast
+
+
+def string_hash(units: np.ndarray) -> np.ndarray:
+    """A 64-bit hash of each row of `units` (a string's code units, as unsigned integers)."""
+    h = units[:, 0].astype(np.uint64)
+    mult = np.uint64(0x9E3779B97F4A7C15)
+    for column in units.T[1:]:
+        h *= mult  # wraps modulo 2^64
+        h += column
+    h ^= h >> np.uint64(29)
+    return h
+
+
+def _factorize_strings(arr: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """`np.unique(arr, return_inverse=True)` for fixed-width strings, or None on a hash collision.
+
+    np.unique sorts the strings themselves (56-byte comparisons for a 14-character worker id: 3 ms
+    for 20,000 votes, 0.5 s for 10^6); this sorts a 64-bit hash of each, checks that every string
+    equals its hash's first string, and sorts only the distinct strings (2-3.5x faster)."""
+    size = arr.dtype.itemsize
+    unit = next(u for u in (8, 4, 2, 1) if size % u == 0)
+    units = np.ascontiguousarray(arr).view(np.dtype(f"u{unit}")).reshape(len(arr), size // unit)
+    _, first, by_hash = np.unique(string_hash(units), return_index=True, return_inverse=True)
+    distinct = arr[first]
+    if not np.array_equal(distinct[by_hash], arr):
+        return None
+    order = np.argsort(distinct, kind="stable")
+    rank = np.empty(len(order), dtype=np.intp)
+    rank[order] = np.arange(len(order))
+    return distinct[order], rank[by_hash.reshape(-1)]
 
 
 def written_zeros(shape, dtype=float) -> np.ndarray:

@@ -92,6 +92,42 @@ def test_encode_ids_inverts_for_any_integer_ids(values, dtype):
     assert codes.dtype == np.intp
 
 
+@settings(max_examples=60, deadline=None)
+@given(
+    pool=st.lists(st.text(max_size=12), min_size=1, max_size=30),
+    picks=st.lists(st.integers(0, 10**6), min_size=1, max_size=80),
+    as_bytes=st.booleans(),
+)
+def test_hashed_string_ids_encode_as_np_unique_does(pool, picks, as_bytes):
+    """Worker ids are mostly strings: hashed, their uniques and codes are exactly np.unique's (sorted by
+    the strings, equal strings one id) for text of any width, empty and non-ASCII ids included."""
+    from unittest import mock
+
+    import consolidation._encoding as encoding
+
+    values = [pool[i % len(pool)] for i in picks]
+    arr = np.array([v.encode("utf-8") for v in values] if as_bytes else values)
+    expected_uniques, expected_codes = np.unique(arr, return_inverse=True)
+    with mock.patch.object(encoding, "_HASHED_STRINGS", 1):  # the hash path at any length
+        uniques, codes = encode_ids(arr)
+    assert uniques.dtype == arr.dtype
+    assert uniques.tolist() == expected_uniques.tolist()
+    assert codes.tolist() == expected_codes.reshape(-1).tolist()
+
+
+def test_string_ids_whose_hashes_collide_are_still_told_apart():
+    from unittest import mock
+
+    import consolidation._encoding as encoding
+
+    arr = np.array(["w-%d" % (i % 37) for i in range(5_000)])
+    with mock.patch.object(encoding, "string_hash", lambda units: np.zeros(len(units), np.uint64)):
+        uniques, codes = encode_ids(arr)
+    assert len(uniques) == 37
+    assert (uniques[codes] == arr).all() and (np.diff(codes[:37]) != 0).all()
+    assert uniques.tolist() == sorted(set(arr.tolist()))
+
+
 def test_ids_that_are_already_codes_are_not_copied_and_cannot_be_written():
     arr = np.array([2, 0, 1, 1, 0], dtype=np.intp)
     uniques, codes = encode_ids(arr)
