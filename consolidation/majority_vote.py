@@ -29,15 +29,18 @@ def vote_counts(t: np.ndarray, y: np.ndarray, n_tasks: int, n_classes: int, weig
     A chunk of votes at a time: over the whole crowd, the flat key of every vote, bincount's integer
     table and its float copy were 24 bytes a vote of fresh memory, which cost more than the counting at
     10^7 votes (docs/benchmarks.md, "Memory the VM has not backed yet"). `key`: an intp buffer of
-    `chunk_size(len(t))` to use (and fill) instead of a new one."""
-    flat = written_zeros(n_tasks * n_classes)
+    `chunk_size(len(t))` to use (and fill) instead of a new one. Unweighted counts are int32: half
+    the table's memory (and first-touch faults) of floats."""
+    unweighted = weights is None and len(t) < np.iinfo(np.int32).max
+    flat = written_zeros(n_tasks * n_classes, np.int32 if unweighted else float)
     chunk = chunk_size(len(t))
     key = np.empty(min(chunk, len(t)), dtype=np.intp) if key is None else key
+    one = flat.dtype.type(1)  # a Python 1 sends int32's np.add.at down a casting loop 40x slower
     for start, stop in _chunks(len(t), chunk):
         k = key[:stop - start]
         np.multiply(t[start:stop], n_classes, out=k)
         k += y[start:stop]
-        np.add.at(flat, k, 1.0 if weights is None else weights[start:stop])
+        np.add.at(flat, k, one if weights is None else weights[start:stop])
     return flat.reshape(n_tasks, n_classes)
 
 
@@ -81,11 +84,12 @@ class MajorityVote:
 
     Ties are deterministic: with ``tie_break="first"`` the smallest label (in sorted order) wins;
     with ``tie_break="random"`` a tied label is drawn with ``random_state``, so repeated fits with
-    one seed agree. ``proba_`` holds the vote fractions; ``skills_`` the fraction of each worker's
-    votes that agree with the majority (``skill_sum_`` / ``skill_count_``).
+    one seed agree. ``counts_`` holds the votes per task and label (int32; floats with weights),
+    ``proba_`` the vote fractions; ``skills_`` the fraction of each worker's votes that agree with
+    the majority (``skill_sum_`` / ``skill_count_``).
 
     >>> mv = MajorityVote().fit(["a", "a", "b"], ["w1", "w2", "w1"], [1, 1, 0])
-    >>> dict(zip(mv.tasks_, mv.labels_))
+    >>> {str(task): int(label) for task, label in zip(mv.tasks_, mv.labels_)}
     {'a': 1, 'b': 0}
     """
 
@@ -107,7 +111,7 @@ class MajorityVote:
         best = break_ties(counts, self.tie_break, self.random_state)
         # A product with ones rather than `sum(axis=1)`: numpy's reduction over a short axis costs
         # 8x more (5.4 against 0.7 ms at 200,000 tasks by 5 classes).
-        totals = (counts @ np.ones(votes.n_classes))[:, None]
+        totals = (counts @ np.ones(votes.n_classes, counts.dtype))[:, None]
         if weights is not None:  # without weights every task has at least one vote
             np.copyto(totals, 1.0, where=~(totals > 0))
         self.tasks_ = votes.tasks

@@ -215,7 +215,7 @@ class BradleyTerry:
     strengths (0 = as strong as the reference), ``labels_`` the items from strongest to weakest.
 
     >>> bt = BradleyTerry().fit(winners=["a", "a", "b"], losers=["b", "c", "c"])
-    >>> list(bt.labels_)
+    >>> bt.labels_.tolist()
     ['a', 'b', 'c']
     """
 
