@@ -17,6 +17,11 @@ def chunk_size(n: int) -> int:
     return max(1, min(CHUNK, max(SMALL_CHUNK, n // 32)))
 
 
+def key_buffer(n: int) -> np.ndarray:
+    """The intp buffer a pass over `n` votes computes each chunk's keys into."""
+    return np.empty(min(chunk_size(n), n), dtype=np.intp)
+
+
 def _chunks(n: int, chunk: int):
     for start in range(0, n, chunk):
         yield start, min(start + chunk, n)
@@ -28,13 +33,13 @@ def vote_counts(t: np.ndarray, y: np.ndarray, n_tasks: int, n_classes: int, weig
 
     A chunk of votes at a time: over the whole crowd, the flat key of every vote, bincount's integer
     table and its float copy were 24 bytes a vote of fresh memory, which cost more than the counting at
-    10^7 votes (docs/benchmarks.md, "Memory the VM has not backed yet"). `key`: an intp buffer of
-    `chunk_size(len(t))` to use (and fill) instead of a new one. Unweighted counts are int32: half
+    10^7 votes (docs/benchmarks.md, "Memory the VM has not backed yet"). `key`: a `key_buffer(len(t))`
+    to use (and fill) instead of a new one. Unweighted counts are int32: half
     the table's memory (and first-touch faults) of floats."""
     unweighted = weights is None and len(t) < np.iinfo(np.int32).max
     flat = written_zeros(n_tasks * n_classes, np.int32 if unweighted else float)
     chunk = chunk_size(len(t))
-    key = np.empty(min(chunk, len(t)), dtype=np.intp) if key is None else key
+    key = key_buffer(len(t)) if key is None else key
     one = flat.dtype.type(1)  # a Python 1 sends int32's np.add.at down a casting loop 40x slower
     for start, stop in _chunks(len(t), chunk):
         k = key[:stop - start]
@@ -51,9 +56,8 @@ def agreement_counts(best: np.ndarray, t: np.ndarray, w: np.ndarray, y: np.ndarr
     `key`: as in `vote_counts`."""
     both = np.zeros(2 * n_workers, dtype=np.intp)
     chunk = chunk_size(len(t))
-    n = min(chunk, len(t))
-    key = np.empty(n, dtype=np.intp) if key is None else key
-    agreed = np.empty(n, dtype=bool)
+    key = key_buffer(len(t)) if key is None else key
+    agreed = np.empty(min(chunk, len(t)), dtype=bool)
     for start, stop in _chunks(len(t), chunk):
         a, k = agreed[: stop - start], key[: stop - start]
         np.take(best, t[start:stop], out=k, mode="clip")  # valid codes; "raise" would copy through a buffer
@@ -106,7 +110,7 @@ class MajorityVote:
             weights = np.asarray(weights, dtype=float)
             if weights.shape != votes.t.shape:
                 raise ValueError(f"weights must have one value per vote ({len(votes.t)}), got {weights.shape}")
-        key = np.empty(min(chunk_size(len(votes.t)), len(votes.t)), dtype=np.intp)  # both passes' buffer
+        key = key_buffer(len(votes.t))  # both passes
         counts = vote_counts(votes.t, votes.y, votes.n_tasks, votes.n_classes, weights, key=key)
         best = break_ties(counts, self.tie_break, self.random_state)
         # A product with ones rather than `sum(axis=1)`: numpy's reduction over a short axis costs
