@@ -196,6 +196,7 @@ def iteration_times(specs: list[tuple[int, int]], repeats: int) -> list[dict]:
     from consolidation import DawidSkene
     from consolidation._encoding import encode_votes
     from consolidation.dawid_skene import TaskVoteMatrix
+    from consolidation.majority_vote import vote_counts
     from consolidation.synthetic import make_crowd
 
     crowds = []
@@ -205,7 +206,7 @@ def iteration_times(specs: list[tuple[int, int]], repeats: int) -> list[dict]:
         votes = encode_votes(t, w, y)
         del t, w, y
         matrix = TaskVoteMatrix(votes)
-        proba = matrix.label_counts()
+        proba = vote_counts(votes.t, votes.y, votes.n_tasks, 5).astype(matrix.dtype)
         proba /= proba.sum(axis=1, keepdims=True)
         soft, class_totals = matrix.soft_counts(proba), proba.sum(axis=0, dtype=np.float64)
         log_prior, log_obs = DawidSkene()._m_step(soft.reshape(votes.n_workers, 5, 5), class_totals)

@@ -93,19 +93,19 @@ def written_zeros(shape, dtype=float) -> np.ndarray:
 def bincount(codes: np.ndarray, minlength: int = 0, chunk: int = 1 << 18) -> np.ndarray:
     """`np.bincount(codes, minlength)`, the same counts and dtype, without the copy of `codes` that
     np.bincount makes of anything but a writeable, contiguous intp array (int32 codes; the read-only
-    codes `encode_ids` returns): counted in chunks, so the temporaries do not grow with the votes."""
+    codes `encode_ids` returns): counted in chunks, so the temporaries do not grow with the votes.
+
+    A chunk is at least as long as the table: each pass fills a whole table, so chunks shorter than
+    it made the work grow with chunks x bins (10^7 votes of 2*10^6 tasks: 38 passes of 16 MB, 125 ms)."""
     codes = np.asarray(codes)
     whole = codes.dtype == np.intp and codes.flags.writeable and codes.flags.c_contiguous
     if whole or len(codes) <= chunk or codes.dtype.kind not in "iu":
         return np.bincount(codes, minlength=minlength)
-    out = np.bincount(codes[:chunk], minlength=minlength)
+    n_bins = max(minlength, int(codes.max()) + 1)
+    chunk = max(chunk, n_bins)
+    out = np.bincount(codes[:chunk], minlength=n_bins)
     for start in range(chunk, len(codes), chunk):
-        part = np.bincount(codes[start : start + chunk], minlength=len(out))
-        if len(part) > len(out):
-            part[: len(out)] += out
-            out = part
-        else:
-            out += part
+        out += np.bincount(codes[start : start + chunk], minlength=n_bins)
     return out
 
 

@@ -9,6 +9,7 @@ import numpy as np
 from scipy import sparse
 
 from consolidation._encoding import Votes, bincount, encode_ids, encode_votes
+from consolidation.majority_vote import vote_counts
 
 
 # Rows per E-step block: a block's (K, rows) scores stay in L2 cache (1.3 MB at K = 5, float32),
@@ -125,12 +126,6 @@ class TaskVoteMatrix:
     def _blocks(self) -> Iterator[tuple]:
         """`(start, stop, indptr, indices, data)` of each block of tasks, in task order."""
         return iter(self.blocks)
-
-    def label_counts(self) -> np.ndarray:
-        """`(n_tasks, K)` number of votes for each label (the majority-vote table)."""
-        k = self.n_classes
-        by_column = np.tile(np.eye(k, dtype=self.dtype), (self.n_groups // max(k, 1), 1))
-        return self.matrix @ by_column
 
     def soft_counts(self, proba: np.ndarray) -> np.ndarray:
         """`(n_workers * K observed, K true)` expected vote counts, float64."""
@@ -332,7 +327,9 @@ class _ConfusionEM:
         k = votes.n_classes
         matrix = TaskVoteMatrix(votes)
 
-        proba = matrix.label_counts()
+        # Counted from the codes, not as `matrix @ one-hot`: that gathers from a (workers * K, K) table,
+        # as slow as an E step once it outgrows the cache (120 against 54 ms at 10^7 votes).
+        proba = vote_counts(votes.t, votes.y, votes.n_tasks, k).astype(matrix.dtype)
         proba /= proba.sum(axis=1, keepdims=True)
         proba[gold_rows] = np.eye(k, dtype=proba.dtype)[gold_labels_idx]
         class_totals = proba.sum(axis=0, dtype=np.float64)

@@ -7,6 +7,7 @@ import numpy as np
 
 from consolidation._encoding import Votes, _as_1d, bincount, encode_ids
 from consolidation.dawid_skene import SpilledTaskVoteMatrix, TaskVoteMatrix, normalise_log
+from consolidation.majority_vote import vote_counts
 
 
 class OnlineMulticlass:
@@ -151,7 +152,7 @@ class OnlineMulticlass:
             log_obs = self._log_obs_for(votes.n_workers)
             _, class_totals, by_vote = matrix.posterior(_by_vote(log_obs), self.log_prior_, out=proba, next_soft=True)
         else:
-            counts = matrix.label_counts()
+            counts = vote_counts(votes.t, votes.y, n_tasks, k)
             proba[:] = (counts + 1.0 / k) / (counts.sum(axis=1, keepdims=True) + 1.0)
             class_totals, by_vote = proba.sum(axis=0), matrix.soft_counts(proba)
         previous = None

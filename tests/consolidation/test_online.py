@@ -175,6 +175,26 @@ def test_chunked_bincount_equals_numpy_bincount(values, minlength, dtype, read_o
     assert got.dtype == expected.dtype and got.tolist() == expected.tolist()
 
 
+def test_chunked_bincount_fills_no_more_table_slots_than_codes_and_bins(monkeypatch):
+    """Each pass of the chunked count fills a whole table: with passes shorter than the table (2*10^6
+    tasks, chunks of 2^18 votes) the work grew with passes x bins, 4x slower than linear at 10^7 votes."""
+    from consolidation._encoding import bincount, encode_ids
+
+    _, codes = encode_ids(np.repeat(np.arange(20_000), 5))  # read-only, sorted: a fit's task codes
+    slots = []
+    real = np.bincount
+
+    def counting(part, minlength=0, **kwargs):
+        out = real(part, minlength=minlength, **kwargs)
+        slots.append(len(out))
+        return out
+
+    monkeypatch.setattr(np, "bincount", counting)
+    counts = bincount(codes, minlength=20_000, chunk=1_000)
+    assert counts.tolist() == [5] * 20_000
+    assert sum(slots) <= len(codes) + 20_000, (len(slots), sum(slots))  # 100 passes of 20,000 slots before
+
+
 def test_counting_the_read_only_codes_of_an_encoding_copies_a_chunk_at_most():
     """np.bincount copies any input that is not a writeable intp array, and `encode_ids` hands back
     integer ids that are already codes as a read-only view: 8 bytes a vote of fresh memory per count."""
