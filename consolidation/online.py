@@ -97,9 +97,16 @@ class OnlineMulticlass:
         uniques, codes = encode_ids(values, name)
         first = np.full(len(uniques), len(codes))
         np.minimum.at(first, codes, np.arange(len(codes)))
-        unique_values = uniques.tolist()
+        order = np.argsort(first, kind="stable")  # the uniques in order of first appearance
         mapped = np.empty(len(uniques), _code_dtype(len(index) + len(uniques)))
-        for u in np.argsort(first, kind="stable").tolist():
+        if not index and grow:
+            # A fresh index (every `fit`): the codes are the ranks, and the index is built in C, not id by
+            # id in Python (2*10^6 tasks at 10^7 votes: 1.2 s).
+            index.update(zip(uniques[order].tolist(), range(len(uniques))))  # distinct keys: encode_ids's uniques
+            mapped[order] = np.arange(len(uniques))
+            return mapped[codes]
+        unique_values = uniques.tolist()
+        for u in order.tolist():
             v = unique_values[u]
             code = index.get(v)
             if code is None:

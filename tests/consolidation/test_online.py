@@ -212,3 +212,23 @@ def test_counting_the_read_only_codes_of_an_encoding_copies_a_chunk_at_most():
         tracemalloc.stop()
     assert counts.tolist() == [1_000] * 1_000
     assert peak < codes.nbytes / 2, peak  # a copy of one chunk of 2^18 codes (2 MB) at a time, not of 8 MB
+
+
+@settings(max_examples=60, deadline=None)
+@given(rows=st.lists(st.tuples(st.one_of(st.integers(-3, 40), st.text(max_size=3)), st.sampled_from("abcde"),
+                               st.sampled_from(["x", "y", "z"])), min_size=1, max_size=80),
+       split=st.floats(0.0, 1.0))
+def test_ids_get_codes_in_order_of_first_appearance_in_a_fit_and_after_it(rows, split):
+    """A fit codes its ids in one vectorised pass, a later partial_fit id by id: both in order of first
+    appearance, so that the codes, and `tasks_` / `workers_`, are the same however the votes arrive."""
+    tasks, workers, labels = (list(column) for column in zip(*rows))
+    cut = int(len(rows) * split)
+    whole = OnlineMulticlass().fit(tasks, workers, labels)
+    assert whole.tasks_.tolist() == list(dict.fromkeys(tasks))
+    assert whole.workers_.tolist() == list(dict.fromkeys(workers))
+    assert [whole.tasks_[c] for c in whole._t] == tasks and [whole.workers_[c] for c in whole._w] == workers
+    if 0 < cut < len(rows):
+        parts = OnlineMulticlass().fit(tasks[:cut], workers[:cut], labels[:cut])
+        parts.partial_fit(tasks[cut:], workers[cut:], labels[cut:])
+        assert parts.tasks_.tolist() == whole.tasks_.tolist() and parts._t.tolist() == whole._t.tolist()
+        assert parts.workers_.tolist() == whole.workers_.tolist()
