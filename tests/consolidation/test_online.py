@@ -177,7 +177,7 @@ def test_chunked_bincount_equals_numpy_bincount(values, minlength, dtype, read_o
 
 def test_chunked_bincount_fills_no_more_table_slots_than_codes_and_bins(monkeypatch):
     """Each pass of the chunked count fills a whole table: with passes shorter than the table (2*10^6
-    tasks, chunks of 2^18 votes) the work grew with passes x bins, 4x slower than linear at 10^7 votes."""
+    tasks, chunks of 2^18 votes) the work grew with passes x bins: 3x the time at 10^7 votes."""
     from consolidation._encoding import bincount, encode_ids
 
     _, codes = encode_ids(np.repeat(np.arange(20_000), 5))  # read-only, sorted: a fit's task codes
