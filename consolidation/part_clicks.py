@@ -187,8 +187,12 @@ class PartClicks:
         sx = np.bincount(g_idx, prec_c * xy[:, 0], n_g)[g_idx] - prec_c * xy[:, 0]
         sy = np.bincount(g_idx, prec_c * xy[:, 1], n_g)[g_idx] - prec_c * xy[:, 1]
         alone = w_other <= 1e-12
-        mu_o = np.stack([sx, sy], 1) / np.maximum(w_other, 1e-300)[:, None]
-        pred_var = var + 1.0 / np.maximum(w_other, 1e-300)
+        # A click alone in its group is judged by the uniform density (below), so the others' weight is not
+        # divided by: it can be 0 while their weighted sum is a rounding residue (4e-44), and over the 1e-300
+        # floor that made a mean of 4e256, which overflowed when squared.
+        w_other = np.where(alone, 1.0, w_other)
+        mu_o = np.stack([sx, sy], 1) / w_other[:, None]
+        pred_var = var + 1.0 / w_other
         d2o = ((xy - mu_o) ** 2).sum(axis=1)
         pin = np.where(alone, uniform, np.exp(-d2o / (2 * pred_var)) / (2 * np.pi * pred_var))
         e_c = eps_w[c_worker]

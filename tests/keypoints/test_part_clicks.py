@@ -161,3 +161,18 @@ def test_answers_from_the_service_become_json_results():
     assert len(first["keypoints"]) == 17 and len(first["risk"]) == 17
     assert first["n_votes"] == 5
     assert first["max_risk"] == max(first["risk"])
+
+
+@pytest.mark.parametrize("seed", [337, 522, 634])
+def test_a_click_alone_in_its_group_overflows_nothing(seed):
+    """In these fits a click's others have weight 0 and a weighted sum of a rounding residue: their mean,
+    over a 1e-300 floor, was 4e256 and overflowed when squared (a RuntimeWarning from the fit)."""
+    import warnings
+
+    rng = np.random.default_rng(seed)
+    clicks = np.concatenate([rng.uniform(0, 300, (6, 4, 2)), rng.choice([0, 1, 2], (6, 4, 1))], axis=2)
+    clicks[clicks[:, :, 2] == 0, :2] = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model = PartClicks().fit(["a"] * 3 + ["b"] * 3, ["x", "y", "z"] * 2, clicks)
+    assert np.all(np.isfinite(model.risk_)) and np.all((model.risk_ >= 0) & (model.risk_ <= 1))
