@@ -17,9 +17,10 @@ def chunk_size(n: int) -> int:
     return max(1, min(CHUNK, max(SMALL_CHUNK, n // 32)))
 
 
-def key_buffer(n: int) -> np.ndarray:
-    """The intp buffer a pass over `n` votes computes each chunk's keys into."""
-    return np.empty(min(chunk_size(n), n), dtype=np.intp)
+def key_buffer(n: int, n_bins: int = 0) -> np.ndarray:
+    """The intp buffer a pass over `n` votes computes each chunk's keys into; `n_bins`: the table a
+    chunk's `np.bincount` fills, which a chunk is at least as long as (see `agreement_counts`)."""
+    return np.empty(min(max(chunk_size(n), n_bins), n), dtype=np.intp)
 
 
 def _chunks(n: int, chunk: int):
@@ -34,7 +35,7 @@ def vote_counts(t: np.ndarray, y: np.ndarray, n_tasks: int, n_classes: int, weig
     A chunk of votes at a time: over the whole crowd, the flat key of every vote, bincount's integer
     table and its float copy were 24 bytes a vote of fresh memory, which cost more than the counting at
     10^7 votes (docs/benchmarks.md, "Memory the VM has not backed yet"). `key`: a `key_buffer(len(t))`
-    to use (and fill) instead of a new one. Unweighted counts are int32: half
+    (or a longer one) to use (and fill) instead of a new one. Unweighted counts are int32: half
     the table's memory (and first-touch faults) of floats."""
     unweighted = weights is None and len(t) < np.iinfo(np.int32).max
     flat = written_zeros(n_tasks * n_classes, np.int32 if unweighted else float)
@@ -53,10 +54,12 @@ def agreement_counts(best: np.ndarray, t: np.ndarray, w: np.ndarray, y: np.ndarr
                      n_workers: int, key: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per worker, `(votes that chose their task's best label, votes)`: one integer count of
     `2 * worker + agreed` a chunk of votes at a time (no float weights, no second pass for the votes).
-    `key`: as in `vote_counts`."""
+    A chunk is at least as long as the table, as each chunk's bincount fills all of it: 10^7 votes of
+    10^6 workers took 38 passes over 2*10^6 slots, 219 against 111 ms. `key`: a
+    `key_buffer(len(t), 2 * n_workers)` to use instead of a new one."""
     both = np.zeros(2 * n_workers, dtype=np.intp)
-    chunk = chunk_size(len(t))
-    key = key_buffer(len(t)) if key is None else key
+    chunk = max(chunk_size(len(t)), 2 * n_workers)
+    key = key_buffer(len(t), 2 * n_workers) if key is None else key
     agreed = np.empty(min(chunk, len(t)), dtype=bool)
     for start, stop in _chunks(len(t), chunk):
         a, k = agreed[: stop - start], key[: stop - start]
@@ -110,7 +113,7 @@ class MajorityVote:
             weights = np.asarray(weights, dtype=float)
             if weights.shape != votes.t.shape:
                 raise ValueError(f"weights must have one value per vote ({len(votes.t)}), got {weights.shape}")
-        key = key_buffer(len(votes.t))  # both passes
+        key = key_buffer(len(votes.t), 2 * votes.n_workers)  # both passes
         counts = vote_counts(votes.t, votes.y, votes.n_tasks, votes.n_classes, weights, key=key)
         best = break_ties(counts, self.tie_break, self.random_state)
         # A product with ones rather than `sum(axis=1)`: numpy's reduction over a short axis costs
