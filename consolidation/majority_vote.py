@@ -55,7 +55,7 @@ def agreement_counts(best: np.ndarray, t: np.ndarray, w: np.ndarray, y: np.ndarr
     """Per worker, `(votes that chose their task's best label, votes)`: one integer count of
     `2 * worker + agreed` a chunk of votes at a time (no float weights, no second pass for the votes).
     A chunk is at least as long as the table, as each chunk's bincount fills all of it: 10^7 votes of
-    10^6 workers took 38 passes over 2*10^6 slots, 219 against 111 ms. `key`: a
+    10^6 workers took 38 passes over 2*10^6 slots, 151-165 against 91-105 ms. `key`: a
     `key_buffer(len(t), 2 * n_workers)` to use instead of a new one."""
     both = np.zeros(2 * n_workers, dtype=np.intp)
     chunk = max(chunk_size(len(t)), 2 * n_workers)
