@@ -17,6 +17,22 @@ def depth_payload(i: int = 0) -> dict:
     }
 
 
+def record_bincount_tables(monkeypatch) -> list[int]:
+    """Make `np.bincount` note the length of every table it returns: the slots a chunked count fills."""
+    import numpy as np
+
+    lengths: list[int] = []
+    real = np.bincount
+
+    def recording(*args, **kwargs):
+        out = real(*args, **kwargs)
+        lengths.append(len(out))
+        return out
+
+    monkeypatch.setattr(np, "bincount", recording)
+    return lengths
+
+
 def free_port() -> int:
     import socket
 

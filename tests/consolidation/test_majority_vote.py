@@ -125,21 +125,14 @@ def test_agreement_counts_fill_no_more_table_slots_than_votes_and_bins(monkeypat
     """Each chunk's count fills a table of two slots a worker: with more workers than a chunk has votes
     (10^7 votes of 10^6 workers) chunks shorter than the table made the work grow with chunks x workers."""
     from consolidation import majority_vote
+    from support import record_bincount_tables
 
     rng = np.random.default_rng(0)
     n_votes, n_workers = 100_000, 20_000
     t = np.repeat(np.arange(n_votes // 5), 5)
     w, y = rng.integers(n_workers, size=n_votes), rng.integers(3, size=n_votes)
     best = rng.integers(3, size=n_votes // 5)
-    slots = []
-    real = np.bincount
-
-    def counting(keys, minlength=0, **kwargs):
-        out = real(keys, minlength=minlength, **kwargs)
-        slots.append(len(out))
-        return out
-
-    monkeypatch.setattr(np, "bincount", counting)
+    slots = record_bincount_tables(monkeypatch)
     with _chunk_size(majority_vote, 1_000):
         agree, cast = majority_vote.agreement_counts(best, t, w, y, n_workers)
     monkeypatch.undo()

@@ -179,17 +179,10 @@ def test_chunked_bincount_fills_no_more_table_slots_than_codes_and_bins(monkeypa
     """Each pass of the chunked count fills a whole table: with passes shorter than the table (2*10^6
     tasks, chunks of 2^18 votes) the work grew with passes x bins: 3x the time at 10^7 votes."""
     from consolidation._encoding import bincount, encode_ids
+    from support import record_bincount_tables
 
     _, codes = encode_ids(np.repeat(np.arange(20_000), 5))  # read-only, sorted: a fit's task codes
-    slots = []
-    real = np.bincount
-
-    def counting(part, minlength=0, **kwargs):
-        out = real(part, minlength=minlength, **kwargs)
-        slots.append(len(out))
-        return out
-
-    monkeypatch.setattr(np, "bincount", counting)
+    slots = record_bincount_tables(monkeypatch)
     counts = bincount(codes, minlength=20_000, chunk=1_000)
     assert counts.tolist() == [5] * 20_000
     assert sum(slots) <= len(codes) + 20_000, (len(slots), sum(slots))  # 100 passes of 20,000 slots before
