@@ -23,6 +23,8 @@ def add_commands(subparsers) -> None:
     target.add_argument("--project", type=int)
     target.add_argument("--build", type=int)
     p.add_argument("--format", help="default: the kind's release format (cocoa, lsp_relative, co_lsp, cmdp, votes)")
+    p.add_argument("--raw-worker-ids", action="store_true",
+                   help="name workers by their platform ids, not pseudonyms (recorded in the manifest)")
     p.add_argument("--database-url")
     p.add_argument("--exports-root")
     p.set_defaults(func=cmd_export)
@@ -93,7 +95,8 @@ def cmd_export(args) -> int:
             else:
                 project_id = args.project
             project = project_svc.get_project(session, project_id)
-            export = exporting.start(session, project, args.format, None, utcnow())
+            export = exporting.start(session, project, args.format, None, utcnow(),
+                                     raw_worker_ids=args.raw_worker_ids)
         except ServiceError as exc:
             return _fail(json.dumps(exc.detail) if not isinstance(exc.detail, str) else exc.detail)
         export_id = export.id

@@ -112,6 +112,8 @@ class Worker(Base):
     # Last consolidation's estimate per project: {"<project_id>": {...}}.
     skill: Mapped[dict[str, Any]] = mapped_column(default=dict)
     created_at: Mapped[datetime]
+    # What exports call it (app/services/pseudonyms.py): made at its first export, then kept.
+    pseudonym: Mapped[str | None] = mapped_column(String(24))
 
 
 class WorkerSession(Base):
@@ -233,6 +235,8 @@ class Export(Base):
     # The zip a download serves, checked against these before it is sent (migration 0007).
     archive_bytes: Mapped[int | None] = mapped_column(BigInteger)
     archive_sha256: Mapped[str | None] = mapped_column(String(64))
+    # Workers by their platform ids instead of pseudonyms: only when the admin asked (migration 0008).
+    raw_worker_ids: Mapped[bool] = mapped_column(Boolean, default=False)
 
 
 class Job(Base):

@@ -34,6 +34,7 @@ class ConsolidationOut(BaseModel):
     status: str
     error: str | None = None
     job_id: int | None = None
+    raw_worker_ids: bool = False
     results: dict[str, Any] | None = None
     worker_skills: dict[str, Any] | None = None
 
@@ -87,6 +88,9 @@ def override_result(project_id: int, consolidation_id: int, task_id: int, body: 
 class ExportIn(Body):
     format: str | None = Field(None, max_length=50, description="default: the kind's release format")
     consolidation_id: int | None = None
+    raw_worker_ids: bool = Field(False, description=(
+        "Name workers by their platform ids (Prolific PIDs, MTurk WorkerIds) instead of the deployment's "
+        "pseudonyms; the manifest records it."))
 
 
 class ExportOut(BaseModel):
@@ -112,7 +116,7 @@ def export_out(session: Session, export: Export) -> ExportOut:
     return ExportOut(id=export.id, project_id=export.project_id, build_id=export.build_id, format=export.format,
                      version=export.version, status=export.status, progress=export.progress, error=export.error,
                      manifest=export.manifest, file_url=f"/api/v1/exports/{export.id}/file",
-                     job_id=_job_id(session, exporting.job_key(export.id)))
+                     job_id=_job_id(session, exporting.job_key(export.id)), raw_worker_ids=export.raw_worker_ids)
 
 
 @router.post("/projects/{project_id}/exports", status_code=201, response_model=ExportOut)
@@ -120,7 +124,7 @@ def create_export(project_id: int, body: ExportIn, request: Request, background:
                   session: SessionDep, clock: ClockDep, _: AdminDep) -> ExportOut:
     project = project_svc.get_project(session, project_id)
     export = exporting.start(session, project, body.format, body.consolidation_id, clock(),
-                             job_delay=jobs.start_delay(request.app.state))
+                             job_delay=jobs.start_delay(request.app.state), raw_worker_ids=body.raw_worker_ids)
     out = export_out(session, export)
     session.commit()
     background.add_task(jobs.run_here, request.app.state, out.job_id)

@@ -38,7 +38,7 @@ def _sqlite_iso(column):
                 else_=None)
 
 
-def _statement(session: Session, project_ids: list[int], *, ids: bool, order: str):
+def _statement(session: Session, project_ids: list[int], *, ids: bool, order: str, pseudonymous: bool = False):
     """(answer id,)? project_id, task_id, task external id, worker id, worker source, answer JSON,
     started_at, submitted_at, active_ms, assignment_id, status(, flagged_fast)? and whether the times
     come as text (SQLite) or as datetimes."""
@@ -48,7 +48,8 @@ def _statement(session: Session, project_ids: list[int], *, ids: bool, order: st
             _sqlite_iso(Answer.submitted_at)
     else:
         answer, started, submitted = cast(Answer.answer, Text), Answer.started_at, Answer.submitted_at
-    columns = [Answer.project_id, Answer.task_id, Task.external_id, Worker.external_id, Worker.source, answer, started,
+    worker = Worker.pseudonym if pseudonymous else Worker.external_id
+    columns = [Answer.project_id, Answer.task_id, Task.external_id, worker, Worker.source, answer, started,
                submitted, Answer.active_ms, Answer.assignment_id, Assignment.status]
     if ids:
         columns = [Answer.id, *columns, Answer.flagged_fast]
@@ -65,8 +66,9 @@ def _typed_iso(session: Session, assignment_id: str) -> tuple[str, str]:
     return started.isoformat(), submitted.isoformat()
 
 
-def _rows(session: Session, project_ids: list[int], *, ids: bool, order: str) -> Iterator[list[tuple]]:
-    stmt, sqlite = _statement(session, project_ids, ids=ids, order=order)
+def _rows(session: Session, project_ids: list[int], *, ids: bool, order: str,
+          pseudonymous: bool = False) -> Iterator[list[tuple]]:
+    stmt, sqlite = _statement(session, project_ids, ids=ids, order=order, pseudonymous=pseudonymous)
     at = 7 if ids else 6  # started_at's position
     result = session.connection().execute(stmt.execution_options(yield_per=BATCH))
     for part in result.partitions():
@@ -79,10 +81,11 @@ def _rows(session: Session, project_ids: list[int], *, ids: bool, order: str) ->
         yield part
 
 
-def vote_rows(session: Session, project_ids: list[int]) -> Iterator[tuple]:
+def vote_rows(session: Session, project_ids: list[int], *, pseudonymous: bool = False) -> Iterator[tuple]:
     """The projects' answers as `exports.votes.write_vote_rows` takes them: `VOTE_FIELDS` tuples with
-    the answer's stored JSON and ISO 8601 times, in (project_id, task_id) order, one statement."""
-    for part in _rows(session, project_ids, ids=False, order="task"):
+    the answer's stored JSON and ISO 8601 times, in (project_id, task_id) order, one statement. With
+    `pseudonymous`, the worker is its stored pseudonym (app/services/pseudonyms.py: `assign` first)."""
+    for part in _rows(session, project_ids, ids=False, order="task", pseudonymous=pseudonymous):
         yield from part
 
 

@@ -23,7 +23,7 @@ import exports._io
 import exports.manifest
 from app.db import keyset_batches, read_only_bind
 from app.models import Answer, Build, Consolidation, Export, Project, Task
-from app.services import answer_rows, consolidate, projects
+from app.services import answer_rows, consolidate, projects, pseudonyms
 from app.services import results as results_store
 from app.services.errors import Conflict, Invalid, NotFound, ServiceError
 from consolidation import kendall_tau, position_accuracy
@@ -97,18 +97,24 @@ def _count_answers(reader: Session, project_ids: list[int]) -> int:
     return int(reader.scalar(select(func.count(Answer.id)).where(Answer.project_id.in_(project_ids))) or 0)
 
 
-def _votes_for(session: Session, project_ids: list[int], kind_of: dict[int, str]) -> Iterator[dict]:
+def _votes_for(session: Session, project_ids: list[int], kind_of: dict[int, str], *,
+               pseudonymous: bool = False) -> Iterator[dict]:
     """The plain reading of the votes (the reference of `_write_votes_files`' in the tests)."""
+    names = pseudonyms.by_worker(session, project_ids) if pseudonymous else {}
     for pid in project_ids:
         for rec in projects.iter_answer_records(session, pid):
-            yield {k: rec[k] for k in exports.votes.VOTE_FIELDS} | {"task_kind": kind_of[pid]}
+            vote = {k: rec[k] for k in exports.votes.VOTE_FIELDS} | {"task_kind": kind_of[pid]}
+            if pseudonymous:
+                vote["worker_id"] = names[(rec["worker_source"], rec["worker_id"])]
+            yield vote
 
 
 def _write_votes_files(reader: Session, project_ids: list[int], kind_of: dict[int, str], out: Path,
-                       progress: _Progress) -> dict:
+                       progress: _Progress, *, pseudonymous: bool = False) -> dict:
     """votes.jsonl, votes.csv and votes.parquet of the export's projects, written once for all its
-    formats from one statement in task order (the bytes of `write_votes` of `_votes_for`)."""
-    rows = answer_rows.vote_rows(reader, project_ids)
+    formats from one statement in task order (the bytes of `write_votes` of `_votes_for`). With
+    `pseudonymous` the workers' pseudonyms must have been assigned (`pseudonyms.assign`)."""
+    rows = answer_rows.vote_rows(reader, project_ids, pseudonymous=pseudonymous)
     return exports.votes.write_vote_rows(progress.counted(rows), out,
                                          kind_of={pid: kind_of[pid] for pid in project_ids})
 
@@ -457,9 +463,10 @@ def job_key(export_id: int) -> str:
 
 
 def start(session: Session, project: Project, fmt: str | None, consolidation_id: int | None,
-          now: datetime, *, job_delay: float = 0.0) -> Export:
+          now: datetime, *, job_delay: float = 0.0, raw_worker_ids: bool = False) -> Export:
     """The export's row and its job (app/jobs), committed together. A consolidation that is not `done`
-    (still running, failed) cannot be exported: 409, instead of an export of nothing."""
+    (still running, failed) cannot be exported: 409, instead of an export of nothing. Workers are named
+    by pseudonyms unless `raw_worker_ids` (app/services/pseudonyms.py)."""
     from app import jobs
 
     fmt = fmt or FORMAT_OF_KIND.get(project.kind)
@@ -474,7 +481,8 @@ def start(session: Session, project: Project, fmt: str | None, consolidation_id:
     version = (session.scalar(select(func.max(Export.version)).where(Export.project_id == project.id,
                                                                       Export.format == fmt)) or 0) + 1
     export = Export(project_id=project.id, build_id=project.build_id, consolidation_id=consolidation_id, format=fmt,
-                    version=version, status="pending", progress=0.0, manifest={}, created_at=now)
+                    version=version, status="pending", progress=0.0, manifest={}, created_at=now,
+                    raw_worker_ids=raw_worker_ids)
     session.add(export)
     session.flush()
     jobs.enqueue(session, "export", job_key(export.id), {"export_id": export.id}, delay=job_delay)
@@ -639,14 +647,20 @@ def _source(session: Session, project: Project) -> dict:
 
 def _write(session: Session, reader: Session, project: Project, export: Export, out: Path):
     kind_of = {}
+    pseudonymous = not export.raw_worker_ids
     if export.format == "votes":
         kind_of[project.id] = project.kind
+        if pseudonymous:
+            pseudonyms.assign(session, [project.id])
+            session.commit()  # before the reader's first read, so that its snapshot has them
         progress = _Progress(session, export, _count_answers(reader, [project.id]))
-        counts = _write_votes_files(reader, [project.id], kind_of, out, progress)
+        counts = _write_votes_files(reader, [project.id], kind_of, out, progress, pseudonymous=pseudonymous)
         return counts, None, None, [project.id]
     run = _consolidation_for(session, project, export.consolidation_id)
     plan = _plan_cocoa(session, project, run) if export.format == "cocoa" else {"project_ids": [project.id]}
     project_ids = plan["project_ids"]
+    if pseudonymous:
+        pseudonyms.assign(session, project_ids)  # committed below, before the reader's first read
     # A consolidation run here is kept even if the export fails: it is a finished run of its own,
     # and an open transaction would hold the write slot for the whole export.
     session.commit()
@@ -657,7 +671,7 @@ def _write(session: Session, reader: Session, project: Project, export: Export, 
     job = _Job(session=session, reader=reader, project=reader.get(Project, project.id), run=run, out=out,
                progress=progress)
     counts, project_ids = WRITERS[export.format](job, plan)
-    counts.update(_write_votes_files(reader, project_ids, kind_of, out, progress))
+    counts.update(_write_votes_files(reader, project_ids, kind_of, out, progress, pseudonymous=pseudonymous))
     corrections = results_store.overrides(reader, run.id)
     if corrections:
         counts["author_corrections"] = len(corrections)

@@ -17,7 +17,7 @@ from sqlalchemy import insert
 import exports
 from app.db import make_engine, make_sessionmaker, read_only_bind
 from app.models import Answer, Assignment, Project, Task, Worker
-from app.services import exporting, projects
+from app.services import exporting, projects, pseudonyms
 from exports.errors import SourceError
 from exports.votes import VOTE_FIELDS, answer_columns, write_vote_rows, write_votes
 
@@ -86,17 +86,23 @@ def seed(url: str, votes_per_task: int = 4, n_tasks: int = 9) -> dict[int, str]:
     return kind_of
 
 
-def write_both(url: str, project_ids: list[int], kind_of: dict[int, str], tmp: Path) -> tuple[Path, Path]:
+def write_both(url: str, project_ids: list[int], kind_of: dict[int, str], tmp: Path,
+               pseudonymous: bool = False) -> tuple[Path, Path]:
     """The export's votes files (columnar reader, `write_vote_rows`) and the plain path's (ORM-free
     records of `iter_answer_records`, `write_votes` with its external sort)."""
     engine = make_engine(url)
     make_session = make_sessionmaker(engine)
     fast, plain = tmp / "fast", tmp / "plain"
+    if pseudonymous:
+        with make_session() as session:
+            pseudonyms.assign(session, project_ids)
+            session.commit()
     with make_session(bind=read_only_bind(engine)) as reader:
-        counts = exporting._write_votes_files(reader, project_ids, kind_of, fast, exporting._Progress())
+        counts = exporting._write_votes_files(reader, project_ids, kind_of, fast, exporting._Progress(),
+                                              pseudonymous=pseudonymous)
     with make_session(bind=read_only_bind(engine)) as reader:
-        plain_counts = write_votes(exporting._votes_for(reader, project_ids, kind_of), plain, parquet=True,
-                                   kinds=[kind_of[p] for p in project_ids])
+        plain_counts = write_votes(exporting._votes_for(reader, project_ids, kind_of, pseudonymous=pseudonymous),
+                                   plain, parquet=True, kinds=[kind_of[p] for p in project_ids])
     engine.dispose()
     assert counts == plain_counts
     return fast, plain
@@ -111,6 +117,25 @@ def test_the_export_writes_the_plain_paths_bytes_for_every_kind(database_url, tm
         assert (fast / name).read_bytes() == (plain / name).read_bytes(), name
     lines = (fast / "votes.jsonl").read_text(encoding="utf-8").splitlines()
     assert len(lines) == 9 * 4
+
+
+def test_pseudonymous_votes_are_the_plain_paths_bytes_and_hide_every_platform_id(database_url, tmp_path):
+    kind_of = seed(database_url)
+    fast, plain = write_both(database_url, [4, 3], kind_of, tmp_path, pseudonymous=True)
+    for name in FILES:
+        assert (fast / name).read_bytes() == (plain / name).read_bytes(), name
+    votes = [json.loads(line) for line in (fast / "votes.jsonl").read_text(encoding="utf-8").splitlines()]
+    names = {v["worker_id"] for v in votes}
+    assert all(n.startswith("w") and len(n) == 21 for n in names)
+    assert len(names) == len({(v["worker_source"], v["worker_id"]) for v in votes})
+    with open(fast / "votes.csv", newline="", encoding="utf-8") as f:
+        csv_names = {row["worker_id"] for row in csv.DictReader(f)}
+    parquet_names = set(__import__("pyarrow.parquet", fromlist=["read_table"]).read_table(
+        fast / "votes.parquet").column("worker_id").to_pylist())
+    assert csv_names == parquet_names == names
+    assert not names & set(ODD_WORKERS)
+    jsonl = (fast / "votes.jsonl").read_text(encoding="utf-8")
+    assert not any(json.dumps(raw) in jsonl for raw in ODD_WORKERS)
 
 
 def test_the_export_of_two_stages_writes_the_plain_paths_bytes(database_url, tmp_path):
