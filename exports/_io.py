@@ -219,3 +219,15 @@ def sha256_file(path: Path) -> str:
         for block in iter(lambda: fh.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+def sha256_source(path: Path) -> str:
+    """A file's sha256, or a folder's: of its files' relative names and sha256s in name order (so it
+    does not depend on where the folder lies or on the file system's listing order)."""
+    path = Path(path)
+    if path.is_file():
+        return sha256_file(path)
+    digest = hashlib.sha256()
+    for p in sorted(q for q in path.rglob("*") if q.is_file()):
+        digest.update(f"{p.relative_to(path).as_posix()}\0{sha256_file(p)}\n".encode())
+    return digest.hexdigest()

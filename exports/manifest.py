@@ -1,7 +1,9 @@
 """`manifest.json`: what an export holds and how it was made, with a sha256 per file.
 
-`{format, format_version, created_at, source, project_ids, consolidation: {method, params},
-counts, files: {name: sha256}}`. `created_at` comes from the caller, so that the dataset files
+Version 2: `{manifest_version, format, format_version, created_at, source, project_ids,
+consolidation: {method, params}, counts, files: {name: sha256}}` and, where the caller knows them,
+the provenance fields (`software`, `stages`, `workers`, `answers`, `gold`, `licenses`, `warnings`;
+docs/formats.md, "manifest.json"). `created_at` comes from the caller, so that the dataset files
 (whose hashes are listed) stay byte-identical across runs; only the manifest carries a time.
 """
 from __future__ import annotations
@@ -16,6 +18,8 @@ from typing import Any, Iterable
 from exports._io import sha256_file, write_json
 
 MANIFEST = "manifest.json"
+MANIFEST_VERSION = 2
+PROVENANCE_FIELDS = ("software", "stages", "workers", "answers", "gold", "licenses", "warnings")
 COPY_BLOCK = 1 << 20
 #: 2.0: the releases' file names, ids, joint order and flags (docs/formats.md); CMDP adds dinfo.mat.
 FORMAT_VERSIONS: dict[str, str] = {
@@ -34,8 +38,13 @@ def write_manifest(
     params: dict | None = None,
     counts: dict | None = None,
     format_version: str | None = None,
+    provenance: dict | None = None,
 ) -> dict:
-    """Hash every file under `directory` (but the manifest) and write `manifest.json`; returns it."""
+    """Hash every file under `directory` (but the manifest) and write `manifest.json`; returns it.
+    `provenance` holds any of `PROVENANCE_FIELDS` (no other key: a typo would pass unseen)."""
+    unknown = set(provenance or {}) - set(PROVENANCE_FIELDS)
+    if unknown:
+        raise ValueError(f"unknown provenance fields {sorted(unknown)}; known: {list(PROVENANCE_FIELDS)}")
     directory = Path(directory)
     if format_version is None:
         if format not in FORMAT_VERSIONS:
@@ -47,6 +56,7 @@ def write_manifest(
         if p.is_file() and p.relative_to(directory).as_posix() != MANIFEST
     }
     manifest = {
+        "manifest_version": MANIFEST_VERSION,
         "format": format,
         "format_version": format_version,
         "created_at": created_at.isoformat() if isinstance(created_at, dt.datetime) else str(created_at),
@@ -55,6 +65,7 @@ def write_manifest(
         "consolidation": {"method": method, "params": dict(params or {})},
         "counts": dict(counts or {}),
         "files": files,
+        **{k: provenance[k] for k in PROVENANCE_FIELDS if k in (provenance or {})},
     }
     json.dumps(manifest, allow_nan=False)  # refuse NaN/unserialisable params before writing
     write_json(directory / MANIFEST, manifest)

@@ -34,7 +34,6 @@ class ConsolidationOut(BaseModel):
     status: str
     error: str | None = None
     job_id: int | None = None
-    raw_worker_ids: bool = False
     results: dict[str, Any] | None = None
     worker_skills: dict[str, Any] | None = None
 
@@ -105,6 +104,7 @@ class ExportOut(BaseModel):
     manifest: dict[str, Any]
     file_url: str
     job_id: int | None = None
+    raw_worker_ids: bool = False
 
 
 def _job_id(session: Session, key: str) -> int | None:

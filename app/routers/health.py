@@ -1,22 +1,14 @@
 """Liveness and readiness probes for load balancers and orchestrators (`/healthz/live`, `/healthz/ready`)."""
 from __future__ import annotations
 
-from importlib.metadata import PackageNotFoundError, version
-
 from fastapi import APIRouter, HTTPException
 from sqlalchemy import text
 
 from app.deps import ReadSessionDep
 from app.migrate import current_revision, head_revision
+from app.services.provenance import crowdset_version
 
 router = APIRouter(tags=["health"])
-
-
-def crowdset_version() -> str:
-    try:
-        return version("crowdset")
-    except PackageNotFoundError:  # run from a checkout that was never installed
-        return "unknown"
 
 
 @router.get("/healthz/live", summary="The process answers (no database round trip)")

@@ -16,6 +16,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 import exports
+import exports._io
 from annotation_tasks import coco_a_actions, get_kind
 from app.jobs import faults
 from app.models import Build, Project, Task
@@ -203,7 +204,7 @@ def _payloads_and_media(recipe: Recipe, source: Path, images: Path | None, param
         kind = get_kind("coco_a_interactions")
         payloads = kind.generate_tasks(coco, image_url=url, min_area=float(params.get("min_area", 1600)))
         used = {p["image"]["url"].split(f"/media/{media_prefix}/", 1)[1] for p in payloads}
-        return payloads, {}, _copy_media(sorted(used), root, media_root)
+        return payloads, {"licenses": list(coco.get("licenses") or [])}, _copy_media(sorted(used), root, media_root)
     if recipe.name in ("lsp-relative", "lsp-orientation"):
         poses, joint_names, co_lsp_header = _load_poses(source, images)
         if not poses:
@@ -299,7 +300,9 @@ def create_build(session: Session, *, recipe_name: str, source: Path, images: Pa
         session.rollback()
         raise _invalid("params", f"gold answers name tasks that the build did not create: {unknown_gold[:5]}")
     build.state = {"stage_index": 0, "stages": [{"name": recipe.stages[0].name, "project_id": project.id}],
-                   "meta": meta, "exports": []}
+                   "meta": meta, "exports": [],
+                   # what the manifests cite: the source's name and checksum, not this machine's path
+                   "source": {"name": source.name, "sha256": exports._io.sha256_source(source)}}
     session.commit()
     return build
 

@@ -23,7 +23,7 @@ import exports._io
 import exports.manifest
 from app.db import keyset_batches, read_only_bind
 from app.models import Answer, Build, Consolidation, Export, Project, Task
-from app.services import answer_rows, consolidate, projects, pseudonyms
+from app.services import answer_rows, consolidate, projects, provenance, pseudonyms
 from app.services import results as results_store
 from app.services.errors import Conflict, Invalid, NotFound, ServiceError
 from consolidation import kendall_tau, position_accuracy
@@ -446,7 +446,8 @@ def _write_coco_keypoints(job: _Job, plan: dict):
                          "persons": sorted(stopping, key=lambda s: s["id"])}}
     counts = exports.write_coco_keypoints(list(images.values()), persons, job.out, keypoint_names=names or
                                           exports.coco_keypoints.COCO_KEYPOINT_NAMES,
-                                          skeleton=skeleton or exports.coco_keypoints.COCO_SKELETON, info=info)
+                                          skeleton=skeleton or exports.coco_keypoints.COCO_SKELETON, info=info,
+                                          licenses=provenance.source_licenses(job.reader, project))
     counts.update({"persons_finished": finished, "persons_unfinished": len(stopping) - finished,
                    "tasks_without_votes": n_tasks - len(stopping)})
     return counts, [project.id]
@@ -564,13 +565,14 @@ def execute(make_session, export_id: int, exports_root: Path) -> None:
         archive.unlink(missing_ok=True)
         try:
             with make_session(bind=read_only_bind(session.get_bind())) as reader:
-                counts, method, params, project_ids = _write(session, reader, project, export, partial)
+                counts, method, params, project_ids, runs = _write(session, reader, project, export, partial)
             export.progress = DATASET_SHARE
             session.commit()
             faults.point("export.files_written")
             manifest = exports.write_manifest(
-                partial, format=export.format, created_at=export.created_at, source=_source(session, project),
-                project_ids=project_ids, method=method, params=params, counts=counts)
+                partial, format=export.format, created_at=export.created_at,
+                source=provenance.source_facts(session, project), project_ids=project_ids, method=method,
+                params=params, counts=counts, provenance=_provenance(session, project, export, project_ids, runs))
             _fsync_tree(partial)
             partial.rename(out)
             size, digest = _write_archive(out, archive)
@@ -639,10 +641,17 @@ def _write_archive(directory: Path, archive: Path) -> tuple[int, str]:
     return size, digest
 
 
-def _source(session: Session, project: Project) -> dict:
-    build = _build_of(session, project)
-    return {"build_id": build.id, "recipe": build.recipe, "source": build.source, "params": build.params} if build \
-        else {"project_id": project.id, "name": project.name}
+NO_LICENSE_WARNING = ("the source names no licence for its images: check the images' terms before publishing "
+                      "this dataset")
+
+
+def _provenance(session: Session, project: Project, export: Export, project_ids: list[int],
+                runs: dict[int, Consolidation | None]) -> dict:
+    """The manifest's provenance fields (exports/manifest.py), read after the files are written."""
+    licenses = provenance.source_licenses(session, project)
+    return {"software": provenance.software(),
+            **provenance.collection(session, project_ids, runs, raw_worker_ids=export.raw_worker_ids),
+            "licenses": licenses, "warnings": [] if licenses else [NO_LICENSE_WARNING]}
 
 
 def _write(session: Session, reader: Session, project: Project, export: Export, out: Path):
@@ -655,7 +664,7 @@ def _write(session: Session, reader: Session, project: Project, export: Export, 
             session.commit()  # before the reader's first read, so that its snapshot has them
         progress = _Progress(session, export, _count_answers(reader, [project.id]))
         counts = _write_votes_files(reader, [project.id], kind_of, out, progress, pseudonymous=pseudonymous)
-        return counts, None, None, [project.id]
+        return counts, None, None, [project.id], {}
     run = _consolidation_for(session, project, export.consolidation_id)
     plan = _plan_cocoa(session, project, run) if export.format == "cocoa" else {"project_ids": [project.id]}
     project_ids = plan["project_ids"]
@@ -678,7 +687,11 @@ def _write(session: Session, reader: Session, project: Project, export: Export, 
     params = {**run.params, "consolidation_id": run.id}
     if corrections:
         params["author_corrections"] = corrections
-    return counts, run.method, params, project_ids
+    runs = {project.id: run}
+    if export.format == "cocoa":
+        runs = {pid: stage_run for pid, stage_run in (plan["actions"], plan["interactions"] or (None, None))
+                if pid is not None}
+    return counts, run.method, params, project_ids, runs
 
 
 def get(session: Session, export_id: int) -> Export:

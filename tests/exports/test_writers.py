@@ -157,7 +157,8 @@ def test_manifest_hashes_every_file_and_is_reproducible(tmp_path):
                            project_ids=[2, 1], method="kemeny", params={"max_exact": 8}, counts={"subjects": 2})
     assert m["files"] == {n: hashlib.sha256((tmp_path / "b" / n).read_bytes()).hexdigest()
                           for n in ("CMDP-ANNO/dinfo.mat", "cmdp.json", "votes.csv", "votes.jsonl")}
-    assert set(m) == {"format", "format_version", "created_at", "source", "project_ids", "consolidation", "counts",
+    assert set(m) == {"manifest_version", "format", "format_version", "created_at", "source", "project_ids",
+                      "consolidation", "counts",
                       "files"}
     assert m["project_ids"] == [1, 2] and m["consolidation"] == {"method": "kemeny", "params": {"max_exact": 8}}
     assert (tmp_path / "a" / "manifest.json").read_bytes() == (tmp_path / "b" / "manifest.json").read_bytes()
