@@ -42,7 +42,8 @@ def write_manifest(
 ) -> dict:
     """Hash every file under `directory` (but the manifest) and write `manifest.json`; returns it.
     `provenance` holds any of `PROVENANCE_FIELDS` (no other key: a typo would pass unseen)."""
-    unknown = set(provenance or {}) - set(PROVENANCE_FIELDS)
+    provenance = provenance or {}
+    unknown = set(provenance) - set(PROVENANCE_FIELDS)
     if unknown:
         raise ValueError(f"unknown provenance fields {sorted(unknown)}; known: {list(PROVENANCE_FIELDS)}")
     directory = Path(directory)
@@ -65,7 +66,7 @@ def write_manifest(
         "consolidation": {"method": method, "params": dict(params or {})},
         "counts": dict(counts or {}),
         "files": files,
-        **{k: provenance[k] for k in PROVENANCE_FIELDS if k in (provenance or {})},
+        **{k: provenance[k] for k in PROVENANCE_FIELDS if k in provenance},
     }
     json.dumps(manifest, allow_nan=False)  # refuse NaN/unserialisable params before writing
     write_json(directory / MANIFEST, manifest)
