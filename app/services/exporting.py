@@ -20,6 +20,7 @@ from sqlalchemy.orm import Session
 
 import exports
 import exports._io
+import exports.card
 import exports.manifest
 from app.db import keyset_batches, read_only_bind
 from app.models import Answer, Build, Consolidation, Export, Project, Task
@@ -569,10 +570,14 @@ def execute(make_session, export_id: int, exports_root: Path) -> None:
             export.progress = DATASET_SHARE
             session.commit()
             faults.point("export.files_written")
+            source = provenance.source_facts(session, project)
+            facts = _provenance(session, project, export, project_ids, runs)
+            exports.card.write_card(partial, {"format": export.format, "source": source, "counts": counts, **facts},
+                                    title=project.name,
+                                    dataset_license=str((project.config or {}).get("dataset_license", "other")))
             manifest = exports.write_manifest(
-                partial, format=export.format, created_at=export.created_at,
-                source=provenance.source_facts(session, project), project_ids=project_ids, method=method,
-                params=params, counts=counts, provenance=_provenance(session, project, export, project_ids, runs))
+                partial, format=export.format, created_at=export.created_at, source=source,
+                project_ids=project_ids, method=method, params=params, counts=counts, provenance=facts)
             _fsync_tree(partial)
             partial.rename(out)
             size, digest = _write_archive(out, archive)

@@ -82,6 +82,7 @@ def collection(session: Session, project_ids: list[int], runs: dict[int, Consoli
             "redundancy": project.redundancy, "adaptive": project.adaptive, "identity": project.identity,
             "instructions": project.instructions,
             "gold_policy": {k: config[k] for k in GOLD_POLICY_KEYS if k in config},
+            "pay": config.get("pay"),
             "consolidation": None if run is None else {"id": run.id, "method": run.method, "params": run.params,
                                                        "finished_at": _iso(run.finished_at)},
         })
