@@ -244,8 +244,8 @@ def iteration_times(specs: list[tuple[int, int]], repeats: int) -> list[dict]:
     sys.path.insert(0, str(ROOT))
     from consolidation import DawidSkene
     from consolidation._encoding import encode_votes
-    from consolidation.dawid_skene import TaskVoteMatrix
-    from consolidation.majority_vote import vote_counts
+    from consolidation._kernels import vote_counts
+    from consolidation._vote_matrix import TaskVoteMatrix
     from consolidation.synthetic import make_crowd
 
     crowds = []

@@ -5,7 +5,8 @@ import numpy as np
 from scipy.special import expit, log_expit
 
 from consolidation._encoding import encode_votes
-from consolidation._fitted import set_label_results, softmax_rows, weighted_counts
+from consolidation._fitted import set_label_results
+from consolidation._kernels import softmax_rows, weighted_counts
 
 
 class GLAD:

@@ -3,84 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from consolidation._encoding import encode_votes, written_zeros
-
-CHUNK = 1 << 18  # most votes a pass: the per-vote temporaries (2 MB) are allocated once and stay in cache
-SMALL_CHUNK = 1 << 14  # fewest: a smaller crowd's buffers are mostly memory the process has not touched yet
-
-
-def chunk_size(n: int) -> int:
-    """Votes a pass, for `n` votes. A buffer first touched costs ~1 ms per MB in page faults here
-    (10^5 votes: a 2^18-vote buffer of intp cost more than the counting in a fresh process), while
-    every chunk costs a few numpy calls: 1/32 of the votes bounds both, between the two limits."""
-    return max(1, min(CHUNK, max(SMALL_CHUNK, n // 32)))
-
-
-def key_buffer(n: int, n_bins: int = 0) -> np.ndarray:
-    """The intp buffer a pass over `n` votes computes each chunk's keys into; `n_bins`: the table a
-    chunk's `np.bincount` fills, which a chunk is at least as long as (see `agreement_counts`)."""
-    return np.empty(min(max(chunk_size(n), n_bins), n), dtype=np.intp)
-
-
-def _chunks(n: int, chunk: int):
-    for start in range(0, n, chunk):
-        yield start, min(start + chunk, n)
-
-
-def vote_counts(t: np.ndarray, y: np.ndarray, n_tasks: int, n_classes: int, weights=None,
-                key: np.ndarray | None = None) -> np.ndarray:
-    """`(n_tasks, n_classes)` table of (weighted) votes per task and label.
-
-    A chunk of votes at a time: over the whole crowd, the flat key of every vote, bincount's integer
-    table and its float copy were 24 bytes a vote of fresh memory, which cost more than the counting at
-    10^7 votes (docs/performance.md, "Majority vote touches a third of the pages"). `key`: a `key_buffer(len(t))`
-    (or a longer one) to use (and fill) instead of a new one. Unweighted counts are int32: half
-    the table's memory (and first-touch faults) of floats."""
-    unweighted = weights is None and len(t) < np.iinfo(np.int32).max
-    flat = written_zeros(n_tasks * n_classes, np.int32 if unweighted else float)
-    chunk = chunk_size(len(t))
-    key = key_buffer(len(t)) if key is None else key
-    one = flat.dtype.type(1)  # a Python 1 sends int32's np.add.at down a casting loop 40x slower
-    for start, stop in _chunks(len(t), chunk):
-        k = key[:stop - start]
-        np.multiply(t[start:stop], n_classes, out=k)
-        k += y[start:stop]
-        np.add.at(flat, k, one if weights is None else weights[start:stop])
-    return flat.reshape(n_tasks, n_classes)
-
-
-def agreement_counts(best: np.ndarray, t: np.ndarray, w: np.ndarray, y: np.ndarray,
-                     n_workers: int, key: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Per worker, `(votes that chose their task's best label, votes)`: one integer count of
-    `2 * worker + agreed` a chunk of votes at a time (no float weights, no second pass for the votes).
-    A chunk is at least as long as the table, as each chunk's bincount fills all of it: 10^7 votes of
-    10^6 workers took 38 passes over 2*10^6 slots, 151-165 against 91-105 ms. `key`: a
-    `key_buffer(len(t), 2 * n_workers)` to use instead of a new one."""
-    both = np.zeros(2 * n_workers, dtype=np.intp)
-    chunk = max(chunk_size(len(t)), 2 * n_workers)
-    key = key_buffer(len(t), 2 * n_workers) if key is None else key
-    agreed = np.empty(min(chunk, len(t)), dtype=bool)
-    for start, stop in _chunks(len(t), chunk):
-        a, k = agreed[: stop - start], key[: stop - start]
-        np.take(best, t[start:stop], out=k, mode="clip")  # valid codes; "raise" would copy through a buffer
-        np.equal(k, y[start:stop], out=a)  # the buffer holds each vote's best label, then its key
-        np.multiply(w[start:stop], 2, out=k)
-        k += a
-        both += np.bincount(k, minlength=2 * n_workers)
-    agree = both[1::2]
-    return agree.astype(float), both[0::2] + agree
-
-
-def break_ties(scores: np.ndarray, tie_break: str, random_state) -> np.ndarray:
-    """Index of the best column per row; ties go to the first column or to a seeded random one."""
-    if tie_break == "first":
-        return scores.argmax(axis=1)
-    if tie_break != "random":
-        raise ValueError(f"tie_break must be 'first' or 'random', got {tie_break!r}")
-    rng = np.random.default_rng(random_state)
-    best = scores.max(axis=1, keepdims=True)
-    noise = rng.random(scores.shape)
-    return np.where(scores >= best, noise, -1.0).argmax(axis=1)
+from consolidation._encoding import encode_votes
+from consolidation._kernels import agreement_counts, break_ties, key_buffer, vote_counts
 
 
 class MajorityVote:

@@ -6,8 +6,8 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from consolidation._encoding import Votes, _as_1d, _homogeneous_scalars, bincount, encode_ids
-from consolidation.dawid_skene import SpilledTaskVoteMatrix, TaskVoteMatrix, normalise_log
-from consolidation.majority_vote import vote_counts
+from consolidation._kernels import normalise_log, vote_counts
+from consolidation._vote_matrix import SpilledTaskVoteMatrix, TaskVoteMatrix
 
 
 class OnlineMulticlass:

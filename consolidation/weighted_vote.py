@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from consolidation._encoding import encode_votes
-from consolidation._fitted import set_label_results, weighted_counts
+from consolidation._fitted import set_label_results
+from consolidation._kernels import weighted_counts
 
 
 def _agreement(votes, label_index: np.ndarray) -> np.ndarray:

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from consolidation import BayesianDawidSkene, DawidSkene, MajorityVote
-from consolidation.dawid_skene import SpilledTaskVoteMatrix
+from consolidation._vote_matrix import SpilledTaskVoteMatrix
 from consolidation.sparse_crowd import make_sparse_crowd
 
 

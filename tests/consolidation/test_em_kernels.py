@@ -4,10 +4,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import consolidation.dawid_skene as ds_module
+import consolidation._vote_matrix as vote_matrix_module
 from consolidation import DawidSkene, OneCoinDawidSkene, OnlineMulticlass
 from consolidation._encoding import encode_ids, encode_votes
-from consolidation.dawid_skene import TaskVoteMatrix, vote_matrix
+from consolidation._vote_matrix import TaskVoteMatrix, vote_matrix
 from consolidation.synthetic import make_crowd
 
 MODELS = [DawidSkene, OneCoinDawidSkene, OnlineMulticlass]
@@ -15,14 +15,14 @@ MODELS = [DawidSkene, OneCoinDawidSkene, OnlineMulticlass]
 
 def test_scipy_kernels_are_found():
     # Without them every fit silently takes the slower `@` path: this says so.
-    assert ds_module._KERNELS is not None
+    assert vote_matrix_module.SPARSE_KERNELS is not None
 
 
 @pytest.mark.parametrize("model", MODELS)
 def test_kernels_and_plain_products_give_the_same_fit(model, monkeypatch):
     t, w, y, _, _ = make_crowd(n_tasks=500, n_workers=25, votes_per_task=4, n_classes=4, seed=11)
     fast = model(n_iter=30, tol=0.0).fit(t, w, y)
-    monkeypatch.setattr(ds_module, "_KERNELS", None)
+    monkeypatch.setattr(vote_matrix_module, "SPARSE_KERNELS", None)
     plain = model(n_iter=30, tol=0.0).fit(t, w, y)
     assert (fast.labels_ == plain.labels_).all()
     assert np.allclose(fast.proba_, plain.proba_, atol=1e-5)
@@ -34,7 +34,7 @@ def test_block_boundaries_do_not_change_the_fit(model, monkeypatch):
     gold = {k: int(truth[k]) for k in range(0, 300, 13)}
     fit = (lambda m: m.fit(t, w, y, gold=gold)) if model is not OnlineMulticlass else (lambda m: m.fit(t, w, y))
     whole = fit(model(n_iter=25, tol=0.0))
-    monkeypatch.setattr(ds_module, "_BLOCK_TASKS", 7)  # many blocks, gold rows on their edges
+    monkeypatch.setattr(vote_matrix_module, "_BLOCK_TASKS", 7)  # many blocks, gold rows on their edges
     blocked = fit(model(n_iter=25, tol=0.0))
     assert (whole.labels_ == blocked.labels_).all()
     assert np.allclose(whole.proba_, blocked.proba_, atol=1e-6)

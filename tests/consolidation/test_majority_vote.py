@@ -107,7 +107,7 @@ votes = st.integers(1, 60).flatmap(lambda n: st.tuples(
 def test_counts_and_agreement_a_chunk_at_a_time_equal_the_whole_crowd_at_once(crowd, weighted):
     """The fit counts the votes in chunks (no whole-crowd temporaries): whatever the chunks, the
     counts, labels and skills are those of one pass over every vote."""
-    from consolidation import majority_vote
+    from consolidation import _kernels as majority_vote
 
     t, w, y, weights = (np.array(v) for v in crowd)
     weights = weights if weighted else None
@@ -127,7 +127,7 @@ def test_agreement_counts_fill_no_more_table_slots_than_votes_and_bins(monkeypat
     (10^7 votes of 10^6 workers) chunks shorter than the table made the work grow with chunks x workers."""
     from support import record_bincount_tables
 
-    from consolidation import majority_vote
+    from consolidation import _kernels as majority_vote
 
     rng = np.random.default_rng(0)
     n_votes, n_workers = 100_000, 20_000

@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from consolidation import DawidSkene, OneCoinDawidSkene, OnlineBinary, OnlineMulticlass, dawid_skene
-from consolidation.dawid_skene import SpilledTaskVoteMatrix
+from consolidation import DawidSkene, OneCoinDawidSkene, OnlineBinary, OnlineMulticlass, _vote_matrix
+from consolidation._vote_matrix import SpilledTaskVoteMatrix
 from consolidation.synthetic import make_crowd
 
 
@@ -70,7 +70,7 @@ def test_dawid_skene_on_spilled_blocks_equals_the_fit_on_all_votes_but_for_round
     # Both fits in float64 (the in-memory fit's EM runs in float32 by default: over 20 iterations of a
     # small, nearly flat crowd its rounding moved posteriors by up to 5e-5), so that what differs is only
     # the order of the sums; and a fixed number of iterations.
-    with mock.patch.object(dawid_skene, "_EM_DTYPE", np.float64):
+    with mock.patch.object(_vote_matrix, "_EM_DTYPE", np.float64):
         whole = model(n_iter=20, tol=0.0).fit(t, w, y)
     if len(whole.classes_) < k:  # a label nobody voted: the fit on all votes does not know it
         return
