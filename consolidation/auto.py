@@ -15,6 +15,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from consolidation._encoding import encode_votes, lookup_codes
+from consolidation._fitted import FitPredictProba
 from consolidation.dawid_skene import BayesianDawidSkene, DawidSkene, OneCoinDawidSkene, _ConfusionEM
 from consolidation.glad import GLAD
 from consolidation.mace import MACE
@@ -81,7 +82,7 @@ def _accuracy(model, gold: Mapping) -> tuple[int, int]:
     return int(sum(hits)), len(hits)
 
 
-class AutoLabelModel:
+class AutoLabelModel(FitPredictProba):
     """Fits every candidate, keeps the best by the module's rule; the chosen model's fitted
     attributes are copied onto this one (`labels_`, `proba_`, `skills_`, ...).
 
@@ -127,9 +128,6 @@ class AutoLabelModel:
             if name.endswith("_") and not name.startswith("_"):
                 setattr(self, name, value)
         return self
-
-    def fit_predict(self, tasks, workers, labels, gold=None) -> np.ndarray:
-        return self.fit(tasks, workers, labels, gold).labels_
 
     def _gold_scores(self, tasks, workers, labels, gold: dict, rng) -> dict[str, float]:
         keys = list(gold)

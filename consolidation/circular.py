@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from consolidation._encoding import encode_ids
+from consolidation._fitted import FitPredict
 
 
 def circular_mean(angles_deg, weights=None) -> float:
@@ -30,7 +31,7 @@ def _kappa(resultant: np.ndarray) -> np.ndarray:
     )
 
 
-class CircularMean:
+class CircularMean(FitPredict):
     r"""Consensus angle per task: the circular mean, with the circular std as its spread.
 
     .. math::
@@ -82,7 +83,10 @@ class CircularMean:
         bias = np.zeros(n_workers)
         kappa = np.ones(n_workers)
         mean = self._task_mean(t, theta, np.ones_like(theta), n_tasks)
-        for _ in range(self.n_iter if (self.estimate_bias or self.estimate_spread) else 0):
+        # Without a worker model to learn the mean is final at once: no iteration, converged.
+        n_iter, converged = 0, not (self.estimate_bias or self.estimate_spread)
+        for _ in range(0 if converged else self.n_iter):
+            n_iter += 1
             resid = theta - mean[t]
             if self.estimate_bias:
                 s = np.bincount(w, np.sin(resid), n_workers)
@@ -99,6 +103,7 @@ class CircularMean:
             change = np.abs(np.angle(np.exp(1j * (new_mean - mean)))).max()
             mean = new_mean
             if change < self.tol:
+                converged = True
                 break
         corrected = theta - bias[w]
         counts = np.bincount(t, minlength=n_tasks)
@@ -113,6 +118,7 @@ class CircularMean:
         self.resultant_length_ = resultant
         self.std_ = np.rad2deg(np.sqrt(-2.0 * np.log(np.clip(resultant, 1e-300, 1.0))))
         self.n_votes_ = counts
+        self.n_iter_, self.converged_ = n_iter, converged
         self.bias_ = np.rad2deg(bias)
         # The sums and counts behind `skills_`: without bias or spread estimation each task's mean is its
         # own, so fits on disjoint sets of tasks combine by adding them.

@@ -6,6 +6,7 @@ from typing import Any, Callable, Iterator, Mapping
 import numpy as np
 
 from consolidation._encoding import encode_ids, encode_votes
+from consolidation._fitted import FitPredictProba
 from consolidation._kernels import normalise_log, vote_counts
 from consolidation._vote_matrix import SpilledTaskVoteMatrix, TaskVoteMatrix
 
@@ -29,7 +30,7 @@ def _gold_codes(gold, task_ids: np.ndarray, classes: np.ndarray) -> tuple[np.nda
     return rows[keep], labels[keep]
 
 
-class _ConfusionEM:
+class _ConfusionEM(FitPredictProba):
     """EM over a latent true label with per-worker observation models; subclasses give the M step."""
 
     _m_step: Callable[[np.ndarray, np.ndarray], tuple[Any, np.ndarray]]  # each subclass's own M step
@@ -59,7 +60,7 @@ class _ConfusionEM:
         class_totals = proba.sum(axis=0, dtype=np.float64)
         soft = matrix.soft_counts(proba)
         history: list[float] = []
-        n_iter = max(self.n_iter, 1)
+        n_iter, converged = max(self.n_iter, 1), False
         for i in range(n_iter):
             log_prior, log_obs = self._m_step(soft.reshape(votes.n_workers, k, k), class_totals)
             loglik, class_totals, soft = matrix.posterior(
@@ -67,6 +68,7 @@ class _ConfusionEM:
             )
             history.append(loglik / len(votes.t))
             if len(history) > 1 and abs(history[-1] - history[-2]) < self.tol:
+                converged = True
                 break
         proba = proba.astype(np.float64)
         self.tasks_ = votes.tasks
@@ -78,11 +80,9 @@ class _ConfusionEM:
         self.priors_ = np.exp(log_prior)
         self.loss_history_ = history
         self.n_iter_ = len(history)
+        self.converged_ = converged
         self._set_skills(log_obs.reshape(votes.n_workers, k, k), self.priors_)
         return self
-
-    def fit_predict(self, tasks, workers, labels, gold=None) -> np.ndarray:
-        return self.fit(tasks, workers, labels, gold).labels_
 
     def fit_blocks(self, matrix: "SpilledTaskVoteMatrix") -> "_ConfusionEM":
         """`fit` on votes spilled block by block (worker and label codes, no gold): the same EM
@@ -100,12 +100,13 @@ class _ConfusionEM:
             class_totals += proba.sum(axis=0, dtype=np.float64)
             soft += block.T @ proba
         history: list[float] = []
-        n_iter = max(self.n_iter, 1)
+        n_iter, converged = max(self.n_iter, 1), False
         for i in range(n_iter):
             log_prior, log_obs = self._m_step(soft.reshape(n_workers, k, k), class_totals)
             loglik, class_totals, soft = matrix.posterior(log_obs, log_prior, next_soft=i < n_iter - 1)
             history.append(loglik / matrix.n_votes)
             if len(history) > 1 and abs(history[-1] - history[-2]) < self.tol:
+                converged = True
                 break
         self.workers_ = np.arange(n_workers)
         self.classes_ = np.arange(k)
@@ -113,6 +114,7 @@ class _ConfusionEM:
         self.priors_ = np.exp(log_prior)
         self.loss_history_ = history
         self.n_iter_ = len(history)
+        self.converged_ = converged
         self._set_skills(log_obs.reshape(n_workers, k, k), self.priors_)
         return self
 

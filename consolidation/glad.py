@@ -5,11 +5,11 @@ import numpy as np
 from scipy.special import expit, log_expit
 
 from consolidation._encoding import encode_votes
-from consolidation._fitted import set_label_results
+from consolidation._fitted import FitPredictProba, set_label_results
 from consolidation._kernels import softmax_rows, weighted_counts
 
 
-class GLAD:
+class GLAD(FitPredictProba):
     r"""Generative model of Labels, Abilities and Difficulties (Whitehill et al. 2009, NeurIPS).
 
     .. math::
@@ -114,21 +114,22 @@ class GLAD:
 
         proba = e_step(alpha, beta)
         history: list[float] = []
+        converged = False
         for _ in range(max(self.n_iter, 1)):
             p_vote = proba[t, y]
             alpha, beta = m_step(alpha, beta, p_vote)
             proba = e_step(alpha, beta)
             history.append(q_value(alpha, beta, proba[t, y]) / len(t))
             if len(history) > 1 and history[-1] - history[-2] < self.tol:
+                converged = True
                 break
         params = np.concatenate([alpha, beta])
         self.alphas_, self.betas_ = params[:n_w], params[n_w:]
         self.priors_ = np.exp(log_prior)
         self.loss_history_ = history
         self.n_iter_ = len(history)
+        self.converged_ = converged
         self.skills_ = self.alphas_
         set_label_results(self, votes, proba)
         return self
 
-    def fit_predict(self, tasks, workers, labels) -> np.ndarray:
-        return self.fit(tasks, workers, labels).labels_

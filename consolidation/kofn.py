@@ -8,10 +8,11 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 from consolidation._encoding import encode_ids
+from consolidation._fitted import FitPredict, FitPredictProba
 from consolidation.ragged import Ragged
 
 
-class KofN:
+class KofN(FitPredictProba):
     r"""A flag is set when at least ``k`` of the ``n`` workers who saw the task set it.
 
     .. math:: \hat z_j = \Big[\sum_{w \in W_j} y_j^w \ge k\Big]
@@ -52,7 +53,7 @@ class KofN:
         return self.n_positive_ >= k
 
 
-class SetKofN:
+class SetKofN(FitPredict):
     r"""Keep an item of a task when at least ``k`` of its ``n`` answers contain it.
 
     Each answer is a set of item ids (e.g. the objects a worker clicked as interacting with the

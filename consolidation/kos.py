@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 
 from consolidation._encoding import encode_votes
-from consolidation._fitted import set_label_results
+from consolidation._fitted import FitPredictProba, set_label_results
 
 
-class KOS:
+class KOS(FitPredictProba):
     r"""Karger, Oh & Shah (2011, NeurIPS, "Iterative Learning for Reliable Crowdsourcing Systems").
 
     Labels are mapped to ``A_{jw} = \pm 1`` (the first label in sorted order is +1). Messages along
@@ -44,7 +44,10 @@ class KOS:
             y_msg = np.ones(len(t))
         else:
             y_msg = np.random.default_rng(self.random_state).normal(1.0, 1.0, len(t))
-        for _ in range(self.n_iter):
+        before = None
+        for i in range(self.n_iter):
+            if i == self.n_iter - 1:  # the labels before the last round, for `converged_`
+                before = np.bincount(t, a * y_msg, votes.n_tasks) < 0
             term = a * y_msg
             x_msg = np.bincount(t, term, votes.n_tasks)[t] - term
             term = a * x_msg
@@ -64,7 +67,7 @@ class KOS:
         # The sign rule, not argmax of the rounded probabilities, decides: a tie (0) goes to the first label.
         self.label_index_ = (score < 0).astype(np.intp)
         self.labels_ = votes.classes[self.label_index_]
+        self.n_iter_ = self.n_iter
+        self.converged_ = before is not None and bool((before == (score < 0)).all())
         return self
 
-    def fit_predict(self, tasks, workers, labels) -> np.ndarray:
-        return self.fit(tasks, workers, labels).labels_

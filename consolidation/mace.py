@@ -6,11 +6,11 @@ import numpy as np
 from scipy.special import digamma
 
 from consolidation._encoding import encode_votes
-from consolidation._fitted import set_label_results
+from consolidation._fitted import FitPredictProba, set_label_results
 from consolidation._kernels import softmax_rows, weighted_counts
 
 
-class MACE:
+class MACE(FitPredictProba):
     r"""Multi-Annotator Competence Estimation (Hovy, Berg-Kirkpatrick, Vaswani & Hovy 2013, NAACL).
 
     .. math::
@@ -68,14 +68,17 @@ class MACE:
                 xi = rng.uniform(1, 2 + self.default_noise, (n_w, k))
             spam /= spam.sum(axis=1, keepdims=True)
             xi /= xi.sum(axis=1, keepdims=True)
+            before = None
             for _ in range(self.n_iter):
-                loglik, proba, spam_counts, strategy_counts = self._e_step(votes, spam, xi)
+                loglik, before, spam_counts, strategy_counts = self._e_step(votes, spam, xi)
                 spam, xi = self._m_step(spam_counts, strategy_counts)
             loglik, proba, _, _ = self._e_step(votes, spam, xi)
+            settled = before is not None and bool((before.argmax(axis=1) == proba.argmax(axis=1)).all())
             if best is None or loglik > best[0]:
-                best = (loglik, proba, spam, xi)
+                best = (loglik, proba, spam, xi, settled)
         assert best is not None  # the first restart always sets it
-        self.log_likelihood_, proba, self.spamming_, self.thetas_ = best
+        self.log_likelihood_, proba, self.spamming_, self.thetas_, self.converged_ = best
+        self.n_iter_ = self.n_iter
         self.skills_ = self.spamming_[:, 1]
         set_label_results(self, votes, proba)
         return self
@@ -110,5 +113,3 @@ class MACE:
             xi = (strategy_counts + smooth) / (strategy_counts + smooth).sum(axis=1, keepdims=True)
         return spam, xi
 
-    def fit_predict(self, tasks, workers, labels) -> np.ndarray:
-        return self.fit(tasks, workers, labels).labels_

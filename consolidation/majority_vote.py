@@ -4,10 +4,11 @@ from __future__ import annotations
 import numpy as np
 
 from consolidation._encoding import encode_votes
+from consolidation._fitted import FitPredictProba
 from consolidation._kernels import agreement_counts, break_ties, key_buffer, vote_counts
 
 
-class MajorityVote:
+class MajorityVote(FitPredictProba):
     r"""Each task gets the label most of its workers chose.
 
     .. math:: \hat z_j = \arg\max_k \sum_{w} [y_j^w = k]
@@ -57,5 +58,3 @@ class MajorityVote:
         self.skills_ = self.skill_sum_ / self.skill_count_
         return self
 
-    def fit_predict(self, tasks, workers, labels) -> np.ndarray:
-        return self.fit(tasks, workers, labels).labels_

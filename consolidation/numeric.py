@@ -6,11 +6,10 @@ cannot give one: a single answer to a robust estimator) and `n_votes_`.
 """
 from __future__ import annotations
 
-from typing import Any, Callable
-
 import numpy as np
 
 from consolidation._encoding import encode_ids
+from consolidation._fitted import FitPredict
 
 _MAD_TO_SD = 1.4826  # median absolute deviation of a normal sample -> its standard deviation
 
@@ -42,8 +41,7 @@ def _task_medians(t: np.ndarray, x: np.ndarray, n_tasks: int) -> np.ndarray:
     return 0.5 * (xs[lo] + xs[hi])
 
 
-class _NumericModel:
-    fit: Callable[..., Any]  # each subclass's own: (tasks, workers, values) -> self
+class _NumericModel(FitPredict):
 
     def _finish(self, task_ids, worker_ids, estimates, std_errors, counts) -> None:
         self.tasks_ = task_ids
@@ -52,8 +50,6 @@ class _NumericModel:
         self.std_errors_ = std_errors
         self.n_votes_ = counts
 
-    def fit_predict(self, tasks, workers, values) -> np.ndarray:
-        return self.fit(tasks, workers, values).labels_
 
 
 class NumericMean(_NumericModel):
@@ -113,17 +109,21 @@ class NumericRobustMean(_NumericModel):
         crowd = float(np.median(scale[usable])) if usable.any() else float(np.std(x - mu[t]))
         crowd = crowd or float(np.std(x)) or 1.0  # no spread within any task: the values' own
         scale = np.where(usable, scale, crowd)
+        n_iter, converged = 0, False
         for _ in range(self.n_iter):
+            n_iter += 1
             r = np.abs(x - mu[t]) / scale[t]
             u = np.minimum(1.0, self.c / np.maximum(r, 1e-12))
             new = np.bincount(t, u * x, n_tasks) / np.bincount(t, u, n_tasks)
             done = np.max(np.abs(new - mu)) <= self.tol * (1 + np.max(np.abs(mu)))
             mu = new
             if done:
+                converged = True
                 break
         u_sum = np.bincount(t, u, n_tasks)
         se = np.where(n > 1, scale / np.sqrt(u_sum), np.nan)
         self.weights_ = u
+        self.n_iter_, self.converged_ = n_iter, converged
         self._finish(task_ids, worker_ids, mu, se, n)
         return self
 
@@ -174,7 +174,7 @@ class WorkerBiasNoise(_NumericModel):
         kappa = float(self.noise_prior_strength)
         bias, var = np.zeros(n_w), np.full(n_w, pooled)
         u = np.ones(len(x))
-        prev = None
+        prev, converged = None, False
         for i in range(max(self.n_iter, 1)):  # noqa: B007 (read after the loop: the iterations run)
             # E step: each task's posterior given the workers.
             prec = u / var[w]
@@ -191,9 +191,10 @@ class WorkerBiasNoise(_NumericModel):
             var = (np.bincount(w, u * (r * r + v[t]), n_w) + kappa * pooled) / (n_per_worker + kappa)
             var = np.maximum(var, 1e-12 * pooled)
             if prev is not None and np.max(np.abs(m - prev)) <= self.tol * (1 + np.max(np.abs(m))):
+                converged = True
                 break
             prev = m
-        self.n_iter_ = i + 1
+        self.n_iter_, self.converged_ = i + 1, converged
         self.biases_ = bias
         self.noise_sd_ = np.sqrt(var)
         self.skills_ = 1.0 / self.noise_sd_

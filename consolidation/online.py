@@ -6,11 +6,12 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from consolidation._encoding import Votes, _as_1d, _homogeneous_scalars, bincount, encode_ids
+from consolidation._fitted import FitPredictProba
 from consolidation._kernels import normalise_log, vote_counts
 from consolidation._vote_matrix import SpilledTaskVoteMatrix, TaskVoteMatrix
 
 
-class OnlineMulticlass:
+class OnlineMulticlass(FitPredictProba):
     r"""Dawid–Skene confusion matrices with a Dirichlet prior pooled over all workers, fit online.
 
     Lean Crowdsourcing (Branson, Van Horn & Perona, "Lean Crowdsourcing: Combining Humans and
@@ -162,7 +163,7 @@ class OnlineMulticlass:
             counts = vote_counts(votes.t, votes.y, n_tasks, k)
             proba[:] = (counts + 1.0 / k) / (counts.sum(axis=1, keepdims=True) + 1.0)
             class_totals, by_vote = proba.sum(axis=0), matrix.soft_counts(proba)
-        previous = None
+        previous, converged = None, False
         for i in range(max(n_iter, 1)):
             soft = by_vote.reshape(votes.n_workers, k, k).transpose(0, 2, 1)
             self._m_step(soft, class_totals)
@@ -171,8 +172,10 @@ class OnlineMulticlass:
             )
             loss = loglik / len(votes.t)
             if previous is not None and abs(loss - previous) < self.tol:
+                converged = True
                 break
             previous = loss
+        self.n_iter_, self.converged_ = i + 1, converged
         del matrix, by_vote  # the vote matrix (12 B a vote) is not held while the results are made
         self._proba = proba
         self.soft_counts_ = soft
@@ -210,7 +213,7 @@ class OnlineMulticlass:
             proba = (counts + 1.0 / k) / (counts.sum(axis=1, keepdims=True) + 1.0)
             class_totals += proba.sum(axis=0)
             by_vote += block.T @ proba
-        previous = None
+        previous, converged = None, False
         n_iter = max(self.n_iter, 1)
         for i in range(n_iter):
             soft = by_vote.reshape(n_workers, k, k).transpose(0, 2, 1)
@@ -219,8 +222,10 @@ class OnlineMulticlass:
                                                              next_soft=i < n_iter - 1)
             loss = loglik / matrix.n_votes
             if previous is not None and abs(loss - previous) < self.tol:
+                converged = True
                 break
             previous = loss
+        self.n_iter_, self.converged_ = i + 1, converged
         self._worker_index = {code: code for code in range(n_workers)}
         if not self._class_index:
             self._class_index = {code: code for code in range(k)}

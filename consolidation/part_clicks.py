@@ -34,11 +34,12 @@ from typing import Any, Sequence
 import numpy as np
 
 from consolidation._encoding import encode_ids
+from consolidation._fitted import FitPredict
 
 N_VIS = 3
 
 
-class PartClicks:
+class PartClicks(FitPredict):
     """EM over part clicks; ``fit(tasks, workers, clicks)`` with ``clicks`` of shape (n, K, 3).
 
     ``tasks`` (a person) and ``workers`` are ids, one per answer; ``clicks[a, k] = [x, y, v]``.
@@ -47,6 +48,8 @@ class PartClicks:
     the square root of its box area (default: the same of the box around its median clicks), so
     that the spread prior and ``radius`` are relative to the person.
     """
+
+    _prediction = "keypoints_"  # what `fit_predict` returns
 
     def __init__(self, radius: float = 0.05, min_risk: float = 0.05, min_votes: int = 2,
                  max_votes: int | None = 6, prior_spread: float = 0.03, spread_strength: float = 2.0,
@@ -141,8 +144,9 @@ class PartClicks:
         eps_w = np.full(n_w, self.prior_mistake)
         mu_c = mu[g_idx] if len(g_idx) else np.zeros((0, 2))
         resp = np.ones(len(g_idx))
-        prev = np.inf
+        prev, n_iter, converged = np.inf, 0, False
         for _ in range(self.n_iter):
+            n_iter += 1
             var = (sigma_t[c_task] * tau_w[c_worker]) ** 2
             d2 = ((xy - mu_c) ** 2).sum(axis=1)
             inlier = (1 - eps_w[c_worker]) * np.exp(-d2 / (2 * var)) / (2 * np.pi * var)
@@ -173,11 +177,13 @@ class PartClicks:
                 np.bincount(c_worker, minlength=n_w) + b)
             eps_w = np.clip(eps_w, 1e-4, 0.9)
             if abs(loglik - prev) <= self.tol * max(1.0, abs(loglik)):
+                converged = True
                 break
             prev = loglik
 
         # -- visibility: per-worker confusion with a pooled Dirichlet prior (Dawid-Skene, MAP)
         post = self._visibility(t_code, w_code, vis, n_t, n_w, k)
+        self.n_iter_, self.converged_ = n_iter, converged and self.visibility_converged_
 
         # -- risk
         var = (sigma_t[c_task] * tau_w[c_worker]) ** 2
@@ -272,7 +278,9 @@ class PartClicks:
         post = (counts + 0.5) / (counts + 0.5).sum(axis=1, keepdims=True)   # majority start
         prior = np.full(N_VIS, 1.0 / N_VIS)
         beta = self.visibility_strength
+        n_iter, self.visibility_converged_ = 0, False
         for _ in range(self.n_iter):
+            n_iter += 1
             soft = post[g_rep]                                           # (m, 3) P(true class)
             conf_w = np.zeros((n_w, N_VIS, N_VIS))
             for v in range(N_VIS):
@@ -291,7 +299,9 @@ class PartClicks:
             done = np.abs(new - post).max() < self.tol
             post = new
             if done:
+                self.visibility_converged_ = True
                 break
+        self.visibility_n_iter_ = n_iter
         self.visibility_confusion_ = conf
         self.visibility_prior_ = prior
         return post.reshape(n_t, k, N_VIS)

@@ -7,6 +7,7 @@ import numpy as np
 from scipy import stats
 
 from consolidation._encoding import encode_ids
+from consolidation._fitted import FitPredict
 
 
 def _sorted_items(orders: Sequence[Sequence[Any]]) -> list:
@@ -116,7 +117,7 @@ def kendall_tau(order: Sequence[Any], truth: Sequence[Any]) -> float:
     return float(stats.kendalltau(np.arange(len(order)), [rank[x] for x in order]).statistic)
 
 
-class _ConsensusRanking:
+class _ConsensusRanking(FitPredict):
     _order: Callable[[list, list], Sequence[int]]  # each subclass's own: the consensus as indices into items
 
     def fit(self, tasks, workers, orders: Sequence[Sequence[Any]]):
@@ -209,7 +210,7 @@ def _adjacent_swaps(order: list[int], pref: np.ndarray) -> list[int]:
     return order
 
 
-class BradleyTerry:
+class BradleyTerry(FitPredict):
     r"""Strengths from pairwise comparisons: ``P(i beats j) = p_i / (p_i + p_j)``.
 
     (Bradley & Terry 1952; fitted by the MM algorithm of Hunter 2004, "MM algorithms for
@@ -241,16 +242,20 @@ class BradleyTerry:
         m = len(items)
         wins = np.bincount(win, minlength=m) + self.prior
         strength = np.ones(m)
+        n_iter, converged = 0, False
         for _ in range(self.n_iter):
+            n_iter += 1
             inv = 1.0 / (strength[win] + strength[lose])
             denom = np.bincount(win, inv, m) + np.bincount(lose, inv, m) + 2 * self.prior / (strength + 1.0)
             new = wins / denom
             done = np.abs(np.log(new) - np.log(strength)).max() < self.tol
             strength = new
             if done:
+                converged = True
                 break
         self.items_ = items
         self.scores_ = np.log(strength)
+        self.n_iter_, self.converged_ = n_iter, converged
         self.labels_ = items[np.lexsort((np.arange(m), -self.scores_))]
         return self
 

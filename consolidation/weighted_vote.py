@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from consolidation._encoding import encode_votes
-from consolidation._fitted import set_label_results
+from consolidation._fitted import FitPredictProba, set_label_results
 from consolidation._kernels import weighted_counts
 
 
@@ -23,7 +23,7 @@ def _weighted_vote(votes, skills: np.ndarray) -> np.ndarray:
     return np.where(totals > 0, counts / np.where(totals > 0, totals, 1), plain / plain.sum(axis=1, keepdims=True))
 
 
-class Wawa:
+class Wawa(FitPredictProba):
     r"""Worker Agreement With Aggregate: a majority vote, then a vote weighted by each worker's
     agreement with it.
 
@@ -44,11 +44,9 @@ class Wawa:
         set_label_results(self, votes, _weighted_vote(votes, self.skills_))
         return self
 
-    def fit_predict(self, tasks, workers, labels) -> np.ndarray:
-        return self.fit(tasks, workers, labels).labels_
 
 
-class ZeroBasedSkill:
+class ZeroBasedSkill(FitPredictProba):
     r"""Skills learned by damped fixed-point iteration on a weighted majority vote.
 
     .. math::
@@ -63,6 +61,7 @@ class ZeroBasedSkill:
     """
 
     labels_: np.ndarray  # set by fit
+    label_index_: np.ndarray
 
     def __init__(self, n_iter: int = 100, lr_init: float = 1.0, lr_steps_to_reduce: int = 20,
                  lr_reduce_factor: float = 0.5, eps: float = 1e-5):
@@ -75,7 +74,7 @@ class ZeroBasedSkill:
     def fit(self, tasks, workers, labels) -> "ZeroBasedSkill":
         votes = encode_votes(tasks, workers, labels)
         skills = np.full(votes.n_workers, 1.0 / votes.n_classes + self.eps)
-        rate = self.lr_init
+        rate, label_index = self.lr_init, None
         for i in range(1, self.n_iter + 1):
             if i % self.lr_steps_to_reduce == 0:
                 rate *= self.lr_reduce_factor
@@ -83,7 +82,7 @@ class ZeroBasedSkill:
             skills = skills + rate * (_agreement(votes, label_index) - skills)
         self.skills_ = skills
         set_label_results(self, votes, _weighted_vote(votes, skills))
+        self.n_iter_ = self.n_iter
+        self.converged_ = label_index is not None and bool((label_index == self.label_index_).all())
         return self
 
-    def fit_predict(self, tasks, workers, labels) -> np.ndarray:
-        return self.fit(tasks, workers, labels).labels_
