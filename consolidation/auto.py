@@ -89,6 +89,31 @@ class AutoLabelModel(FitPredictProba):
     `chosen_` (its name), `criterion_`, `scores_` ({name: score}), `reason_` (a sentence) and
     `model_` (the fitted model) record the choice. `holdout`: the share of tasks with two or more
     answers that lend one answer to the held-out set; `n_folds`: gold folds.
+
+    Parameters
+    ----------
+    candidates : tuple of str
+        Names of the models to choose from (``CANDIDATES``).
+    n_folds : int, default=5
+        Cross-validation folds over the gold tasks.
+    holdout : float, default=0.2
+        Share of the tasks with two or more answers that lend one to the held-out set.
+    random_state : int, default=0
+        Seed of the folds and the held-out answers.
+
+    Attributes
+    ----------
+    chosen_ : str
+        The chosen model's name.
+    criterion_ : str
+        What chose it.
+    scores_ : dict
+        {name: score} of every candidate.
+    reason_ : str
+        The choice, as a sentence.
+    model_ : object
+        The chosen model, fitted; its fitted attributes (``labels_``, ``proba_``, ``skills_``,
+        ``converged_``, ...) are copied onto this one.
     """
 
     labels_: np.ndarray  # set by fit

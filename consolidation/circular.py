@@ -50,6 +50,48 @@ class CircularMean(FitPredict):
     ``estimate_spread`` weights workers by a von Mises concentration ``kappa_w`` fitted to their
     residuals. ``skills_`` is each worker's mean cosine of residuals (1 = always on the consensus,
     about 0 = random); ``bias_`` and ``spread_`` are in degrees.
+
+    Parameters
+    ----------
+    estimate_bias : bool, default=False
+        Learn a per-worker offset ``b_w``.
+    estimate_spread : bool, default=False
+        Weight workers by a fitted concentration ``kappa_w``.
+    prior_strength : float, default=2.0
+        Pseudo-votes shrinking ``b_w`` toward 0 and ``kappa_w`` toward the crowd's.
+    n_iter : int, default=20
+        Most iterations (none without a worker model).
+    tol : float, default=1e-6
+        Stop once no task's mean moves by more (radians).
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    labels_ : ndarray (n_tasks,)
+        Each task's mean angle, degrees in [0, 360).
+    std_ : ndarray (n_tasks,)
+        Circular standard deviation, degrees.
+    resultant_length_ : ndarray (n_tasks,)
+        ``R_j`` in [0, 1].
+    n_votes_ : ndarray (n_tasks,)
+        Answers per task.
+    bias_ : ndarray (n_workers,)
+        ``b_w`` in degrees (0 without ``estimate_bias``).
+    concentration_ : ndarray (n_workers,)
+        ``kappa_w`` (1 without ``estimate_spread``).
+    skills_ : ndarray (n_workers,)
+        Each worker's mean cosine of residuals.
+    skill_sum_, skill_count_ : ndarray (n_workers,)
+        The sums and counts behind ``skills_``: fits on disjoint sets of tasks combine by adding them.
+    spread_ : ndarray (n_workers,)
+        Each worker's circular deviation, degrees.
+    n_iter_ : int
+        Iterations run (0 without a worker model).
+    converged_ : bool
+        Whether the means settled within ``tol`` before ``n_iter`` iterations ran out.
     """
 
     def __init__(

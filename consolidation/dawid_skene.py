@@ -153,6 +153,44 @@ class DawidSkene(_ConfusionEM):
     runs all iterations). ``skills_`` is each worker's expected accuracy, ``confusions_[w, k, l]``
     = P(vote l | true k).
 
+    Parameters
+    ----------
+    n_iter : int, default=100
+        Most EM iterations.
+    tol : float, default=1e-6
+        Stop once the mean log-likelihood per vote changes by less (0: run every iteration).
+    smoothing : float, default=0.01
+        Dirichlet pseudo-count added to every confusion cell and class (a MAP estimate).
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    classes_ : ndarray (K,)
+        The labels (sorted where comparable): the columns of ``proba_``.
+    proba_ : ndarray (n_tasks, K)
+        Each task's posterior over ``classes_``.
+    label_index_ : ndarray (n_tasks,)
+        Index into ``classes_`` of each task's label.
+    labels_ : ndarray (n_tasks,)
+        Each task's label (ties to the first class).
+    priors_ : ndarray (K,)
+        The fitted class prior.
+    skills_ : ndarray (n_workers,)
+        Each worker's expected accuracy.
+    confusions_ : ndarray (n_workers, K, K)
+        ``confusions_[w, k, l]`` = P(vote l | true k).
+    loss_history_ : list of float
+        The mean log-likelihood per vote after each iteration.
+    n_iter_ : int
+        Iterations run.
+    converged_ : bool
+        Whether the change fell below ``tol`` before ``n_iter`` iterations ran out.
+
+    Examples
+    --------
     >>> ds = DawidSkene(n_iter=50).fit(tasks, workers, labels)          # doctest: +SKIP
     >>> ds.labels_, ds.proba_.max(axis=1), ds.skills_                   # doctest: +SKIP
     """
@@ -182,6 +220,40 @@ class OneCoinDawidSkene(_ConfusionEM):
     "one-coin" model of e.g. Zhang, Chen, Zhou & Jordan 2014, "Spectral Methods meet EM", NeurIPS).
     ``s_w`` is a MAP estimate with Beta(``smoothing``, ``smoothing``) pseudo-counts; the E and M
     steps are those of :class:`DawidSkene`. ``skills_`` is ``s_w``.
+
+    Parameters
+    ----------
+    n_iter : int, default=100
+        Most EM iterations.
+    tol : float, default=1e-6
+        Stop once the mean log-likelihood per vote changes by less (0: run every iteration).
+    smoothing : float, default=0.01
+        Beta pseudo-counts of each worker's accuracy, and the class prior's.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    classes_ : ndarray (K,)
+        The labels (sorted where comparable): the columns of ``proba_``.
+    proba_ : ndarray (n_tasks, K)
+        Each task's posterior over ``classes_``.
+    label_index_ : ndarray (n_tasks,)
+        Index into ``classes_`` of each task's label.
+    labels_ : ndarray (n_tasks,)
+        Each task's label (ties to the first class).
+    priors_ : ndarray (K,)
+        The fitted class prior.
+    skills_ : ndarray (n_workers,)
+        Each worker's accuracy ``s_w``.
+    loss_history_ : list of float
+        The mean log-likelihood per vote after each iteration.
+    n_iter_ : int
+        Iterations run.
+    converged_ : bool
+        Whether the change fell below ``tol`` before ``n_iter`` iterations ran out.
     """
 
     def __init__(self, n_iter: int = 100, tol: float = 1e-6, smoothing: float = 0.01):
@@ -234,6 +306,54 @@ class BayesianDawidSkene(_ConfusionEM):
     The E and M steps are those of :class:`DawidSkene` (one sparse product over the votes each);
     ``confusions_[w, k, l]`` = P(vote l | true k), ``population_confusion_`` = ``m``,
     ``strength_`` the ``s`` used last, ``skills_`` each worker's expected accuracy.
+
+    Parameters
+    ----------
+    strength : float or 'auto', default='auto'
+        The prior's weight ``s`` in votes; ``'auto'`` learns it in each M step.
+    diagonal : float, default=0.7
+        ``\delta``, the diagonal of the hyper-prior ``d``.
+    class_prior : float, default=1.0
+        Pseudo-votes per class of the class prior.
+    pooling : bool, default=True
+        Shrink toward the population confusion matrix (else toward ``d``).
+    method : {'map', 'vb'}, default='map'
+        EM to the MAP, or mean-field variational Bayes.
+    n_iter : int, default=100
+        Most EM iterations.
+    tol : float, default=1e-6
+        Stop once the mean log-likelihood per vote changes by less (0: run every iteration).
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    classes_ : ndarray (K,)
+        The labels (sorted where comparable): the columns of ``proba_``.
+    proba_ : ndarray (n_tasks, K)
+        Each task's posterior over ``classes_``.
+    label_index_ : ndarray (n_tasks,)
+        Index into ``classes_`` of each task's label.
+    labels_ : ndarray (n_tasks,)
+        Each task's label (ties to the first class).
+    priors_ : ndarray (K,)
+        The fitted class prior.
+    skills_ : ndarray (n_workers,)
+        Each worker's expected accuracy.
+    confusions_ : ndarray (n_workers, K, K)
+        ``confusions_[w, k, l]`` = P(vote l | true k).
+    population_confusion_ : ndarray (K, K)
+        ``m``, the prior mean of a worker's confusion matrix.
+    strength_ : float
+        The ``s`` of the last M step.
+    loss_history_ : list of float
+        The mean log-likelihood per vote after each iteration.
+    n_iter_ : int
+        Iterations run.
+    converged_ : bool
+        Whether the change fell below ``tol`` before ``n_iter`` iterations ran out.
     """
 
     def __init__(self, strength: float | str = "auto", diagonal: float = 0.7, class_prior: float = 1.0,

@@ -34,6 +34,52 @@ class GLAD(FitPredictProba):
     the expected log-likelihood per vote gains less than ``tol``. (crowd-kit's M step is conjugate
     gradients over all parameters, up to 25 steps; the diagonal Newton steps reach the same optimum
     with no line search, since each parameter's terms touch only its own votes.)
+
+    Parameters
+    ----------
+    n_iter : int, default=100
+        Most EM iterations.
+    tol : float, default=1e-5
+        Stop once the expected log-likelihood per vote gains less.
+    m_step_max_iter : int, default=25
+        Most Newton sweeps per M step.
+    m_step_tol : float, default=1e-2
+        An M step stops once its largest gradient is smaller.
+    alphas_prior_mean : float, default=1.0
+        ``\mu_\alpha``, the abilities' prior mean.
+    betas_prior_mean : float, default=1.0
+        ``\mu_\beta``, the log inverse difficulties' prior mean.
+    labels_priors : mapping or None, default=None
+        {label: prior weight}; None: uniform.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    classes_ : ndarray (K,)
+        The labels (sorted where comparable): the columns of ``proba_``.
+    proba_ : ndarray (n_tasks, K)
+        Each task's posterior over ``classes_``.
+    label_index_ : ndarray (n_tasks,)
+        Index into ``classes_`` of each task's label.
+    labels_ : ndarray (n_tasks,)
+        Each task's label (ties to the first class).
+    alphas_ : ndarray (n_workers,)
+        Worker abilities (negative: adversarial).
+    betas_ : ndarray (n_tasks,)
+        Log inverse difficulties ``\beta_j``.
+    skills_ : ndarray (n_workers,)
+        ``alphas_``.
+    priors_ : ndarray (K,)
+        The fitted class prior.
+    loss_history_ : list of float
+        The expected log-likelihood per vote after each iteration.
+    n_iter_ : int
+        Iterations run.
+    converged_ : bool
+        Whether the gain fell below ``tol`` before ``n_iter`` iterations ran out.
     """
 
     labels_: np.ndarray  # set by fit

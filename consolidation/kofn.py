@@ -22,6 +22,30 @@ class KofN(FitPredictProba):
     decision for every threshold ``k = 1 .. max n``, so a study can pick its k afterwards
     (see :func:`consolidation.agreement.kofn_precision_recall`). A task with fewer than ``k``
     votes is never flagged. ``skills_`` is each worker's agreement with the k-of-n decision.
+
+    Parameters
+    ----------
+    k : int, default=3
+        Votes needed to set the flag.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    labels_ : ndarray (n_tasks,) of bool
+        The k-of-n decision.
+    proba_ : ndarray (n_tasks,)
+        The fraction of votes that set the flag.
+    n_votes_, n_positive_ : ndarray (n_tasks,)
+        Votes, and votes that set the flag.
+    levels_ : ndarray (n_tasks, max n) of bool
+        The decision at every threshold 1 .. max n.
+    skills_ : ndarray (n_workers,)
+        Each worker's agreement with the decision.
+    skill_sum_, skill_count_ : ndarray (n_workers,)
+        The sums and counts behind ``skills_``: fits on disjoint sets of tasks combine by adding them.
     """
 
     def __init__(self, k: int = 3):
@@ -68,6 +92,30 @@ class SetKofN(FitPredict):
     it is read, so a fit holds a few bytes per pair, not a dict and tuples per task. The answers
     may be a :class:`consolidation.ragged.Ragged` column (what the service reads them into): its
     arrays are used as they are, with no Python list per answer or per item.
+
+    Parameters
+    ----------
+    k : int, default=3
+        Answers that must contain an item for it to be kept.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    labels_ : sequence of tuple
+        The items kept at level ``k``, per task.
+    counts_ : sequence of dict
+        {item: votes} per task.
+    levels_ : sequence of dict
+        ``levels_[j][a]``: the sorted tuple kept at agreement ``a = 1 .. n_j``.
+    n_votes_ : ndarray (n_tasks,)
+        Answers per task.
+    skills_ : ndarray (n_workers,)
+        Each worker's mean Jaccard similarity with the kept set.
+    skill_sum_, skill_count_ : ndarray (n_workers,)
+        The sums and counts behind ``skills_``: fits on disjoint sets of tasks combine by adding them.
     """
 
     def __init__(self, k: int = 3):
@@ -204,6 +252,30 @@ class MultiLabelAgreement(SetKofN):
 
     Same model as :class:`SetKofN`; the COCO-a export carries every level ``a = 1 .. n``
     (``levels_``), and ``labels_`` is the level ``k`` (default 2 of 3, a majority).
+
+    Parameters
+    ----------
+    k : int, default=2
+        The level ``labels_`` is (2 of 3: a majority).
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    labels_ : sequence of tuple
+        The items kept at level ``k``, per task.
+    counts_ : sequence of dict
+        {item: votes} per task.
+    levels_ : sequence of dict
+        ``levels_[j][a]``: the sorted tuple kept at agreement ``a = 1 .. n_j``.
+    n_votes_ : ndarray (n_tasks,)
+        Answers per task.
+    skills_ : ndarray (n_workers,)
+        Each worker's mean Jaccard similarity with the kept set.
+    skill_sum_, skill_count_ : ndarray (n_workers,)
+        The sums and counts behind ``skills_``: fits on disjoint sets of tasks combine by adding them.
     """
 
     def __init__(self, k: int = 2):

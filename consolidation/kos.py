@@ -28,6 +28,36 @@ class KOS(FitPredictProba):
     messages, scaled to at most 1 in absolute value (negative: answers against the crowd). A task
     whose sum is exactly 0 takes the first label (crowd-kit
     has no label for sign 0 and fails). Yes/no crowds only.
+
+    Parameters
+    ----------
+    n_iter : int, default=10
+        Message-passing rounds.
+    random_state : int or None, default=None
+        Seed of the ``N(1, 1)`` starting messages; None: every message 1.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    classes_ : ndarray (K,)
+        The labels (sorted where comparable): the columns of ``proba_``.
+    proba_ : ndarray (n_tasks, 2)
+        ``\sigma(score)`` over the two labels: a score, not calibrated.
+    label_index_ : ndarray (n_tasks,)
+        Index into ``classes_`` of each task's label.
+    labels_ : ndarray (n_tasks,)
+        Each task's label by the sign rule.
+    scores_ : ndarray (n_tasks,)
+        ``\sum_w A_{jw} y_{w \to j}``; its sign decides (0: the first label).
+    skills_ : ndarray (n_workers,)
+        Agreement with the tasks' last messages, in [-1, 1].
+    n_iter_ : int
+        Rounds run (always ``n_iter``).
+    converged_ : bool
+        Whether the last round changed no label.
     """
 
     def __init__(self, n_iter: int = 10, random_state: int | None = None):

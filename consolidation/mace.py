@@ -37,6 +37,50 @@ class MACE(FitPredictProba):
     another's ``\xi`` unless the ids first appear in sorted order (replicating that reproduces its
     0.861 on bench/consolidate.py's sparse-2c crowd, against 0.842 for the model as written;
     on d_sentiment it costs crowd-kit 0.7 point).
+
+    Parameters
+    ----------
+    n_restarts : int, default=1
+        Runs from random starts; the best marginal likelihood is kept.
+    n_iter : int, default=50
+        EM iterations of each run (always all of them, as crowd-kit).
+    method : {'vb', 'em'}, default='vb'
+        Variational Bayes or plain EM.
+    smoothing : float, default=0.01
+        EM's pseudo-count, divided by K.
+    default_noise : float, default=0.5
+        Random starts are uniform in [1, 2 + default_noise], normalised.
+    alpha, beta : float, default=0.5
+        The Beta prior on P(spam) (``method='vb'``).
+    random_state : int or None, default=None
+        Seed of the random starts; None: the first run starts symmetric.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    classes_ : ndarray (K,)
+        The labels (sorted where comparable): the columns of ``proba_``.
+    proba_ : ndarray (n_tasks, K)
+        Each task's posterior over ``classes_``.
+    label_index_ : ndarray (n_tasks,)
+        Index into ``classes_`` of each task's label.
+    labels_ : ndarray (n_tasks,)
+        Each task's label (ties to the first class).
+    spamming_ : ndarray (n_workers, 2)
+        (P(spam), P(knows)) per worker.
+    thetas_ : ndarray (n_workers, K)
+        Each worker's spam distribution ``\xi_w``.
+    skills_ : ndarray (n_workers,)
+        P(knows), ``1 - \theta_w``.
+    log_likelihood_ : float
+        Marginal log-likelihood of the kept run.
+    n_iter_ : int
+        Iterations of the kept run (always ``n_iter``).
+    converged_ : bool
+        Whether the kept run's last iteration changed no label.
     """
 
     labels_: np.ndarray  # set by fit

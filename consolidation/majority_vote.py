@@ -15,10 +15,38 @@ class MajorityVote(FitPredictProba):
 
     Ties are deterministic: with ``tie_break="first"`` the smallest label (in sorted order) wins;
     with ``tie_break="random"`` a tied label is drawn with ``random_state``, so repeated fits with
-    one seed agree. ``counts_`` holds the votes per task and label (int32; floats with weights),
-    ``proba_`` the vote fractions; ``skills_`` the fraction of each worker's votes that agree with
-    the majority (``skill_sum_`` / ``skill_count_``).
+    one seed agree.
 
+    Parameters
+    ----------
+    tie_break : {'first', 'random'}, default='first'
+        A tie goes to the first label in sorted order, or to a seeded random one.
+    random_state : int or None, default=None
+        Seed of ``tie_break='random'``.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    classes_ : ndarray (K,)
+        The labels (sorted where comparable): the columns of ``proba_``.
+    proba_ : ndarray (n_tasks, K)
+        The vote fractions.
+    label_index_ : ndarray (n_tasks,)
+        Index into ``classes_`` of each task's label.
+    labels_ : ndarray (n_tasks,)
+        Each task's label (ties as ``tie_break`` says).
+    counts_ : ndarray (n_tasks, K)
+        Votes per task and label (int32; floats with weights).
+    skills_ : ndarray (n_workers,)
+        The fraction of each worker's votes that agree with the majority.
+    skill_sum_, skill_count_ : ndarray (n_workers,)
+        The sums and counts behind ``skills_``: fits on disjoint sets of tasks combine by adding them.
+
+    Examples
+    --------
     >>> mv = MajorityVote().fit(["a", "a", "b"], ["w1", "w2", "w1"], [1, 1, 0])
     >>> {str(task): int(label) for task, label in zip(mv.tasks_, mv.labels_)}
     {'a': 1, 'b': 0}

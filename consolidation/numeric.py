@@ -53,7 +53,21 @@ class _NumericModel(FitPredict):
 
 
 class NumericMean(_NumericModel):
-    r"""The mean of each task's answers; standard error ``s / \sqrt n`` (sample deviation; NaN for one answer)."""
+    r"""The mean of each task's answers; standard error ``s / \sqrt n`` (sample deviation; NaN for one answer).
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    estimates_, labels_ : ndarray (n_tasks,)
+        Each task's estimate (the same array).
+    std_errors_ : ndarray (n_tasks,)
+        Its standard error; NaN where the data cannot give one.
+    n_votes_ : ndarray (n_tasks,)
+        Answers per task.
+    """
 
     def fit(self, tasks, workers, values) -> "NumericMean":
         task_ids, worker_ids, t, w, x = _encode(tasks, workers, values)
@@ -70,7 +84,21 @@ class NumericMedian(_NumericModel):
     r"""The median of each task's answers, robust to a minority of wild ones.
 
     Standard error ``1.2533 \cdot 1.4826\,\mathrm{MAD} / \sqrt n`` (the median's asymptotic error under
-    normal noise, the spread from the median absolute deviation); NaN for a single answer."""
+    normal noise, the spread from the median absolute deviation); NaN for a single answer.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    estimates_, labels_ : ndarray (n_tasks,)
+        Each task's estimate (the same array).
+    std_errors_ : ndarray (n_tasks,)
+        Its standard error; NaN where the data cannot give one.
+    n_votes_ : ndarray (n_tasks,)
+        Answers per task.
+    """
 
     def fit(self, tasks, workers, values) -> "NumericMedian":
         task_ids, worker_ids, t, w, x = _encode(tasks, workers, values)
@@ -92,6 +120,34 @@ class NumericRobustMean(_NumericModel):
     ``\sigma_j`` is the task's MAD-based spread, or the crowd's median spread where the task has
     fewer than 3 answers or a zero MAD; solved by iteratively reweighted means from the median.
     Standard error ``\sigma_j / \sqrt{\sum_w u_w}`` (``u`` the final weights); NaN for one answer.
+
+    Parameters
+    ----------
+    c : float, default=1.345
+        Huber's threshold, in robust deviations.
+    n_iter : int, default=50
+        Most reweighting iterations.
+    tol : float, default=1e-9
+        Stop once no estimate moves by more than this, relative to the largest.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    estimates_, labels_ : ndarray (n_tasks,)
+        Each task's estimate (the same array).
+    std_errors_ : ndarray (n_tasks,)
+        Its standard error; NaN where the data cannot give one.
+    n_votes_ : ndarray (n_tasks,)
+        Answers per task.
+    weights_ : ndarray (n_votes,)
+        Each answer's final Huber weight ``u``, in input order.
+    n_iter_ : int
+        Iterations run.
+    converged_ : bool
+        Whether the estimates settled within ``tol`` before ``n_iter`` iterations ran out.
     """
 
     def __init__(self, c: float = 1.345, n_iter: int = 50, tol: float = 1e-9):
@@ -152,6 +208,42 @@ class WorkerBiasNoise(_NumericModel):
     The biases are re-centred to mean 0 over the answers each step (only differences between workers
     are identified). ``estimates_`` = ``m``, ``std_errors_`` = ``\sqrt{v}`` (the posterior standard
     deviation of each task's value given the fitted workers), ``biases_``, ``noise_sd_`` per worker.
+
+    Parameters
+    ----------
+    n_iter : int, default=100
+        Most EM iterations.
+    tol : float, default=1e-8
+        Stop once no task's estimate moves by more than this, relative to the largest.
+    bias_prior_sd : float or None, default=None
+        ``\tau``, the biases' prior deviation; None: the crowd's pooled deviation.
+    noise_prior_strength : float, default=2.0
+        ``\kappa``, pseudo-answers at the pooled variance.
+    robust_df : float or None, default=4.0
+        Student-t degrees of freedom; None: normal noise.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    estimates_, labels_ : ndarray (n_tasks,)
+        Each task's estimate (the same array).
+    std_errors_ : ndarray (n_tasks,)
+        Its standard error; NaN where the data cannot give one.
+    n_votes_ : ndarray (n_tasks,)
+        Answers per task.
+    biases_ : ndarray (n_workers,)
+        ``b_w``, re-centred to mean 0 over the answers.
+    noise_sd_ : ndarray (n_workers,)
+        ``\sigma_w``.
+    skills_ : ndarray (n_workers,)
+        ``1 / noise_sd_``.
+    n_iter_ : int
+        Iterations run.
+    converged_ : bool
+        Whether the estimates settled within ``tol`` before ``n_iter`` iterations ran out.
     """
 
     def __init__(self, n_iter: int = 100, tol: float = 1e-8, bias_prior_sd: float | None = None,

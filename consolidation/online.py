@@ -35,6 +35,66 @@ class OnlineMulticlass(FitPredictProba):
     service gets one task's posterior from its votes and the stored worker records with
     :meth:`task_posterior`, which costs O(votes of that task).
 
+    Parameters
+    ----------
+    classes : sequence or None, default=None
+        The labels, fixed in advance (a new one is an error); None: the labels seen.
+    min_risk : float, default=0.02
+        A task with ``min_votes`` votes is finished once its risk is at most this.
+    min_votes : int, default=2
+        Fewest votes before a task can finish.
+    max_votes : int or None, default=5
+        A task with this many votes is finished; None: no cap.
+    prior_strength : float, default=2.0
+        ``\beta``, the pooled prior's weight in votes.
+    prior_accuracy : float, default=0.7
+        The diagonal of the base belief ``b``.
+    pooled_strength : float, default=2.0
+        ``\beta_0``, the base belief's weight in the pooled matrix.
+    n_iter : int, default=50
+        Most EM iterations of :meth:`fit` (and of a first :meth:`partial_fit`).
+    partial_iter : int, default=10
+        Most EM iterations of a later :meth:`partial_fit` (warm-started).
+    tol : float, default=1e-6
+        Stop once the mean log-likelihood per vote changes by less.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    classes_ : ndarray (K,)
+        The labels (sorted where comparable): the columns of ``proba_``.
+    proba_ : ndarray (n_tasks, K)
+        Each task's posterior over ``classes_``.
+    label_index_ : ndarray (n_tasks,)
+        Index into ``classes_`` of each task's label.
+    labels_ : ndarray (n_tasks,)
+        Each task's label (ties to the first class).
+    risk_ : ndarray (n_tasks,)
+        ``1 - max_k P(z = k | votes)``.
+    n_votes_ : ndarray (n_tasks,)
+        Answers per task.
+    finished_ : ndarray (n_tasks,) of bool
+        The stopping rule per task (:meth:`is_finished`).
+    skills_ : ndarray (n_workers,)
+        Each worker's expected accuracy.
+    log_obs_ : ndarray (n_workers, K, K)
+        Log confusion matrices, ``[w, true, vote]``.
+    pooled_, log_pooled_ : ndarray (K, K)
+        The pooled confusion matrix (the prior of a new worker) and its log.
+    log_prior_ : ndarray (K,)
+        Log class prior.
+    soft_counts_ : ndarray (n_workers, K, K)
+        Expected vote counts ``N^w``, ``[w, true, vote]``.
+    n_iter_ : int
+        Iterations of the last fit.
+    converged_ : bool
+        Whether the last fit's change fell below ``tol`` before its iterations ran out.
+
+    Examples
+    --------
     >>> model = OnlineMulticlass(min_risk=0.02).partial_fit(tasks, workers, labels)   # doctest: +SKIP
     >>> proba, risk = model.task_posterior(["w1", "w7"], ["cat", "dog"])               # doctest: +SKIP
     >>> model.is_finished(2, risk)                                                    # doctest: +SKIP
@@ -354,6 +414,66 @@ class OnlineBinary(OnlineMulticlass):
     and 1 (or booleans); ``prob_`` is :math:`P(z = 1)`, ``risk_ = min(prob, 1 - prob)`` (which is
     ``prob·(1−label) + (1−prob)·label``), ``tpr_``/``tnr_`` the worker rates. Everything else is
     :class:`OnlineMulticlass` with ``classes=(0, 1)``.
+
+    Parameters
+    ----------
+    min_risk : float, default=0.02
+        A task with ``min_votes`` votes is finished once its risk is at most this.
+    min_votes : int, default=2
+        Fewest votes before a task can finish.
+    max_votes : int or None, default=5
+        A task with this many votes is finished; None: no cap.
+    prior_strength : float, default=2.0
+        ``\beta``, the pooled prior's weight in votes.
+    prior_accuracy : float, default=0.7
+        The diagonal of the base belief ``b``.
+    pooled_strength : float, default=2.0
+        ``\beta_0``, the base belief's weight in the pooled matrix.
+    n_iter : int, default=50
+        Most EM iterations of :meth:`fit` (and of a first :meth:`partial_fit`).
+    partial_iter : int, default=10
+        Most EM iterations of a later :meth:`partial_fit` (warm-started).
+    tol : float, default=1e-6
+        Stop once the mean log-likelihood per vote changes by less.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    classes_ : ndarray (K,)
+        The labels (sorted where comparable): the columns of ``proba_``.
+    proba_ : ndarray (n_tasks, K)
+        Each task's posterior over ``classes_``.
+    label_index_ : ndarray (n_tasks,)
+        Index into ``classes_`` of each task's label.
+    labels_ : ndarray (n_tasks,)
+        Each task's label (ties to the first class).
+    risk_ : ndarray (n_tasks,)
+        ``1 - max_k P(z = k | votes)``.
+    n_votes_ : ndarray (n_tasks,)
+        Answers per task.
+    finished_ : ndarray (n_tasks,) of bool
+        The stopping rule per task (:meth:`is_finished`).
+    skills_ : ndarray (n_workers,)
+        Each worker's expected accuracy.
+    log_obs_ : ndarray (n_workers, K, K)
+        Log confusion matrices, ``[w, true, vote]``.
+    pooled_, log_pooled_ : ndarray (K, K)
+        The pooled confusion matrix (the prior of a new worker) and its log.
+    log_prior_ : ndarray (K,)
+        Log class prior.
+    soft_counts_ : ndarray (n_workers, K, K)
+        Expected vote counts ``N^w``, ``[w, true, vote]``.
+    n_iter_ : int
+        Iterations of the last fit.
+    converged_ : bool
+        Whether the last fit's change fell below ``tol`` before its iterations ran out.
+    prob_ : ndarray (n_tasks,)
+        P(z = 1).
+    tpr_, tnr_ : ndarray (n_workers,)
+        Each worker's true-positive and true-negative rate.
     """
 
     def __init__(

@@ -40,13 +40,85 @@ N_VIS = 3
 
 
 class PartClicks(FitPredict):
-    """EM over part clicks; ``fit(tasks, workers, clicks)`` with ``clicks`` of shape (n, K, 3).
+    r"""EM over part clicks; ``fit(tasks, workers, clicks)`` with ``clicks`` of shape (n, K, 3).
 
     ``tasks`` (a person) and ``workers`` are ids, one per answer; ``clicks[a, k] = [x, y, v]``.
     Optional per-answer ``image_sizes`` (n, 2: width, height) set the area of the uniform mistake
     (default: four times the span of its clicks), ``scales`` (n,) a person's size in pixels, e.g.
     the square root of its box area (default: the same of the box around its median clicks), so
     that the spread prior and ``radius`` are relative to the person.
+
+    Parameters
+    ----------
+    radius : float, default=0.05
+        A location is right within ``radius * scale`` of the truth.
+    min_risk : float, default=0.05
+        A person is finished once every part's risk is at most this.
+    min_votes : int, default=2
+        Fewest answers before a person can finish.
+    max_votes : int or None, default=6
+        A person with this many answers is finished; None: no cap.
+    prior_spread : float, default=0.03
+        Prior click spread, relative to the person's scale.
+    spread_strength : float, default=2.0
+        Its weight in pseudo-clicks.
+    prior_mistake : float, default=0.1
+        Prior mistake rate ``\epsilon``.
+    mistake_strength : float, default=10.0
+        Its weight in pseudo-clicks.
+    visibility_strength : float, default=4.0
+        Weight in votes of the pooled visibility confusion prior.
+    prior_vis_accuracy : float, default=0.8
+        The diagonal of the visibility base belief.
+    strict_visibility : bool, default=True
+        A part's risk counts a wrong visibility as wrong.
+    n_iter : int, default=30
+        Most EM iterations (of the clicks and of the visibilities).
+    tol : float, default=1e-6
+        Stop once the change is below this (relative log-likelihood; visibility posteriors).
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    keypoints_ : ndarray (n_tasks, K, 3)
+        ``[x, y, v]`` per part: what ``fit_predict`` returns.
+    location_ : ndarray (n_tasks, K, 2)
+        Estimated part locations.
+    location_sd_ : ndarray (n_tasks, K)
+        Posterior deviation of each location.
+    visibility_ : ndarray (n_tasks, K)
+        Most probable visibility (0, 1, 2).
+    visibility_proba_ : ndarray (n_tasks, K, 3)
+        Visibility posteriors.
+    visibility_confusion_ : ndarray (n_workers, 3, 3)
+        Each worker's visibility confusion matrix.
+    visibility_prior_ : ndarray (3,)
+        Visibility class prior.
+    risk_ : ndarray (n_tasks, K)
+        The chance each part's answer is wrong.
+    scales_ : ndarray (n_tasks,)
+        Each person's scale in pixels.
+    person_spread_ : ndarray (n_tasks,)
+        ``\sigma_i``.
+    worker_spread_ : ndarray (n_workers,)
+        ``\tau_w``.
+    worker_mistake_ : ndarray (n_workers,)
+        ``\epsilon_w``.
+    click_inlier_proba_ : ndarray
+        Each given click's posterior of being no mistake.
+    n_votes_ : ndarray (n_tasks,)
+        Answers per task.
+    n_iter_ : int
+        Iterations of the clicks' EM.
+    visibility_n_iter_ : int
+        Iterations of the visibilities' EM.
+    visibility_converged_ : bool
+        Whether the visibilities' EM settled within ``tol``.
+    converged_ : bool
+        Whether both EMs settled within ``tol`` before ``n_iter`` iterations ran out.
     """
 
     _prediction = "keypoints_"  # what `fit_predict` returns

@@ -171,6 +171,28 @@ class KemenyRanking(_ConsensusRanking):
     ``labels_`` (consensus, first = nearest), ``position_agreement_`` (fraction of workers with
     the consensus item at each position); ``skills_`` is each worker's mean Kendall tau with
     the consensus.
+
+    Parameters
+    ----------
+    max_exact : int, default=8
+        Most items solved exactly; longer lists: Borda then adjacent swaps.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    labels_ : list of tuple
+        Each task's consensus order (first = nearest).
+    position_agreement_ : list of ndarray
+        The fraction of workers with the consensus item at each position.
+    n_workers_ : ndarray (n_tasks,)
+        Orders per task.
+    skills_ : ndarray (n_workers,)
+        Each worker's mean Kendall tau with the consensus (NaN: none comparable).
+    skill_sum_, skill_count_ : ndarray (n_workers,)
+        The sums and counts behind ``skills_``: fits on disjoint sets of tasks combine by adding them.
     """
 
     def __init__(self, max_exact: int = 8):
@@ -191,6 +213,23 @@ class BordaRanking(_ConsensusRanking):
     (Borda 1781; de Borda's method as in Dwork et al. 2001). Linear time, the fallback of
     :class:`KemenyRanking` for long lists. Ties go to the smaller item id. Same attributes as
     :class:`KemenyRanking`.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    labels_ : list of tuple
+        Each task's consensus order (first = nearest).
+    position_agreement_ : list of ndarray
+        The fraction of workers with the consensus item at each position.
+    n_workers_ : ndarray (n_tasks,)
+        Orders per task.
+    skills_ : ndarray (n_workers,)
+        Each worker's mean Kendall tau with the consensus (NaN: none comparable).
+    skill_sum_, skill_count_ : ndarray (n_workers,)
+        The sums and counts behind ``skills_``: fits on disjoint sets of tasks combine by adding them.
     """
 
     def _order(self, orders, items):
@@ -219,6 +258,30 @@ class BradleyTerry(FitPredict):
     wins (or a disconnected comparison graph) still has a finite strength. ``scores_`` are log
     strengths (0 = as strong as the reference), ``labels_`` the items from strongest to weakest.
 
+    Parameters
+    ----------
+    prior : float, default=0.1
+        Virtual wins and losses of every item against a reference of strength 1.
+    n_iter : int, default=1000
+        Most MM iterations.
+    tol : float, default=1e-9
+        Stop once no log strength moves by more.
+
+    Attributes
+    ----------
+    items_ : ndarray (n_items,)
+        The item ids, sorted.
+    scores_ : ndarray (n_items,)
+        Log strengths (0: the reference).
+    labels_ : ndarray (n_items,)
+        The items, strongest first.
+    n_iter_ : int
+        Iterations run.
+    converged_ : bool
+        Whether the strengths settled within ``tol`` before ``n_iter`` iterations ran out.
+
+    Examples
+    --------
     >>> bt = BradleyTerry().fit(winners=["a", "a", "b"], losers=["b", "c", "c"])
     >>> bt.labels_.tolist()
     ['a', 'b', 'c']

@@ -33,6 +33,23 @@ class Wawa(FitPredictProba):
 
     As crowd-kit's ``Wawa``: one re-weighting, ties to the first label in sorted order. ``skills_``
     is ``s_w``; a repeated answer counts as many times as it was given.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    classes_ : ndarray (K,)
+        The labels (sorted where comparable): the columns of ``proba_``.
+    proba_ : ndarray (n_tasks, K)
+        The skill-weighted vote fractions.
+    label_index_ : ndarray (n_tasks,)
+        Index into ``classes_`` of each task's label.
+    labels_ : ndarray (n_tasks,)
+        Each task's label (ties to the first class).
+    skills_ : ndarray (n_workers,)
+        ``s_w``, each worker's agreement with the majority vote.
     """
 
     labels_: np.ndarray  # set by fit
@@ -58,6 +75,40 @@ class ZeroBasedSkill(FitPredictProba):
     ``lr_reduce_factor`` every ``lr_steps_to_reduce`` iterations. crowd-kit's ``ZeroBasedSkill``
     (same parameters, same schedule: the rate is first reduced at iteration ``lr_steps_to_reduce``).
     The labels are the vote weighted by the final skills.
+
+    Parameters
+    ----------
+    n_iter : int, default=100
+        Fixed-point iterations (always all of them, as crowd-kit).
+    lr_init : float, default=1.0
+        The first learning rate.
+    lr_steps_to_reduce : int, default=20
+        The rate is reduced every this many iterations.
+    lr_reduce_factor : float, default=0.5
+        ...by this factor.
+    eps : float, default=1e-5
+        The skills start at ``1 / K + eps``.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    classes_ : ndarray (K,)
+        The labels (sorted where comparable): the columns of ``proba_``.
+    proba_ : ndarray (n_tasks, K)
+        The vote fractions weighted by the final skills.
+    label_index_ : ndarray (n_tasks,)
+        Index into ``classes_`` of each task's label.
+    labels_ : ndarray (n_tasks,)
+        Each task's label (ties to the first class).
+    skills_ : ndarray (n_workers,)
+        The final skills.
+    n_iter_ : int
+        Iterations run (always ``n_iter``).
+    converged_ : bool
+        Whether the last iteration changed no label.
     """
 
     labels_: np.ndarray  # set by fit
