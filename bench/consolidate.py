@@ -4,7 +4,7 @@ Real crowds (../shared/data/crowd), generated sparse crowds (`SPARSE`: consolida
 heavy-tailed activity, spammers, adversaries, repeated answers; each model's defaults), and, for
 `--size-methods`, synthetic crowds by size (5 votes per task, 5 classes, worker
 accuracy uniform in [0.5, 0.95], tasks / 100 workers, Dawid–Skene with 20 EM iterations and no
-early stop, as design/BENCHMARKS.md). Every (implementation, method, data set) runs in its own
+early stop: docs/performance.md, "Consolidation"). Every (implementation, method, data set) runs in its own
 subprocess, so that its peak memory (ru_maxrss, data included) is its own; the time is the fit
 alone. crowd-kit runs in bench/.venv-crowdkit (see bench/requirements-crowdkit.txt); without it
 the script prints our figures alone and says so.
@@ -60,7 +60,7 @@ def _load(spec: str):
 
     if spec.endswith(".npz"):
         data = np.load(spec)
-        # `synthetic` (fixed EM iterations, as design/BENCHMARKS.md) for the size crowds only.
+        # `synthetic` (fixed EM iterations: docs/performance.md, "Consolidation") for the size crowds only.
         return data["t"], data["w"], data["y"], data["truth"], "sparse" not in data.files
     import csv
 
