@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import threading
 import time
 import uuid
@@ -65,7 +66,8 @@ def new_postgres_database() -> str:
     """A fresh, migrated database cloned from a template migrated once per session."""
     global _PG_TEMPLATE_READY
     base = postgres_base_url()
-    template = "crowdset_template"
+    # One template per pytest-xdist worker (`make test-fast` runs two): a worker re-creates its own.
+    template = f"crowdset_template_{os.environ.get('PYTEST_XDIST_WORKER', 'main')}"
     admin = _pg_admin_engine(base)
     with admin.connect() as conn:
         if not _PG_TEMPLATE_READY:
@@ -87,13 +89,27 @@ def drop_postgres_database(url: str) -> None:
     admin.dispose()
 
 
+@pytest.fixture(scope="session")
+def sqlite_template(tmp_path_factory) -> Path:
+    """A SQLite database migrated once per session: a test's migrated database is a copy of it (a
+    migration costs ~0.2 s of CPU, a copy ~1 ms; the migrations themselves are tested from empty
+    databases). Migrated in WAL mode with nothing left in a WAL file, so the one file is the database."""
+    path = tmp_path_factory.mktemp("sqlite-template") / "crowdset.db"
+    upgrade_to_head(f"sqlite:///{path}")
+    assert not path.with_name(path.name + "-wal").exists()
+    return path
+
+
+def migrated_sqlite_url(template: Path, path: Path) -> str:
+    shutil.copyfile(template, path)
+    return f"sqlite:///{path}"
+
+
 @pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
-def database_url(request, tmp_path):
+def database_url(request, tmp_path, sqlite_template):
     """A migrated, empty database of each kind."""
     if request.param == "sqlite":
-        url = f"sqlite:///{tmp_path / 'crowdset.db'}"
-        upgrade_to_head(url)
-        yield url
+        yield migrated_sqlite_url(sqlite_template, tmp_path / "crowdset.db")
     else:
         url = new_postgres_database()
         yield url
@@ -132,10 +148,8 @@ def empty_database_url(request, tmp_path):
 
 
 @pytest.fixture
-def sqlite_url(tmp_path):
-    url = f"sqlite:///{tmp_path / 'crowdset.db'}"
-    upgrade_to_head(url)
-    return url
+def sqlite_url(tmp_path, sqlite_template):
+    return migrated_sqlite_url(sqlite_template, tmp_path / "crowdset.db")
 
 
 def make_settings(database_url: str, tmp_path: Path, **overrides) -> Settings:
