@@ -1,6 +1,8 @@
 """Real `crowdset serve` processes and a simulated crowd of HTTP workers, for the reliability tests."""
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import signal
 import subprocess
@@ -22,10 +24,29 @@ ONE_ADDRESS_CROWD = {"CROWDSET_MAX_ACTIVE_LEASES_PER_ADDRESS": "0", "CROWDSET_AD
                      "CROWDSET_ADDRESS_SESSIONS_PER_MINUTE": "0"}
 
 
-def cli(*args: str, env: dict | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
-    """`python -m app.cli ...` from the repository root; raises with its output when it fails."""
-    result = subprocess.run([PYTHON, "-m", "app.cli", *args], cwd=REPO, capture_output=True, text=True,
-                            timeout=timeout, env={**os.environ, **(env or {})})
+def run_cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    """`crowdset ARGS` from the repository root, in this process (a CLI start cost ~1.5 s of CPU; the CLIs'
+    one subprocess smoke test is tests/consolidation/test_cli.py), with `env` added for the call."""
+    from app.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    saved = dict(os.environ)
+    os.environ.update(env or {})
+    try:
+        with contextlib.chdir(REPO), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = main(list(args))
+            except SystemExit as exit_:  # argparse's errors
+                code = exit_.code if isinstance(exit_.code, int) else 1
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+    return subprocess.CompletedProcess(list(args), code, out.getvalue(), err.getvalue())
+
+
+def cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    """:func:`run_cli`, raising with its output when it fails."""
+    result = run_cli(*args, env=env)
     if result.returncode != 0:
         raise AssertionError(f"crowdset {' '.join(args)} exited {result.returncode}:\n{result.stdout}\n{result.stderr}")
     return result

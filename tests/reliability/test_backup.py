@@ -6,7 +6,7 @@ import threading
 
 import pytest
 import sqlalchemy as sa
-from reliability.harness import check_store, cli
+from reliability.harness import check_store, cli, run_cli
 from reliability.kinds import VALID
 
 
@@ -70,11 +70,7 @@ def test_backup_and_restore_round_trip(database_url, make_service, tmp_path):
 
 
 def cli_fails(*args: str) -> str:
-    import subprocess
-
-    from reliability.harness import PYTHON, REPO
-
-    result = subprocess.run([PYTHON, "-m", "app.cli", *args], cwd=REPO, capture_output=True, text=True, timeout=120)
+    result = run_cli(*args)
     assert result.returncode != 0, result.stdout
     return result.stderr
 
