@@ -1,10 +1,13 @@
-"""What every label model sets once its posteriors are known (one rule, written once)."""
+"""What every aggregator shares: `fit_predict` and `fit_predict_proba` (one mixin each), and what a
+label model sets once its posteriors are known (one rule, written once)."""
 from __future__ import annotations
+
+from typing import Any, Callable
 
 import numpy as np
 
 from consolidation._encoding import Votes
-from consolidation.majority_vote import break_ties
+from consolidation._kernels import break_ties
 
 
 def set_label_results(model, votes: Votes, proba: np.ndarray) -> None:
@@ -17,16 +20,21 @@ def set_label_results(model, votes: Votes, proba: np.ndarray) -> None:
     model.labels_ = votes.classes[model.label_index_]
 
 
-def softmax_rows(scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Row-wise softmax of log scores: `(posteriors, log normalisers)`."""
-    peak = scores.max(axis=1, keepdims=True)
-    e = np.exp(scores - peak)
-    total = e.sum(axis=1, keepdims=True)
-    return e / total, (np.log(total) + peak).ravel()
+class FitPredict:
+    """`fit_predict`: `fit` with the same arguments, then the fitted result (`labels_`, or the
+    attribute a model names in `_prediction`), as scikit-learn's estimators do."""
+
+    fit: Callable[..., Any]  # each model's own
+    _prediction = "labels_"
+
+    def fit_predict(self, *args, **kwargs):
+        """Fit on the arguments of `fit` and return the per-task result (`labels_`)."""
+        return getattr(self.fit(*args, **kwargs), self._prediction)
 
 
-def weighted_counts(votes: Votes, weights: np.ndarray | None = None) -> np.ndarray:
-    """`(n_tasks, K)` sums of `weights` (one per vote; 1 without) by task and label."""
-    k = votes.n_classes
-    flat = np.bincount(votes.t * k + votes.y, weights=weights, minlength=votes.n_tasks * k)
-    return flat.reshape(votes.n_tasks, k)
+class FitPredictProba(FitPredict):
+    """`fit_predict` and `fit_predict_proba`, for the models that set `proba_`."""
+
+    def fit_predict_proba(self, *args, **kwargs) -> np.ndarray:
+        """Fit on the arguments of `fit` and return `proba_` (one row per task of `tasks_`)."""
+        return self.fit(*args, **kwargs).proba_

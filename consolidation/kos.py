@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 
 from consolidation._encoding import encode_votes
-from consolidation._fitted import set_label_results
+from consolidation._fitted import FitPredictProba, set_label_results
 
 
-class KOS:
+class KOS(FitPredictProba):
     r"""Karger, Oh & Shah (2011, NeurIPS, "Iterative Learning for Reliable Crowdsourcing Systems").
 
     Labels are mapped to ``A_{jw} = \pm 1`` (the first label in sorted order is +1). Messages along
@@ -28,6 +28,36 @@ class KOS:
     messages, scaled to at most 1 in absolute value (negative: answers against the crowd). A task
     whose sum is exactly 0 takes the first label (crowd-kit
     has no label for sign 0 and fails). Yes/no crowds only.
+
+    Parameters
+    ----------
+    n_iter : int, default=10
+        Message-passing rounds.
+    random_state : int or None, default=None
+        Seed of the ``N(1, 1)`` starting messages; None: every message 1.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    classes_ : ndarray (K,)
+        The labels (sorted where comparable): the columns of ``proba_``.
+    proba_ : ndarray (n_tasks, 2)
+        ``\sigma(score)`` over the two labels: a score, not calibrated.
+    label_index_ : ndarray (n_tasks,)
+        Index into ``classes_`` of each task's label.
+    labels_ : ndarray (n_tasks,)
+        Each task's label by the sign rule.
+    scores_ : ndarray (n_tasks,)
+        ``\sum_w A_{jw} y_{w \to j}``; its sign decides (0: the first label).
+    skills_ : ndarray (n_workers,)
+        Agreement with the tasks' last messages, in [-1, 1].
+    n_iter_ : int
+        Rounds run (always ``n_iter``).
+    converged_ : bool
+        Whether the last round changed no label.
     """
 
     def __init__(self, n_iter: int = 10, random_state: int | None = None):
@@ -44,7 +74,10 @@ class KOS:
             y_msg = np.ones(len(t))
         else:
             y_msg = np.random.default_rng(self.random_state).normal(1.0, 1.0, len(t))
-        for _ in range(self.n_iter):
+        before = None
+        for i in range(self.n_iter):
+            if i == self.n_iter - 1:  # the labels before the last round, for `converged_`
+                before = np.bincount(t, a * y_msg, votes.n_tasks) < 0
             term = a * y_msg
             x_msg = np.bincount(t, term, votes.n_tasks)[t] - term
             term = a * x_msg
@@ -64,7 +97,7 @@ class KOS:
         # The sign rule, not argmax of the rounded probabilities, decides: a tie (0) goes to the first label.
         self.label_index_ = (score < 0).astype(np.intp)
         self.labels_ = votes.classes[self.label_index_]
+        self.n_iter_ = self.n_iter
+        self.converged_ = before is not None and bool((before == (score < 0)).all())
         return self
 
-    def fit_predict(self, tasks, workers, labels) -> np.ndarray:
-        return self.fit(tasks, workers, labels).labels_

@@ -6,11 +6,12 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from consolidation._encoding import Votes, _as_1d, _homogeneous_scalars, bincount, encode_ids
-from consolidation.dawid_skene import SpilledTaskVoteMatrix, TaskVoteMatrix, normalise_log
-from consolidation.majority_vote import vote_counts
+from consolidation._fitted import FitPredictProba
+from consolidation._kernels import normalise_log, vote_counts
+from consolidation._vote_matrix import SpilledTaskVoteMatrix, TaskVoteMatrix
 
 
-class OnlineMulticlass:
+class OnlineMulticlass(FitPredictProba):
     r"""Dawid–Skene confusion matrices with a Dirichlet prior pooled over all workers, fit online.
 
     Lean Crowdsourcing (Branson, Van Horn & Perona, "Lean Crowdsourcing: Combining Humans and
@@ -34,6 +35,66 @@ class OnlineMulticlass:
     service gets one task's posterior from its votes and the stored worker records with
     :meth:`task_posterior`, which costs O(votes of that task).
 
+    Parameters
+    ----------
+    classes : sequence or None, default=None
+        The labels, fixed in advance (a new one is an error); None: the labels seen.
+    min_risk : float, default=0.02
+        A task with ``min_votes`` votes is finished once its risk is at most this.
+    min_votes : int, default=2
+        Fewest votes before a task can finish.
+    max_votes : int or None, default=5
+        A task with this many votes is finished; None: no cap.
+    prior_strength : float, default=2.0
+        ``\beta``, the pooled prior's weight in votes.
+    prior_accuracy : float, default=0.7
+        The diagonal of the base belief ``b``.
+    pooled_strength : float, default=2.0
+        ``\beta_0``, the base belief's weight in the pooled matrix.
+    n_iter : int, default=50
+        Most EM iterations of :meth:`fit` (and of a first :meth:`partial_fit`).
+    partial_iter : int, default=10
+        Most EM iterations of a later :meth:`partial_fit` (warm-started).
+    tol : float, default=1e-6
+        Stop once the mean log-likelihood per vote changes by less.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    classes_ : ndarray (K,)
+        The labels (sorted where comparable): the columns of ``proba_``.
+    proba_ : ndarray (n_tasks, K)
+        Each task's posterior over ``classes_``.
+    label_index_ : ndarray (n_tasks,)
+        Index into ``classes_`` of each task's label.
+    labels_ : ndarray (n_tasks,)
+        Each task's label (ties to the first class).
+    risk_ : ndarray (n_tasks,)
+        ``1 - max_k P(z = k | votes)``.
+    n_votes_ : ndarray (n_tasks,)
+        Answers per task.
+    finished_ : ndarray (n_tasks,) of bool
+        The stopping rule per task (:meth:`is_finished`).
+    skills_ : ndarray (n_workers,)
+        Each worker's expected accuracy.
+    log_obs_ : ndarray (n_workers, K, K)
+        Log confusion matrices, ``[w, true, vote]``.
+    pooled_, log_pooled_ : ndarray (K, K)
+        The pooled confusion matrix (the prior of a new worker) and its log.
+    log_prior_ : ndarray (K,)
+        Log class prior.
+    soft_counts_ : ndarray (n_workers, K, K)
+        Expected vote counts ``N^w``, ``[w, true, vote]``.
+    n_iter_ : int
+        Iterations of the last fit.
+    converged_ : bool
+        Whether the last fit's change fell below ``tol`` before its iterations ran out.
+
+    Examples
+    --------
     >>> model = OnlineMulticlass(min_risk=0.02).partial_fit(tasks, workers, labels)   # doctest: +SKIP
     >>> proba, risk = model.task_posterior(["w1", "w7"], ["cat", "dog"])               # doctest: +SKIP
     >>> model.is_finished(2, risk)                                                    # doctest: +SKIP
@@ -162,7 +223,7 @@ class OnlineMulticlass:
             counts = vote_counts(votes.t, votes.y, n_tasks, k)
             proba[:] = (counts + 1.0 / k) / (counts.sum(axis=1, keepdims=True) + 1.0)
             class_totals, by_vote = proba.sum(axis=0), matrix.soft_counts(proba)
-        previous = None
+        previous, converged = None, False
         for i in range(max(n_iter, 1)):
             soft = by_vote.reshape(votes.n_workers, k, k).transpose(0, 2, 1)
             self._m_step(soft, class_totals)
@@ -171,8 +232,10 @@ class OnlineMulticlass:
             )
             loss = loglik / len(votes.t)
             if previous is not None and abs(loss - previous) < self.tol:
+                converged = True
                 break
             previous = loss
+        self.n_iter_, self.converged_ = i + 1, converged
         del matrix, by_vote  # the vote matrix (12 B a vote) is not held while the results are made
         self._proba = proba
         self.soft_counts_ = soft
@@ -210,7 +273,7 @@ class OnlineMulticlass:
             proba = (counts + 1.0 / k) / (counts.sum(axis=1, keepdims=True) + 1.0)
             class_totals += proba.sum(axis=0)
             by_vote += block.T @ proba
-        previous = None
+        previous, converged = None, False
         n_iter = max(self.n_iter, 1)
         for i in range(n_iter):
             soft = by_vote.reshape(n_workers, k, k).transpose(0, 2, 1)
@@ -219,8 +282,10 @@ class OnlineMulticlass:
                                                              next_soft=i < n_iter - 1)
             loss = loglik / matrix.n_votes
             if previous is not None and abs(loss - previous) < self.tol:
+                converged = True
                 break
             previous = loss
+        self.n_iter_, self.converged_ = i + 1, converged
         self._worker_index = {code: code for code in range(n_workers)}
         if not self._class_index:
             self._class_index = {code: code for code in range(k)}
@@ -349,6 +414,66 @@ class OnlineBinary(OnlineMulticlass):
     and 1 (or booleans); ``prob_`` is :math:`P(z = 1)`, ``risk_ = min(prob, 1 - prob)`` (which is
     ``prob·(1−label) + (1−prob)·label``), ``tpr_``/``tnr_`` the worker rates. Everything else is
     :class:`OnlineMulticlass` with ``classes=(0, 1)``.
+
+    Parameters
+    ----------
+    min_risk : float, default=0.02
+        A task with ``min_votes`` votes is finished once its risk is at most this.
+    min_votes : int, default=2
+        Fewest votes before a task can finish.
+    max_votes : int or None, default=5
+        A task with this many votes is finished; None: no cap.
+    prior_strength : float, default=2.0
+        ``\beta``, the pooled prior's weight in votes.
+    prior_accuracy : float, default=0.7
+        The diagonal of the base belief ``b``.
+    pooled_strength : float, default=2.0
+        ``\beta_0``, the base belief's weight in the pooled matrix.
+    n_iter : int, default=50
+        Most EM iterations of :meth:`fit` (and of a first :meth:`partial_fit`).
+    partial_iter : int, default=10
+        Most EM iterations of a later :meth:`partial_fit` (warm-started).
+    tol : float, default=1e-6
+        Stop once the mean log-likelihood per vote changes by less.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    classes_ : ndarray (K,)
+        The labels (sorted where comparable): the columns of ``proba_``.
+    proba_ : ndarray (n_tasks, K)
+        Each task's posterior over ``classes_``.
+    label_index_ : ndarray (n_tasks,)
+        Index into ``classes_`` of each task's label.
+    labels_ : ndarray (n_tasks,)
+        Each task's label (ties to the first class).
+    risk_ : ndarray (n_tasks,)
+        ``1 - max_k P(z = k | votes)``.
+    n_votes_ : ndarray (n_tasks,)
+        Answers per task.
+    finished_ : ndarray (n_tasks,) of bool
+        The stopping rule per task (:meth:`is_finished`).
+    skills_ : ndarray (n_workers,)
+        Each worker's expected accuracy.
+    log_obs_ : ndarray (n_workers, K, K)
+        Log confusion matrices, ``[w, true, vote]``.
+    pooled_, log_pooled_ : ndarray (K, K)
+        The pooled confusion matrix (the prior of a new worker) and its log.
+    log_prior_ : ndarray (K,)
+        Log class prior.
+    soft_counts_ : ndarray (n_workers, K, K)
+        Expected vote counts ``N^w``, ``[w, true, vote]``.
+    n_iter_ : int
+        Iterations of the last fit.
+    converged_ : bool
+        Whether the last fit's change fell below ``tol`` before its iterations ran out.
+    prob_ : ndarray (n_tasks,)
+        P(z = 1).
+    tpr_, tnr_ : ndarray (n_workers,)
+        Each worker's true-positive and true-negative rate.
     """
 
     def __init__(
