@@ -12,7 +12,7 @@ RUN apt-get update && apt-get install -y --no-install-recommends postgresql-clie
 WORKDIR /app
 COPY requirements.lock pyproject.toml README.md ./
 # torch serves the training hooks, and the test tools the suite: the service image leaves them out.
-RUN grep -v -E '^(torch|playwright|schemathesis|pytest|pytest-timeout|hypothesis|ruff|mypy|pandas|datasets|mlcroissant|absl-py|etils|jsonpath-rw|pandas-stubs|ply|rdflib|six|zipp|decorator)==' requirements.lock \
+RUN grep -v -E '^(torch|playwright|schemathesis|pytest|pytest-timeout|pytest-xdist|execnet|hypothesis|ruff|mypy|pandas|datasets|mlcroissant|absl-py|etils|jsonpath-rw|pandas-stubs|ply|rdflib|six|zipp|decorator)==' requirements.lock \
     > /tmp/req.txt && pip install --no-cache-dir -r /tmp/req.txt
 COPY . .
 RUN pip install --no-cache-dir --no-deps . && useradd --create-home crowdset && mkdir -p /data && chown crowdset /data
