@@ -13,7 +13,7 @@ from http.cookies import CookieError, SimpleCookie
 
 from app.security import WORKER_TOKEN_PREFIX, hash_token, normalise_worker_id, read_invite
 from app.services.errors import Forbidden, Invalid
-from app.services.scheduling import SessionClaim
+from app.worker_core.requests import SessionClaim
 
 COOKIE_PREFIX = "cs_w"
 

@@ -17,13 +17,14 @@ from sqlalchemy.exc import DataError, OperationalError, SQLAlchemyError
 from app import http_errors
 from app.clock import Clock
 from app.db import make_engine, make_sessionmaker
-from app.dispatch import WorkerDispatcher
-from app.middleware import BodyLimitMiddleware, SecurityHeadersMiddleware
+from app.middleware import BodyLimitMiddleware, SecurityHeadersMiddleware, WorkerFastPath
 from app.migrate import check_schema_at_head
 from app.ratelimit import RateLimiter
+from app.services import worker_hooks
 from app.services.errors import ServiceError
 from app.settings import Settings
 from app.templating import STATIC_DIR
+from app.worker_core.group_commit import WorkerDispatcher
 
 API_DESCRIPTION = """Crowdsourcing annotation service and dataset builder.
 
@@ -84,10 +85,12 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
                                          address_per_minute=settings.address_rate_limit_per_minute,
                                          sessions_per_minute=settings.address_sessions_per_minute)
     app.state.signing_key = signing_key(settings, engine)
-    # The worker routes' database work: many leases and answers per transaction.
+    # The worker routes' database work: many leases and answers per transaction, with the services'
+    # after-answer work registered (here and in the database process).
+    worker_hooks.install()
     app.state.dispatcher = WorkerDispatcher(engine, max_batch=settings.dispatch_batch,
                                             threads=settings.dispatch_threads or None,
-                                            process=settings.dispatch_process)
+                                            process=settings.dispatch_process, child_setup=worker_hooks.install)
     app.state.job_runner = None
     if settings.job_worker:
         from app.jobs import JobRunner
@@ -124,7 +127,8 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
         app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=str(STATIC_DIR)), name="static")
 
-    app.add_middleware(assignments.WorkerFastPath)  # inside the body limit and the security headers
+    # inside the body limit and the security headers
+    app.add_middleware(WorkerFastPath, routes=assignments.FAST_ROUTES)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes, max_depth=settings.max_json_depth)
     app.add_middleware(SecurityHeadersMiddleware)
     return app

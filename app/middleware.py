@@ -1,12 +1,17 @@
-"""ASGI middleware: request body limits (size, JSON nesting, encoding) and security headers."""
+"""ASGI middleware: request body limits (size, JSON nesting, encoding), security headers, and the worker
+routes' fast path."""
 from __future__ import annotations
 
 import json
 import math
 import re
+from typing import Any, Awaitable, Callable, Sequence
 from urllib.parse import parse_qsl
 
+from pydantic_core import to_json
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from app import http_errors
 
 CROWD_PLATFORMS = "https://www.mturk.com https://workersandbox.mturk.com https://app.prolific.com"
 
@@ -240,3 +245,53 @@ class SecurityHeadersMiddleware:
             await send(message)
 
         await self.app(scope, receive, send_with_headers)
+
+
+# A fast route: (path pattern, the path's value from its match, handler(app state, value, body, scope) ->
+# (status, JSON body, headers)).
+FastRoute = tuple[re.Pattern[str], Callable[[re.Match[str]], Any],
+                  Callable[[Any, Any, bytes, Scope], Awaitable[tuple[int, bytes, list]]]]
+
+
+class WorkerFastPath:
+    """Serves the worker routes' lease and answer (nearly all of the traffic) without FastAPI's routing and
+    dependency solving, which cost more per request than the work. `routes` (app/routers/assignments.py,
+    `FAST_ROUTES`) are the same handlers as its FastAPI routes, with the same bodies, statuses and error
+    shapes; anything they do not match goes on to the app."""
+
+    def __init__(self, app: ASGIApp, routes: Sequence[FastRoute]):
+        self.app = app
+        self.routes = tuple(routes)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and scope["method"] == "POST":
+            for pattern, path_value, handler in self.routes:
+                match = pattern.fullmatch(scope["path"])
+                if match is not None:
+                    await self._serve(scope, receive, send, handler, path_value(match))
+                    return
+        await self.app(scope, receive, send)
+
+    async def _serve(self, scope, receive, send, handler, path_value) -> None:
+        chunks = []
+        while True:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                return
+            chunks.append(message.get("body", b""))
+            if not message.get("more_body", False):
+                break
+        try:
+            status, content, headers = await handler(scope["app"].state, path_value, b"".join(chunks), scope)
+        except Exception as exc:
+            rendered = http_errors.render(exc)
+            if rendered is None:
+                raise  # a bug: ServerErrorMiddleware answers 500
+            status, detail, extra = rendered
+            content = to_json({"detail": detail})
+            headers = []
+            headers.extend((k.lower().encode(), v.encode()) for k, v in extra.items())
+        if content:
+            headers += [(b"content-type", b"application/json"), (b"content-length", b"%d" % len(content))]
+        await send({"type": "http.response.start", "status": status, "headers": headers})
+        await send({"type": "http.response.body", "body": content})

@@ -66,9 +66,10 @@ class Settings(BaseSettings):
         "milliseconds instead of stalling requests for hundreds (`crowdset serve` sets it; test processes, "
         "which create many apps, keep it off)."))
     dispatch_batch: int = Field(64, ge=1, le=10_000, description=(
-        "Most leases and answers one transaction of the worker routes' group commit takes (app/dispatch.py)."))
+        "Most leases and answers one transaction of the worker routes' group commit takes "
+        "(app/worker_core/group_commit.py)."))
     dispatch_threads: int = Field(0, ge=0, le=64, description=(
-        "Threads (and connections) of that group commit; 0: one (app/dispatch.py says why)."))
+        "Threads (and connections) of that group commit; 0: one (app/worker_core/group_commit.py says why)."))
     dispatch_process: bool = Field(False, description=(
         "PostgreSQL: run the group commit in a child process instead of threads of the serving process, so "
         "the database client's work does not hold the server's GIL (`crowdset serve` sets it when there "

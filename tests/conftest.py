@@ -15,7 +15,11 @@ import sqlalchemy as sa
 
 from app.clock import Clock
 from app.migrate import upgrade_to_head
+from app.services import worker_hooks
 from app.settings import Settings
+
+# What the app registers at startup, for the tests that answer through the core without an app.
+worker_hooks.install()
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"

@@ -72,7 +72,7 @@ def enqueue(session: Session, kind: str, key: str, payload: dict[str, Any], *, m
 
 
 # The hand-over from an answer's transaction: raw SQL on its cursor (no ORM, so a SQLite batch stays on
-# the event loop), `{json:...}` and `:name` as app/services/scheduling.py's dialect writes them.
+# the event loop), `{json:...}` and `:name` as app/worker_core/worker_sql.py writes them.
 _STAGE_OPEN_SQL = "SELECT 1 FROM tasks WHERE project_id = :pid AND status <> 'complete' LIMIT 1"
 _ENQUEUE_SQL = (
     "INSERT INTO jobs (kind, dedup_key, payload, status, attempts, max_attempts, run_after, progress, created_at) "
@@ -87,8 +87,8 @@ def advance_key(project_id: int) -> str:
 
 
 def enqueue_advance_in(tx, project_id: int, max_attempts: int = 3) -> None:
-    """In a worker transaction (`scheduling.WorkerTx`): queue the build's stage transition if the stage
-    `project_id` has no open task left. The job commits with the answer, or neither does."""
+    """In a worker transaction (`app.worker_core.worker_sql.WorkerTx`): queue the build's stage transition if
+    the stage `project_id` has no open task left. The job commits with the answer, or neither does."""
     tx.cursor.execute(tx.dialect.sql(_STAGE_OPEN_SQL), {"pid": project_id})
     if tx.cursor.fetchone() is not None:
         return

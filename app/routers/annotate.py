@@ -26,8 +26,8 @@ from app.models import Assignment, Project, Task, Worker, WorkerSession
 from app.schemas import SessionIn, SessionOut
 from app.security import hash_token, normalise_worker_id, participant_code
 from app.services import errors
-from app.services.scheduling import _WRONG_MODE, IDENTITY_SOURCES, open_session
 from app.templating import templates
+from app.worker_core.sessions import IDENTITY_SOURCES, WRONG_MODE, open_session
 
 router = APIRouter()
 
@@ -235,7 +235,7 @@ def annotate_page(project_id: int, request: Request, session: ReadSessionDep) ->
         else:
             if _MODE_OF_SOURCE[visitor.source] != project.identity:
                 raise PageError(403, "Wrong link",
-                                _WRONG_MODE.get(project.identity, "This link does not fit this project."))
+                                WRONG_MODE.get(project.identity, "This link does not fit this project."))
             if visitor.external_id is not None and _blocked(session, visitor):
                 raise PageError(403, "No tasks for you", "Your account cannot take tasks in this project.")
     except PageError as error:

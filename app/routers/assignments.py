@@ -1,4 +1,6 @@
-"""Worker routes (lease, answer, return) and the admin review of assignments and workers."""
+"""Worker routes (lease, answer, return) and the admin review of assignments and workers.
+
+Lease and answer are served by `app.middleware.WorkerFastPath` with the handlers of `FAST_ROUTES`."""
 from __future__ import annotations
 
 import re
@@ -8,9 +10,8 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
 from pydantic_core import to_json
-from starlette.types import ASGIApp, Receive, Scope, Send
 
-from app import http_errors, identity
+from app import identity
 from app.deps import AdminDep, ClockDep, ReadSessionDep, SessionDep
 from app.schemas import (
     AnswerIn,
@@ -29,10 +30,12 @@ from app.schemas import (
 )
 from app.security import receipt_for
 from app.services import projects as project_svc
-from app.services import reconcile, scheduling
+from app.services import reconcile
 from app.services import suspicious as suspicious_svc
 from app.services.errors import Forbidden, Invalid, Unauthorized
 from app.services.invites import issue_invites
+from app.worker_core import answering, review, sessions
+from app.worker_core import requests as core
 
 router = APIRouter(prefix="/api/v1")
 
@@ -61,14 +64,14 @@ async def _lease(state, project_id: int, raw: bytes, scope) -> tuple[int, bytes,
     opened = None
     if not hashes:
         if body.worker_id is None:
-            raise Unauthorized(scheduling.CREDENTIAL_REQUIRED)
+            raise Unauthorized(sessions.CREDENTIAL_REQUIRED)
         if not identity.is_json(scope):  # a cross-site form cannot send JSON: it cannot open a session
             raise Forbidden("first contact takes a JSON body (Content-Type: application/json)")
         # First contact of an API client: the claim opens a session (409 if that worker has one already).
         opened = await open_session(state, project_id, {"worker_id": body.worker_id}, scope, client_ip)
         hashes = (opened.token_hash,)
     state.rate_limiter.check(client_ip, hashes[0])
-    leased = await state.dispatcher.call(scheduling.lease_in, project_id, hashes[0], state.clock())
+    leased = await state.dispatcher.submit(core.LeaseRequest(project_id, hashes[0], state.clock()))
     headers = [(b"x-worker-token", opened.worker_token.encode())] if opened else []
     if leased is None:
         return 204, b"", headers
@@ -80,11 +83,11 @@ async def open_session(state, project_id: int, fields: dict, scope, client_ip: s
     now = state.clock()
     claim = identity.claim_from(fields, state.signing_key, project_id, now, client_ip, identity.user_agent(scope))
     state.rate_limiter.check_session(client_ip)
-    return await state.dispatcher.call(scheduling.open_session_in, project_id, claim, now,
-                                       state.settings.max_active_leases_per_address)
+    return await state.dispatcher.submit(core.SessionRequest(project_id, claim, now,
+                                                        state.settings.max_active_leases_per_address))
 
 
-def _lease_json(leased: scheduling.Lease, worker_token: str | None = None) -> bytes:
+def _lease_json(leased: core.Lease, worker_token: str | None = None) -> bytes:
     """A `LeaseOut` as JSON, the task's stored payload text passed through without a parse."""
     fields = {"assignment_id": leased.assignment_id, "submit_token": leased.submit_token,
               "expires_at": leased.expires_at}
@@ -101,12 +104,11 @@ async def _answer(state, assignment_id: str, raw: bytes, scope) -> tuple[int, by
     client_ip = identity.client_address(scope, state.settings.trusted_proxies)
     hashes = identity.credentials(scope, None)
     if not hashes:
-        raise Unauthorized(scheduling.CREDENTIAL_REQUIRED)
+        raise Unauthorized(sessions.CREDENTIAL_REQUIRED)
     state.rate_limiter.check(client_ip, assignment_id)
-    operation = scheduling.answer_and_lease_next if body.lease_next else scheduling.answer_and_advance
-    outcome = await state.dispatcher.call(operation, assignment_id, body.submit_token, body.answer,
-                                          body.client_submission_id, body.active_ms, state.clock(),
-                                          state.settings.min_seconds_on_task, hashes)
+    outcome = await state.dispatcher.submit(core.AnswerRequest(
+        assignment_id, body.submit_token, body.answer, body.client_submission_id, body.active_ms, state.clock(),
+        state.settings.min_seconds_on_task, hashes, lease_next=body.lease_next))
     result, following = outcome if body.lease_next else (outcome, None)
     content = to_json({"status": "submitted", "receipt": receipt_for(assignment_id, state.signing_key),
                        "task_complete": result.task_complete, "duplicate": result.duplicate})
@@ -146,57 +148,16 @@ async def answer(assignment_id: str, request: Request) -> Response:
     return _json(*await _answer(request.app.state, assignment_id, await request.body(), request.scope))
 
 
-_FAST_ROUTES = (
+# Served by `app.middleware.WorkerFastPath` (app/main.py adds it with these).
+FAST_ROUTES = (
     (re.compile(r"/api/v1/projects/([0-9]{1,18})/assignments"), lambda m: int(m.group(1)), _lease),
     (re.compile(r"/api/v1/assignments/([^/]{1,64})/answer"), lambda m: m.group(1), _answer),
 )
 
 
-class WorkerFastPath:
-    """ASGI middleware that serves lease and answer (nearly all of the traffic) without FastAPI's routing
-    and dependency solving, which cost more per request than the work. Same handlers, bodies, statuses
-    and error shapes as the routes above; anything it does not match goes on to them."""
-
-    def __init__(self, app: ASGIApp):
-        self.app = app
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] == "http" and scope["method"] == "POST":
-            for pattern, path_value, handler in _FAST_ROUTES:
-                match = pattern.fullmatch(scope["path"])
-                if match is not None:
-                    await self._serve(scope, receive, send, handler, path_value(match))
-                    return
-        await self.app(scope, receive, send)
-
-    async def _serve(self, scope, receive, send, handler, path_value) -> None:
-        chunks = []
-        while True:
-            message = await receive()
-            if message["type"] == "http.disconnect":
-                return
-            chunks.append(message.get("body", b""))
-            if not message.get("more_body", False):
-                break
-        try:
-            status, content, headers = await handler(scope["app"].state, path_value, b"".join(chunks), scope)
-        except Exception as exc:
-            rendered = http_errors.render(exc)
-            if rendered is None:
-                raise  # a bug: ServerErrorMiddleware answers 500
-            status, detail, extra = rendered
-            content = to_json({"detail": detail})
-            headers = []
-            headers.extend((k.lower().encode(), v.encode()) for k, v in extra.items())
-        if content:
-            headers += [(b"content-type", b"application/json"), (b"content-length", b"%d" % len(content))]
-        await send({"type": "http.response.start", "status": status, "headers": headers})
-        await send({"type": "http.response.body", "body": content})
-
-
 @router.post("/assignments/{assignment_id}/return", response_model=StatusOut, tags=["worker"])
 def return_assignment(assignment_id: str, body: ReturnIn, session: SessionDep, request: Request) -> StatusOut:
-    scheduling.return_assignment(session, assignment_id, body.submit_token, identity.credentials(request.scope, None))
+    answering.return_assignment(session, assignment_id, body.submit_token, identity.credentials(request.scope, None))
     return StatusOut(status="returned")
 
 
@@ -253,12 +214,12 @@ async def import_platform_submissions(project_id: int, request: Request, _: Admi
 
 @router.post("/assignments/{assignment_id}/approve", response_model=StatusOut, tags=["admin: review"])
 def approve(assignment_id: str, session: SessionDep, _: AdminDep) -> StatusOut:
-    return StatusOut(status=scheduling.review_assignment(session, assignment_id, "approve").status)
+    return StatusOut(status=review.review_assignment(session, assignment_id, "approve").status)
 
 
 @router.post("/assignments/{assignment_id}/reject", response_model=StatusOut, tags=["admin: review"])
 def reject(assignment_id: str, session: SessionDep, _: AdminDep) -> StatusOut:
-    return StatusOut(status=scheduling.review_assignment(session, assignment_id, "reject").status)
+    return StatusOut(status=review.review_assignment(session, assignment_id, "reject").status)
 
 
 def _worker_out(w) -> WorkerOut:

@@ -14,7 +14,7 @@ from annotation_tasks import KINDS, get_kind
 from app.db import keyset_batches
 from app.models import Answer, Assignment, GoldAnswer, Project, Task, Worker
 from app.services.errors import Conflict, Invalid, NotFound
-from app.services.scheduling import validate_answer
+from app.worker_core.answering import validate_answer
 
 
 def create_project(session: Session, *, name: str, kind: str, redundancy: int, lease_seconds: int,

@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session
 
 from app.models import Assignment, Project, Worker, WorkerSession
 from app.services.errors import Invalid, NotFound
-from app.services.scheduling import review_assignment
+from app.worker_core.review import review_assignment
 
 # Column names as the platforms export them, lower-cased; the first one present is used.
 _SUBMISSION = ("submission id", "session_id", "session id", "assignmentid", "assignment id", "assignment_id")

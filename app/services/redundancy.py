@@ -4,6 +4,7 @@ from __future__ import annotations
 from sqlalchemy.orm import Session
 
 from app.models import Project, Task
+from app.services.adaptive import needs_more_votes
 
 
 def next_state(session: Session, project_id: int, task_id: int, answers_count: int, required: int,
@@ -14,8 +15,6 @@ def next_state(session: Session, project_id: int, task_id: int, answers_count: i
     if answers_count < required:
         return "open", required
     if adaptive:
-        from app.services.adaptive import needs_more_votes
-
         if needs_more_votes(session, session.get(Project, project_id), session.get(Task, task_id)):
             return "open", answers_count + 1
     return "complete", required

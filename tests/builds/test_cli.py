@@ -19,7 +19,7 @@ def test_cli_build_and_export(tmp_path, sqlite_url, capsys):
 
     from app.clock import utcnow
     from app.db import make_engine, make_sessionmaker
-    from app.services import scheduling
+    from app.worker_core import answering, leasing
 
     make_session = make_sessionmaker(make_engine(sqlite_url))
     pid = build["stages"][0]["project_id"]
@@ -29,8 +29,8 @@ def test_cli_build_and_export(tmp_path, sqlite_url, capsys):
         credential = open_worker_session(session, pid, "w", utcnow())
     for _ in range(2):
         with make_session() as session:
-            lease = scheduling.lease_next(session, pid, credential, utcnow())
-            scheduling.submit_answer(session, lease.assignment_id, lease.submit_token, {"angle_deg": 45.0}, None,
+            lease = leasing.lease_next(session, pid, credential, utcnow())
+            answering.submit_answer(session, lease.assignment_id, lease.submit_token, {"angle_deg": 45.0}, None,
                                      None, utcnow(), 0.0, credential)
     assert main(["export", "--build", str(build["id"]), "--database-url", sqlite_url,
                  "--exports-root", str(tmp_path / "exports")]) == 0

@@ -15,7 +15,8 @@ from support import depth_payload, open_worker_session
 from app.clock import utcnow
 from app.db import make_engine, make_sessionmaker
 from app.models import Consolidation, ConsolidationResult, Job
-from app.services import consolidate, projects, scheduling
+from app.services import consolidate, projects
+from app.worker_core import answering, leasing
 
 pytestmark = pytest.mark.slow
 
@@ -38,9 +39,9 @@ def seed(make_session) -> list[int]:
         for i in range(N_TASKS):
             with make_session() as session:
                 credential = open_worker_session(session, pid, f"w{p}-{i}", now)
-                got = scheduling.lease_next(session, pid, credential, now)
+                got = leasing.lease_next(session, pid, credential, now)
                 assert got is not None
-                scheduling.submit_answer(session, got.assignment_id, got.submit_token, {"closer": i % 2}, None,
+                answering.submit_answer(session, got.assignment_id, got.submit_token, {"closer": i % 2}, None,
                                          None, now, credential_hash=credential)
         for _ in range(RUNS_PER_PROJECT):
             with make_session() as session:

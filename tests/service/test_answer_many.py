@@ -1,4 +1,4 @@
-"""PostgreSQL: a batch's answers stored all at once (`scheduling.answer_many`, and `answer_in` for what it
+"""PostgreSQL: a batch's answers stored all at once (`answering.answer_many`, and `answer_in` for what it
 leaves alone) end as `answer_in` one answer after the other ends: the same replies, the same rows."""
 from __future__ import annotations
 
@@ -14,12 +14,14 @@ from sqlalchemy import insert
 from support import insert_project_and_workers, worker_credential
 
 from app.db import make_engine
-from app.dispatch import WorkerDispatcher
 from app.models import Assignment, Task
 from app.security import hash_token
-from app.services import scheduling
 from app.services.errors import ServiceError
-from app.services.scheduling import ANSWER_ALONE, AnswerRequest, WorkerTx
+from app.worker_core import answering
+from app.worker_core.answering import ANSWER_ALONE, MIN_BATCH
+from app.worker_core.group_commit import WorkerDispatcher
+from app.worker_core.requests import AnswerRequest
+from app.worker_core.worker_sql import WorkerTx
 
 NOW = datetime(2026, 6, 1, 12, tzinfo=timezone.utc)
 N_WORKERS = 12
@@ -85,9 +87,7 @@ def _requests(leases, seed: int) -> list[AnswerRequest]:
 
 def _answer_alone(tx, request: AnswerRequest):
     try:
-        return scheduling.answer_in(tx, request.assignment_id, request.submit_token, request.answer,
-                                    request.client_submission_id, request.active_ms, request.now,
-                                    request.min_seconds_on_task, request.credential_hash)
+        return answering.answer_in(tx, request)
     except ServiceError as exc:  # the dispatcher's reply: the error, with what was written before it kept
         return (type(exc).__name__, str(exc))
 
@@ -118,7 +118,7 @@ def test_the_batch_ends_as_answer_in_one_after_the_other(seed, twin_postgres_eng
         seeded = dict(conn.execute(sa.text("SELECT id, answers_count FROM tasks")).all())
     with engines[0].begin() as conn:
         tx = WorkerTx(conn, orm=False)
-        stored = scheduling.answer_many(tx, requests)
+        stored = answering.answer_many(tx, requests)
         batch = [_answer_alone(tx, r) if s is ANSWER_ALONE else s for r, s in zip(requests, stored)]
     with engines[1].begin() as conn:
         tx = WorkerTx(conn, orm=False)
@@ -176,7 +176,7 @@ def test_what_the_batch_leaves_to_answer_in(database_url):
             other.begin()
             other.execute(sa.text("SELECT id FROM tasks WHERE id = 12 FOR UPDATE"))
             with engine.begin() as conn:
-                got = scheduling.answer_many(WorkerTx(conn, orm=False), requests)
+                got = answering.answer_many(WorkerTx(conn, orm=False), requests)
         finally:
             other.rollback()
             other.close()
@@ -202,9 +202,9 @@ def test_sqlite_and_a_few_answers_go_one_at_a_time(database_url):
             leases = _seed(conn, seed=0)
         requests = [AnswerRequest(aid, f"tok-{aid}", {"closer": 0}, None, 5000, NOW, 0.0, (worker_credential(w - 1),))
                     for aid, _, w in leases]
-        few = requests if engine.dialect.name == "sqlite" else requests[: scheduling.MIN_BATCH - 1]
+        few = requests if engine.dialect.name == "sqlite" else requests[: MIN_BATCH - 1]
         with engine.begin() as conn:
-            assert scheduling.answer_many(WorkerTx(conn, orm=False), few) == [ANSWER_ALONE] * len(few)
+            assert answering.answer_many(WorkerTx(conn, orm=False), few) == [ANSWER_ALONE] * len(few)
             assert conn.execute(sa.text("SELECT count(*) FROM answers")).scalar() == 0
     finally:
         engine.dispose()
@@ -218,8 +218,8 @@ def test_the_dispatcher_stores_a_batch_of_answers_at_once(database_url, monkeypa
     complete, and the next leases go elsewhere."""
     engine = make_engine(database_url)
     calls = []
-    real = scheduling.answer_many
-    monkeypatch.setattr(scheduling, "answer_many",
+    real = answering.answer_many
+    monkeypatch.setattr(answering, "answer_many",
                         lambda tx, requests: calls.append(len(requests)) or real(tx, requests))
     try:
         with engine.begin() as conn:
@@ -232,17 +232,17 @@ def test_the_dispatcher_stores_a_batch_of_answers_at_once(database_url, monkeypa
         # under a new token, and their own answer to it, in flight with the old token, would be refused.
         holds = collections.Counter(w for *_, w in leases)
         asks = [i % 2 == 1 and holds[w] == 1 for i, (*_, w) in enumerate(leases)]
-        ops = [(scheduling.answer_and_lease_next if ask else scheduling.answer_and_advance, aid, f"tok-{aid}",
-                {"closer": 1}, f"c-{aid}", 4000, later, 0.0, (worker_credential(w - 1),))
-               for ask, (aid, _, w) in zip(asks, leases)]
+        requests = [AnswerRequest(aid, f"tok-{aid}", {"closer": 1}, f"c-{aid}", 4000, later, 0.0,
+                                  (worker_credential(w - 1),), lease_next=ask)
+                    for ask, (aid, _, w) in zip(asks, leases)]
 
         async def gather():
-            return await asyncio.gather(*(dispatcher.call(op, *args) for op, *args in ops))
+            return await asyncio.gather(*(dispatcher.submit(request) for request in requests))
 
         with ThreadPoolExecutor(1) as pool:
             results = pool.submit(asyncio.run, gather()).result()
         dispatcher.close()
-        assert calls and max(calls) >= scheduling.MIN_BATCH
+        assert calls and max(calls) >= MIN_BATCH
         assert any(asks)
         replies = [r[0] if ask else r for ask, r in zip(asks, results)]
         assert all(r.status == "submitted" and not r.duplicate for r in replies)
@@ -256,7 +256,7 @@ def test_the_dispatcher_stores_a_batch_of_answers_at_once(database_url, monkeypa
             rows = conn.execute(sa.text("SELECT id, answers_count, required_answers, status FROM tasks")).all()
             assert all(count == required and status == "complete" for _, count, required, status in rows)
             # Each task's last answer (in the order the batch stored them) is the one that says complete.
-            complete = {task_of[aid] for (_, aid, *_), r in zip(ops, replies) if r.task_complete}
+            complete = {task_of[request.assignment_id] for request, r in zip(requests, replies) if r.task_complete}
             assert complete == {task_id for task_id, *_ in rows}
     finally:
         engine.dispose()
@@ -277,7 +277,7 @@ def test_the_batch_statements_are_never_run_from_a_prepared_plan(database_url):
         with engine.begin() as conn:
             tx = WorkerTx(conn, orm=False)
             for _ in range(8):
-                scheduling.answer_many(tx, requests)  # nothing stored (wrong tokens): the read alone
+                answering.answer_many(tx, requests)  # nothing stored (wrong tokens): the read alone
                 tx.first("answer_context", {"aid": leases[0][0]})
             prepared = [text for (text,) in conn.execute(sa.text("SELECT statement FROM pg_prepared_statements"))]
         assert any("WHERE a.id = $1" in text for text in prepared)

@@ -20,8 +20,9 @@ from support import depth_payload, open_worker_session
 from app.clock import utcnow
 from app.db import make_engine, make_sessionmaker
 from app.models import Answer, Assignment, Task, Worker
-from app.services import projects, scheduling
+from app.services import projects
 from app.services.errors import ServiceError
+from app.worker_core import answering, leasing, review
 
 N_TASKS = 1  # one task: each sequence's steps all meet on it (two made the refill bug 10x rarer)
 LEASE_SECONDS = 60
@@ -68,7 +69,7 @@ def counts_machine(make_session):
                     self.credentials[worker] = open_worker_session(session, self.pid, f"p{self.pid}-{worker}",
                                                                    self.now)
             credential = self.credentials[worker]
-            got = self._try(scheduling.lease_next, self.pid, credential, self.now)
+            got = self._try(leasing.lease_next, self.pid, credential, self.now)
             if got is not None:
                 self.held.append(got)
                 self.credential_of[got.assignment_id] = credential
@@ -82,7 +83,7 @@ def counts_machine(make_session):
         def answer(self, back):
             held = self._pick(back)
             if held is not None:
-                if self._try(scheduling.submit_answer, held.assignment_id, held.submit_token, {"closer": 1}, None,
+                if self._try(answering.submit_answer, held.assignment_id, held.submit_token, {"closer": 1}, None,
                              None, self.now, 0.0, self.credential_of[held.assignment_id]) is not None \
                         and held not in self.answered:
                     self.answered.append(held)
@@ -91,7 +92,7 @@ def counts_machine(make_session):
         def give_back(self, back):
             held = self._pick(back)
             if held is not None:
-                self._try(scheduling.return_assignment, held.assignment_id, held.submit_token,
+                self._try(answering.return_assignment, held.assignment_id, held.submit_token,
                           self.credential_of[held.assignment_id])
 
         @rule()
@@ -102,7 +103,7 @@ def counts_machine(make_session):
         def reject(self, back):
             if self.answered:
                 held = self.answered[-1 - back % len(self.answered)]
-                if self._try(scheduling.review_assignment, held.assignment_id, "reject", self.now) is not None:
+                if self._try(review.review_assignment, held.assignment_id, "reject", self.now) is not None:
                     self.rejected.append(held)
 
         @rule(back=st.integers(0, 3), rejected_one=st.booleans())
@@ -110,7 +111,7 @@ def counts_machine(make_session):
             chosen = self.rejected if rejected_one else self.answered
             if chosen:
                 held = chosen[-1 - back % len(chosen)]
-                self._try(scheduling.review_assignment, held.assignment_id, "approve", self.now)
+                self._try(review.review_assignment, held.assignment_id, "approve", self.now)
 
         @rule(worker=st.sampled_from(WORKERS), blocked=st.booleans())
         def block(self, worker, blocked):

@@ -1,5 +1,5 @@
-"""Group commit of the worker routes (app/dispatch.py): many requests per transaction, none lost to another's
-failure, and the fast path answering exactly as the FastAPI routes do."""
+"""Group commit of the worker routes (app/worker_core/group_commit.py): many requests per transaction, none
+lost to another's failure, and the fast path answering exactly as the FastAPI routes do."""
 from __future__ import annotations
 
 import asyncio
@@ -14,12 +14,12 @@ from sqlalchemy import select
 from support import answer, lease, make_project, open_worker_session
 
 from app.db import make_engine
-from app.dispatch import WorkerDispatcher
 from app.migrate import upgrade_to_head
 from app.models import Answer
 from app.routers import assignments
 from app.services.errors import Conflict
-from app.services.scheduling import RetryLater
+from app.worker_core.group_commit import WorkerDispatcher
+from app.worker_core.worker_sql import RetryLater
 
 
 @pytest.fixture
@@ -189,7 +189,7 @@ def test_the_thread_stops_when_idle_and_starts_again(notes_engine):
 
 def test_pages_and_api_lease_together_without_over_assigning(service):
     """The session path (annotator pages, scripts) and the group-committed API path on one project."""
-    from app.services import scheduling
+    from app.worker_core import answering, leasing
 
     pid = make_project(service, n_tasks=30, redundancy=3)
 
@@ -207,11 +207,11 @@ def test_pages_and_api_lease_together_without_over_assigning(service):
             credential = open_worker_session(session, pid, f"page{w}", service.clock())
         while True:
             with service.app.state.sessionmaker() as session:
-                got = scheduling.lease_next(session, pid, credential, service.clock())
+                got = leasing.lease_next(session, pid, credential, service.clock())
             if got is None:
                 return done
             with service.app.state.sessionmaker() as session:
-                scheduling.submit_answer(session, got.assignment_id, got.submit_token, {"closer": 0}, None, None,
+                answering.submit_answer(session, got.assignment_id, got.submit_token, {"closer": 0}, None, None,
                                          service.clock(), 0.0, credential)
             done += 1
 
@@ -285,7 +285,7 @@ def _run_exchange(tmp_path, name: str):
 
 def test_fast_path_answers_exactly_as_the_fastapi_routes(tmp_path, monkeypatch):
     fast_exchange = _run_exchange(tmp_path, "fast")
-    monkeypatch.setattr(assignments, "_FAST_ROUTES", ())  # every request through FastAPI's routing
+    monkeypatch.setattr(assignments, "FAST_ROUTES", ())  # every request through FastAPI's routing
     routed_exchange = _run_exchange(tmp_path, "routed")
 
     assert [s for s, _ in fast_exchange] == [201, 422, 422, 422, 404, 403, 422, 200, 200, 409, 401, 404, 201, 201, 201,
@@ -373,8 +373,8 @@ def test_a_kept_connection_that_died_costs_no_call(pg_notes):
 def test_service_errors_cross_a_process_with_their_detail():
     import pickle
 
-    from app.dispatch import _Call, _dump_results
     from app.services.errors import Invalid, Unavailable
+    from app.worker_core.calls import Call, dump_results
 
     detail = [{"loc": ["answer", "closer"], "msg": "must be 0 or 1"}]
     again = pickle.loads(pickle.dumps(Invalid(detail)))
@@ -384,11 +384,11 @@ def test_service_errors_cross_a_process_with_their_detail():
     class Local(Exception):  # defined in a function: pickle cannot find it by name
         pass
 
-    items = [_Call(_insert, (), None, None, key=key) for key in (7, 8, 9)]
+    items = [Call(_insert, (), None, None, key=key) for key in (7, 8, 9)]
     items[0].outcome, items[0].failed = 3, False
     items[1].outcome, items[1].failed = Local("driver state"), True
     items[2].outcome, items[2].failed = Local("a result"), False  # a result that cannot go back is a failure
-    (k1, f1, o1), (k2, f2, o2), (k3, f3, o3) = pickle.loads(_dump_results(items))
+    (k1, f1, o1), (k2, f2, o2), (k3, f3, o3) = pickle.loads(dump_results(items))
     assert (k1, f1, o1) == (7, False, 3)
     assert (k2, f2) == (8, True) and isinstance(o2, RuntimeError) and "driver state" in str(o2)
     assert (k3, f3) == (9, True) and isinstance(o3, RuntimeError) and "a result" in str(o3)

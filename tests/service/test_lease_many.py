@@ -1,4 +1,4 @@
-"""PostgreSQL: a batch's leases placed all at once (`scheduling.lease_many`) are the leases `lease_in`
+"""PostgreSQL: a batch's leases placed all at once (`leasing.lease_many`) are the leases `lease_in`
 one request after the other would give, and never more than a task's free slots."""
 from __future__ import annotations
 
@@ -13,10 +13,13 @@ from sqlalchemy import insert
 from support import insert_depth_tasks, insert_project_and_workers, insert_sessions, worker_credential
 
 from app.db import make_engine
-from app.dispatch import WorkerDispatcher
 from app.models import Assignment, Project, Task
-from app.services import scheduling
-from app.services.scheduling import LEASE_ALONE, LeaseRequest, WorkerTx
+from app.security import hash_token
+from app.worker_core import leasing
+from app.worker_core.group_commit import WorkerDispatcher
+from app.worker_core.leasing import LEASE_ALONE, MIN_BATCH
+from app.worker_core.requests import AnswerRequest, Lease, LeaseRequest
+from app.worker_core.worker_sql import WorkerTx
 
 NOW = datetime(2026, 6, 1, 12, tzinfo=timezone.utc)
 N_WORKERS = 12
@@ -67,23 +70,24 @@ def _requests(workers) -> list[LeaseRequest]:
 def test_the_batch_gets_the_tasks_one_lease_after_the_other_would(seed, twin_postgres_engines):
     """Two databases seeded alike: `lease_many` in one, `lease_in` request by request in the other."""
     rng = random.Random(100 + seed)
-    workers = rng.sample(range(N_WORKERS - 1), rng.randint(scheduling.MIN_BATCH, N_WORKERS - 1))  # of w0..w10
+    workers = rng.sample(range(N_WORKERS - 1), rng.randint(MIN_BATCH, N_WORKERS - 1))  # of w0..w10
     engines = twin_postgres_engines
     for engine in engines:
         with engine.begin() as conn:
             _seed(conn, seed)
     with engines[0].begin() as conn:
         tx = WorkerTx(conn, orm=False)
-        batch = scheduling.lease_many(tx, _requests(workers))
+        batch = leasing.lease_many(tx, _requests(workers))
         placed = [lease for lease in batch if lease is not LEASE_ALONE]
         # Those it leaves alone (no task left among the candidates it read) go to lease_in after it, in
         # their order, as the dispatcher runs them.
-        batch = [scheduling.lease_in(tx, 1, worker_credential(w), NOW + timedelta(seconds=1))
+        batch = [leasing.lease_in(tx, LeaseRequest(1, worker_credential(w), NOW + timedelta(seconds=1)))
                  if lease is LEASE_ALONE else lease for w, lease in zip(workers, batch)]
         _slots_ok(conn)
     with engines[1].begin() as conn:
         tx = WorkerTx(conn, orm=False)
-        one_by_one = [scheduling.lease_in(tx, 1, worker_credential(w), NOW + timedelta(seconds=1)) for w in workers]
+        one_by_one = [leasing.lease_in(tx, LeaseRequest(1, worker_credential(w), NOW + timedelta(seconds=1)))
+                      for w in workers]
     got = [None if lease is None else lease.task_id for lease in batch]
     assert got == [None if lease is None else lease.task_id for lease in one_by_one]
     assert placed
@@ -92,7 +96,7 @@ def test_the_batch_gets_the_tasks_one_lease_after_the_other_would(seed, twin_pos
     for lease in placed:  # stored as `lease_in` stores them: the token's digest, the lease's times
         row = rows[lease.assignment_id]
         assert row.status == "leased" and row.task_id == lease.task_id
-        assert row.submit_token_hash == scheduling.hash_token(lease.submit_token)
+        assert row.submit_token_hash == hash_token(lease.submit_token)
         assert row.expires_at == lease.expires_at and row.leased_at == NOW + timedelta(seconds=1)
         assert lease.payload == {"t": lease.task_id} and lease.kind == "pairwise_depth"
 
@@ -124,7 +128,7 @@ def test_what_the_batch_leaves_to_lease_in(database_url):
             conn.execute(sa.text("UPDATE worker_sessions SET address_lease_cap = 50 WHERE id = 8"))  # w7
         with engine.begin() as conn:
             tx = WorkerTx(conn, orm=False)
-            held = scheduling.lease_in(tx, 1, worker_credential(4), NOW)
+            held = leasing.lease_in(tx, LeaseRequest(1, worker_credential(4), NOW))
         later = NOW + timedelta(seconds=1)
         requests = [LeaseRequest(1, worker_credential(0), later), LeaseRequest(1, "0" * 64, later),
                     LeaseRequest(1, worker_credential(3), later), LeaseRequest(1, worker_credential(4), later),
@@ -134,7 +138,7 @@ def test_what_the_batch_leaves_to_lease_in(database_url):
                     LeaseRequest(2, worker_credential(8), later), LeaseRequest(1, None, later),
                     LeaseRequest(4, worker_credential(6, 4), later), LeaseRequest(1, worker_credential(7), later)]
         with engine.begin() as conn:
-            got = scheduling.lease_many(WorkerTx(conn, orm=False), requests)
+            got = leasing.lease_many(WorkerTx(conn, orm=False), requests)
             placed = [g is not LEASE_ALONE for g in got]
             assert placed == [True, False, False, False, False, False, False, False, False, True,
                               False, False, False, False]
@@ -162,13 +166,13 @@ def test_a_task_another_transaction_holds_is_skipped(database_url):
             other.execute(sa.text("SELECT id FROM tasks WHERE id = 1 FOR UPDATE"))
             with engine.begin() as conn:
                 tx = WorkerTx(conn, orm=False)
-                got = scheduling.lease_many(tx, _requests([0, 1, 2, 3]))
+                got = leasing.lease_many(tx, _requests([0, 1, 2, 3]))
                 # w0 was given task 1, which is locked, and then task 5; the others got tasks 2, 3 and 4.
                 assert [lease.task_id for lease in got] == [5, 2, 3, 4]
                 _slots_ok(conn)
             with engine.begin() as conn:
                 # the only free slot left is on the held task: the requests go to lease_in (which retries)
-                assert scheduling.lease_many(WorkerTx(conn, orm=False), _requests([4, 5, 6, 7])) == [LEASE_ALONE] * 4
+                assert leasing.lease_many(WorkerTx(conn, orm=False), _requests([4, 5, 6, 7])) == [LEASE_ALONE] * 4
         finally:
             other.rollback()
             other.close()
@@ -184,7 +188,7 @@ def test_sqlite_leases_one_at_a_time(database_url):
     try:
         with engine.begin() as conn:
             _seed(conn, seed=0)
-            assert scheduling.lease_many(WorkerTx(conn, orm=False), _requests(range(8))) == [LEASE_ALONE] * 8
+            assert leasing.lease_many(WorkerTx(conn, orm=False), _requests(range(8))) == [LEASE_ALONE] * 8
     finally:
         engine.dispose()
 
@@ -198,8 +202,8 @@ def test_a_few_leases_are_left_to_lease_in(database_url):
     try:
         with engine.begin() as conn:
             _seed(conn, seed=0)
-            few = scheduling.MIN_BATCH - 1
-            assert scheduling.lease_many(WorkerTx(conn, orm=False), _requests(range(few))) == [LEASE_ALONE] * few
+            few = MIN_BATCH - 1
+            assert leasing.lease_many(WorkerTx(conn, orm=False), _requests(range(few))) == [LEASE_ALONE] * few
     finally:
         engine.dispose()
 
@@ -211,8 +215,8 @@ def test_the_dispatcher_batches_leases_and_next_leases(database_url, monkeypatch
     `lease_many` for all of them, every caller gets their lease, no slot is given twice."""
     engine = make_engine(database_url)
     calls = []
-    real = scheduling.lease_many
-    monkeypatch.setattr(scheduling, "lease_many",
+    real = leasing.lease_many
+    monkeypatch.setattr(leasing, "lease_many",
                         lambda tx, requests: calls.append(len(requests)) or real(tx, requests))
     try:
         with engine.begin() as conn:
@@ -221,15 +225,15 @@ def test_the_dispatcher_batches_leases_and_next_leases(database_url, monkeypatch
             conn.execute(sa.text("UPDATE tasks SET status = 'open', required_answers = 2"))
         with engine.begin() as conn:
             tx = WorkerTx(conn, orm=False)
-            first = [scheduling.lease_in(tx, 1, worker_credential(w), NOW) for w in range(4)]
+            first = [leasing.lease_in(tx, LeaseRequest(1, worker_credential(w), NOW)) for w in range(4)]
         dispatcher = WorkerDispatcher(engine, threads=1)
         later = NOW + timedelta(seconds=5)
-        answer_calls = [(scheduling.answer_and_lease_next, lease.assignment_id, lease.submit_token, {"closer": 0},
-                         None, 4000, later, 0.0, (worker_credential(w),)) for w, lease in enumerate(first)]
-        lease_calls = [(scheduling.lease_in, 1, worker_credential(w), later) for w in range(4, 8)]
+        answer_calls = [AnswerRequest(lease.assignment_id, lease.submit_token, {"closer": 0}, None, 4000, later, 0.0,
+                                      (worker_credential(w),), lease_next=True) for w, lease in enumerate(first)]
+        lease_calls = [LeaseRequest(1, worker_credential(w), later) for w in range(4, 8)]
 
         async def gather():
-            return await asyncio.gather(*(dispatcher.call(op, *args) for op, *args in answer_calls + lease_calls))
+            return await asyncio.gather(*(dispatcher.submit(request) for request in answer_calls + lease_calls))
 
         with ThreadPoolExecutor(1) as pool:
             results = pool.submit(asyncio.run, gather()).result()
@@ -238,7 +242,7 @@ def test_the_dispatcher_batches_leases_and_next_leases(database_url, monkeypatch
         answered = results[:4]
         assert all(r.status == "submitted" and nxt.status == "leased" for r, nxt in answered)
         new_leases = [nxt.lease for _, nxt in answered] + results[4:]
-        assert all(isinstance(lease, scheduling.Lease) for lease in new_leases)
+        assert all(isinstance(lease, Lease) for lease in new_leases)
         # Nobody got the task they just answered; every task holds at most its two slots.
         assert all(nxt.lease.task_id != old.task_id for (_, nxt), old in zip(answered, first))
         with engine.connect() as conn:

@@ -86,15 +86,15 @@ def test_a_retried_answer_resumes_the_same_next_lease(service):
 
 
 def test_a_busy_lease_leaves_the_answer_stored_and_says_retry(service, monkeypatch):
-    from app.services import scheduling
+    from app.worker_core import leasing, worker_sql
 
     pid = make_project(service, n_tasks=2, redundancy=1)
     first = lease(service, pid, "w").json()
 
     def busy(*args, **kwargs):
-        raise scheduling.RetryLater()
+        raise worker_sql.RetryLater()
 
-    monkeypatch.setattr(scheduling, "lease_in", busy)
+    monkeypatch.setattr(leasing, "lease_in", busy)
     r = answer_next(service, first)
     assert r.status_code == 200 and r.json()["next_status"] == "retry" and r.json()["next"] is None
     monkeypatch.undo()

@@ -14,8 +14,9 @@ from support import (
 
 from app.db import make_engine
 from app.models import Assignment
-from app.services import scheduling
-from app.services.scheduling import _SQL, WorkerTx
+from app.worker_core import leasing, worker_sql
+from app.worker_core.requests import LeaseRequest
+from app.worker_core.worker_sql import SQL, WorkerTx
 
 NOW = datetime(2026, 6, 1, tzinfo=timezone.utc)
 HISTORY = 3_000  # tasks worker 1 has answered in the project
@@ -35,7 +36,7 @@ def _seed(conn) -> str:
 
 
 def _plan(conn, postgres: bool, name: str, params: dict) -> str:
-    sql = scheduling._DIALECTS[postgres].sql(_SQL[name])
+    sql = worker_sql.DIALECTS[postgres].sql(SQL[name])
     cursor = conn.connection.driver_connection.cursor()
     cursor.execute(("EXPLAIN " if postgres else "EXPLAIN QUERY PLAN ") + sql, params)
     return "\n".join(str(row[-1]) for row in cursor.fetchall())
@@ -52,7 +53,7 @@ def test_the_held_lease_read_goes_straight_to_the_workers_leased_rows(database_u
         with engine.begin() as conn:
             if postgres:
                 conn.exec_driver_sql("ANALYZE assignments")  # what autovacuum does after such a load
-            when = scheduling._DIALECTS[postgres].when(NOW + timedelta(seconds=1))
+            when = worker_sql.DIALECTS[postgres].when(NOW + timedelta(seconds=1))
             name = "project_session_held" if postgres else "held_lease"
             params = {"pid": 1, "wid": 1, "th": worker_credential(0), "now": when}
             plan = _plan(conn, postgres, name, params)
@@ -61,7 +62,7 @@ def test_the_held_lease_read_goes_straight_to_the_workers_leased_rows(database_u
                 assert "status=?" in plan and "TEMP B-TREE" not in plan, plan
             # and the read finds the lease: what a worker who reloads the page resumes
             tx = WorkerTx(conn, orm=False)
-            lease = scheduling.lease_in(tx, 1, worker_credential(0), NOW + timedelta(seconds=1))
+            lease = leasing.lease_in(tx, LeaseRequest(1, worker_credential(0), NOW + timedelta(seconds=1)))
             assert lease is not None and lease.assignment_id == held and lease.task_id == HISTORY + 1
     finally:
         engine.dispose()

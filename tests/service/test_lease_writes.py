@@ -10,8 +10,9 @@ from support import assignments_indexes_down_and_up, insert_blank_tasks, insert_
 
 from app.db import make_engine
 from app.security import SUBMIT_TOKEN_PREFIX, new_assignment_id
-from app.services import scheduling
-from app.services.scheduling import WorkerTx
+from app.worker_core import leasing
+from app.worker_core.requests import LeaseRequest
+from app.worker_core.worker_sql import WorkerTx
 
 NOW = datetime(2026, 6, 1, tzinfo=timezone.utc)
 ID = re.compile(r"[0-9a-f]{32}")
@@ -55,7 +56,7 @@ def test_leases_get_ids_in_the_order_they_were_taken_and_prefixed_tokens(databas
         for i in range(30):
             with engine.begin() as conn:
                 at = NOW + timedelta(milliseconds=3 * i)
-                leases.append(scheduling.lease_in(WorkerTx(conn, orm=False), 1, worker_credential(i), at))
+                leases.append(leasing.lease_in(WorkerTx(conn, orm=False), LeaseRequest(1, worker_credential(i), at)))
         ids = [lease.assignment_id for lease in leases]
         assert all(ID.fullmatch(i) for i in ids) and ids == sorted(ids)
         assert all(lease.submit_token.startswith(SUBMIT_TOKEN_PREFIX) for lease in leases)

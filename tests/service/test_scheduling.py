@@ -14,7 +14,7 @@ from app.models import Answer, Assignment, Task
 
 def test_many_threads_lease_and_answer_k_per_task_and_no_worker_twice(service):
     """20 workers × 50 tasks, k = 3: every task gets exactly 3 answers from 3 different workers."""
-    from app.services import scheduling
+    from app.worker_core import answering, leasing
 
     pid = make_project(service, n_tasks=50, redundancy=3)
     make_session = service.app.state.sessionmaker
@@ -27,11 +27,11 @@ def test_many_threads_lease_and_answer_k_per_task_and_no_worker_twice(service):
         try:
             while True:
                 with make_session() as session:
-                    got = scheduling.lease_next(session, pid, credential, service.clock())
+                    got = leasing.lease_next(session, pid, credential, service.clock())
                 if got is None:
                     return done
                 with make_session() as session:
-                    scheduling.submit_answer(session, got.assignment_id, got.submit_token, {"closer": w % 2},
+                    answering.submit_answer(session, got.assignment_id, got.submit_token, {"closer": w % 2},
                                              f"c-{got.assignment_id}", 1000, service.clock(), 0.0, credential)
                 done += 1
         except BaseException as exc:  # surfaced below

@@ -13,13 +13,16 @@ millisecond, without waiting for it, and the batch grows meanwhile).
 On PostgreSQL every batch runs on a thread (a statement is a round trip), one per process and more
 on demand, which keeps its connection from batch to batch and wakes the event loop once per batch; a
 batch's answers are stored together and its leases placed together, in a few statements for the whole
-batch (`scheduling.answer_many`, `scheduling.lease_many`). Under `crowdset serve` that thread lives in a
-child process (`DatabaseProcess`), so that the batches and the event loop run side by side instead of
+batch (`answering.answer_many`, `leasing.lease_many`). Under `crowdset serve` that thread lives in a
+child process (`db_process.DatabaseProcess`), so that the batches and the event loop run side by side instead of
 taking turns on one GIL.
 
 Why: per request, a transaction of its own cost a commit (on PostgreSQL an fsync), a thread hop there
 and back, and, on SQLite, a turn on the write lock; under 64 annotators those, not the SQL, set the
 rate. A batch pays each once. Nothing is answered before its batch is committed.
+
+What runs: a typed worker request (`submit(request)`: app/worker_core/requests.py) or any function of
+the transaction (`call(operation, *args)`). The group commit knows the requests' types, never their fields.
 
 Failure rules: a ServiceError (404, 403, 409, 422) is an answer, and what its operation wrote before
 raising is kept (a blocked worker's first visit, an expired lease marked expired). Any other error
@@ -29,22 +32,21 @@ cannot lose the others' work; alone, the failing one rolls back and its error re
 from __future__ import annotations
 
 import asyncio
-import multiprocessing
-import pickle
-import signal
 import threading
 import time
 from collections import deque
 from contextlib import contextmanager
-from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from sqlalchemy import Engine
 
 from app.db import WAIT_FOR_WRITE_LOCK, WalCheckpointer, WriteLockBusy, is_sqlite
-from app.services import scheduling
-from app.services.errors import Conflict, ServiceError, Unavailable
-from app.services.scheduling import RetryLater, WorkerTx
+from app.services.errors import Conflict, ServiceError
+from app.worker_core import answering, leasing, sessions
+from app.worker_core.calls import Call, deliver_to_loops, resolve
+from app.worker_core.db_process import DatabaseProcess
+from app.worker_core.requests import AnswerRequest, LeaseRequest, SessionRequest, SubmitResult, WorkerRequest
+from app.worker_core.worker_sql import MIN_BATCH, RetryLater, WorkerTx
 
 # One on PostgreSQL too: a batch's answers and leases are a few statements for all of them (answer_many,
 # lease_many), and a second thread's batches competed for the same rows and the one GIL: 4 threads gave
@@ -52,23 +54,24 @@ from app.services.scheduling import RetryLater, WorkerTx
 POSTGRES_THREADS = 1
 LOCK_POLL_SECONDS = 0.001  # how soon the loop tries a busy SQLite write lock again
 MAX_RETRIES = 200  # RetryLater rounds of one lease, a few ms apart (about 2 s in all)
+_RETRY = object()
+_DONE, _BUSY, _THREAD = object(), object(), object()
 
 
-@dataclass(eq=False)
-class _Call:
-    operation: Callable[..., Any]
-    args: tuple
-    loop: asyncio.AbstractEventLoop | None  # None in the database process: its results go back by pipe
-    future: asyncio.Future | None
-    key: int = 0  # which call a database process's result is for
-    retries: int = 0
-    outcome: Any = None
-    failed: bool = False
-    not_before: float = field(default=0.0)
+def operation_of(request: WorkerRequest) -> Callable[[WorkerTx, Any], Any]:
+    """The core's operation for a typed request (looked up at each call, so a test may replace it)."""
+    if isinstance(request, LeaseRequest):
+        return leasing.lease_in
+    if isinstance(request, AnswerRequest):
+        return answering.answer_request
+    if isinstance(request, SessionRequest):
+        return sessions.open_session_in
+    raise TypeError(f"not a worker request: {request!r}")
 
 
 class WorkerDispatcher:
-    """`await dispatcher.call(operation, *args)` runs `operation(tx, *args)` in a shared transaction.
+    """`await dispatcher.submit(request)` runs a typed worker request's operation, and
+    `await dispatcher.call(operation, *args)` runs `operation(tx, *args)`, in a shared transaction.
 
     On SQLite (`on_loop`) it runs on the event loop when it can, on a connection the dispatcher keeps.
     Threads start on demand, up to `threads` (one by default: SQLite has one writer at a time, and a
@@ -78,8 +81,13 @@ class WorkerDispatcher:
 
     def __init__(self, engine: Engine, *, max_batch: int = 64, threads: int | None = None,
                  idle_seconds: float = 5.0, on_loop: bool | None = None, lock_poll_limit: float = 1.0,
-                 process: bool = False):
+                 process: bool = False, child_setup: Callable[[], None] | None = None,
+                 deliver: Callable[[list[Call]], None] | None = None):
+        """`child_setup`: run first in the database process (it registers the after-answer hooks there);
+        `deliver`: where finished calls go (the database process's pipe), else to their event loops."""
         self._engine = engine
+        self._child_setup = child_setup
+        self._deliver_to = deliver or deliver_to_loops
         # PostgreSQL: the batches run in a child process (`DatabaseProcess`), not on this process's threads.
         self._process_mode = process and not is_sqlite(engine)
         self._process: DatabaseProcess | None = None
@@ -87,13 +95,13 @@ class WorkerDispatcher:
         self._busy_since: float | None = None
         # SQLite only: a PostgreSQL statement is a round trip, which the event loop must not wait for.
         self._on_loop = is_sqlite(engine) if on_loop is None else on_loop and is_sqlite(engine)
-        self._loop_queue: deque[_Call] = deque()
+        self._loop_queue: deque[Call] = deque()
         self._drain_scheduled = False
         self._loop_conn = None  # the connection the loop's batches use, opened on first use
         self._max_batch = max_batch
         self._max_threads = threads or (1 if is_sqlite(engine) else POSTGRES_THREADS)
         self._idle_seconds = idle_seconds
-        self._queue: deque[_Call] = deque()
+        self._queue: deque[Call] = deque()
         self._wake = threading.Condition()
         self._threads: set[threading.Thread] = set()
         self._idle = 0  # threads waiting for work
@@ -105,9 +113,17 @@ class WorkerDispatcher:
         self.loop_batches = 0  # of `batches`, those run on the event loop
         self.handed_off = 0  # loop batches that went to a thread instead
 
+    async def submit(self, request: WorkerRequest) -> Any:
+        """The outcome of a lease, an answer or a first contact, run in a batch."""
+        loop = asyncio.get_running_loop()
+        return await self._queue_call(Call(None, (), loop, loop.create_future(), request=request), loop)
+
     async def call(self, operation: Callable[..., Any], *args) -> Any:
         loop = asyncio.get_running_loop()
-        item = _Call(operation, args, loop, loop.create_future())
+        return await self._queue_call(Call(operation, args, loop, loop.create_future()), loop)
+
+    async def _queue_call(self, item: Call, loop: asyncio.AbstractEventLoop) -> Any:
+        assert item.future is not None
         if self._process_mode:
             self._database_process().submit(item, loop)
         elif self._on_loop:
@@ -119,7 +135,7 @@ class WorkerDispatcher:
             self._enqueue([item])
         return await item.future
 
-    def _enqueue(self, items: list[_Call]) -> None:
+    def _enqueue(self, items: list[Call]) -> None:
         with self._wake:
             self._queue.extend(items)
             self._dispatch()
@@ -145,7 +161,8 @@ class WorkerDispatcher:
             if self._process is not None:
                 self._process.close()
             self._process = DatabaseProcess(self._engine.url.render_as_string(hide_password=False),
-                                            max_batch=self._max_batch, threads=self._max_threads)
+                                            max_batch=self._max_batch, threads=self._max_threads,
+                                            dispatcher_class=type(self), setup=self._child_setup)
         return self._process
 
     @property
@@ -187,7 +204,7 @@ class WorkerDispatcher:
         if ran is _DONE:
             self.loop_batches += 1
             retry = [item for item in batch if item.outcome is _RETRY]
-            _resolve([item for item in batch if item.outcome is not _RETRY])
+            resolve([item for item in batch if item.outcome is not _RETRY])
             if retry:
                 self._enqueue(retry)  # a thread runs them again once their `not_before` has passed
         else:  # needs a thread: an operation wants the ORM, something failed, or the lock stays busy
@@ -200,7 +217,7 @@ class WorkerDispatcher:
             self._drain_scheduled = True
             loop.call_soon(self._drain_on_loop)
 
-    def _run_on_loop(self, batch: list[_Call]):
+    def _run_on_loop(self, batch: list[Call]):
         """_DONE when the batch ran and committed; else nothing of it was stored, and _BUSY means the write
         lock was taken, _THREAD that it must run on a thread (which also applies the failure rules)."""
         conn = None
@@ -281,7 +298,7 @@ class WorkerDispatcher:
             if kept and kept[0] is not None:
                 kept[0].close()
 
-    def _run_batch(self, batch: list[_Call], kept: list | None = None) -> None:
+    def _run_batch(self, batch: list[Call], kept: list | None = None) -> None:
         """`kept`: a one-item list holding the connection to run on (None: take one from the pool), where the
         connection stays for the next batch; after a failure it is closed and the slot emptied, so the next
         batch takes a fresh (pinged) one from the pool."""
@@ -294,7 +311,7 @@ class WorkerDispatcher:
                 with conn.begin():
                     tx = WorkerTx(conn)
                     try:
-                        if tx.postgres and len(batch) >= scheduling.MIN_BATCH:
+                        if tx.postgres and len(batch) >= MIN_BATCH:
                             self._run_postgres_batch(tx, batch)
                         else:
                             for item in batch:
@@ -340,47 +357,53 @@ class WorkerDispatcher:
             raw.execute("PRAGMA wal_autocheckpoint=1000")  # SQLite's default, for the pool's other users
         self._checkpointer.request()
 
-    def _run_postgres_batch(self, tx: WorkerTx, batch: list[_Call]) -> None:
-        """PostgreSQL: the batch's answers stored at once (`scheduling.answer_many`: two statements for all of
+    def _run_postgres_batch(self, tx: WorkerTx, batch: list[Call]) -> None:
+        """PostgreSQL: the batch's answers stored at once (`answering.answer_many`: two statements for all of
         them instead of two an answer), then its other work one at a time as before, then all its leases at
-        once (`scheduling.lease_many`: a few statements for the whole batch instead of three a lease). What
+        once (`leasing.lease_many`: a few statements for the whole batch instead of three a lease). What
         either leaves alone runs one at a time, as without them, after them. Any order of a batch's calls is
         one their callers could have seen, since they were all in flight together."""
-        answering = [item for item in batch if item.operation in _ANSWERING]
-        stored = dict(zip(map(id, answering), scheduling.answer_many(
-            tx, [scheduling.AnswerRequest(*item.args) for item in answering])))
-        leasing: list[tuple[_Call, scheduling.LeaseRequest, scheduling.SubmitResult | None]] = []
+        answers = [(item, item.request) for item in batch if isinstance(item.request, AnswerRequest)]
+        stored = dict(zip((id(item) for item, _ in answers),
+                          answering.answer_many(tx, [request for _, request in answers])))
+        leases: list[tuple[Call, LeaseRequest, SubmitResult | None]] = []
         for item in batch:
-            if item.operation is scheduling.lease_in and len(item.args) == 3:
-                leasing.append((item, scheduling.LeaseRequest(*item.args), None))
+            request = item.request
+            if isinstance(request, LeaseRequest) and request.rng is None:
+                leases.append((item, request, None))
                 continue
-            if item.operation not in _ANSWERING:
+            if not isinstance(request, AnswerRequest):
                 self._run_one(tx, item)
                 continue
             answered = stored[id(item)]
-            if answered is scheduling.ANSWER_ALONE:
-                self._run_one(tx, item, scheduling.answer_and_advance)
+            if answered is answering.ANSWER_ALONE:
+                self._run_one(tx, item, answering.answer_and_advance)
             else:  # stored: the rest of `answer_and_advance`
-                self._run_one(tx, item,
-                              lambda tx, *args, answered=answered: scheduling.after_stored(tx, answered, args[5]))
-            if item.operation is scheduling.answer_and_lease_next and not item.failed and item.outcome is not _RETRY:
+                self._run_one(tx, item, lambda tx, _, answered=answered: answering.after_answer(tx, answered))
+            if request.lease_next and not item.failed and item.outcome is not _RETRY:
                 result = item.outcome
-                leasing.append((item, scheduling.next_request(result, item.args[5]), result))
-        placed = scheduling.lease_many(tx, [request for _, request, _ in leasing])
-        for (item, request, answered), lease in zip(leasing, placed):
+                leases.append((item, answering.next_request(result, request.now), result))
+        placed = leasing.lease_many(tx, [request for _, request, _ in leases])
+        for (item, request, answered), lease in zip(leases, placed):
             if answered is None:
-                if lease is scheduling.LEASE_ALONE:
+                if lease is leasing.LEASE_ALONE:
                     self._run_one(tx, item)
                 else:
                     item.outcome, item.failed = lease, False
             else:
-                following = (scheduling.lease_after_answer(tx, answered, request.now)
-                             if lease is scheduling.LEASE_ALONE else scheduling.next_lease(lease))
+                following = (answering.lease_after_answer(tx, answered, request.now)
+                             if lease is leasing.LEASE_ALONE else answering.next_lease(lease))
                 item.outcome, item.failed = (answered, following), False
 
-    def _run_one(self, tx: WorkerTx, item: _Call, operation: Callable[..., Any] | None = None) -> None:
+    def _run_one(self, tx: WorkerTx, item: Call, operation: Callable[..., Any] | None = None) -> None:
+        """`operation` (default: the call's own) on the call's request or arguments, its outcome kept."""
         try:
-            item.outcome, item.failed = (operation or item.operation)(tx, *item.args), False
+            if item.request is not None:
+                outcome = (operation or operation_of(item.request))(tx, item.request)
+            else:
+                assert item.operation is not None
+                outcome = item.operation(tx, *item.args)
+            item.outcome, item.failed = outcome, False
         except ServiceError as exc:
             item.outcome, item.failed = exc, True
         except RetryLater:
@@ -394,204 +417,7 @@ class WorkerDispatcher:
             item.outcome, item.failed = exc, True
             raise  # rolls the transaction back (a shared one is then run again one per transaction)
 
-    def _deliver(self, items: list[_Call]) -> None:
-        _deliver_to_loops(items)
+    def _deliver(self, items: list[Call]) -> None:
+        self._deliver_to(items)
 
 
-class DatabaseProcess:
-    """A child process that runs the worker routes' batches (PostgreSQL), so that neither the database
-    client's CPU nor its waits hold this process's GIL: on one process a batch's every round trip made the
-    database thread wait for the event loop to give the GIL back (up to the 5 ms switch interval each), so
-    the loop and the batch ran in turn instead of side by side (docs/performance.md, "PostgreSQL: the
-    batches in a database process").
-
-    Calls queued in a turn of the event loop go to the child as one message; the child runs them with a
-    `WorkerDispatcher` of its own (same batches, failure rules and retries) and sends each batch's results
-    back, which a reader thread here hands to the waiting requests. If the child dies, its pending calls
-    fail with 503 and the next call starts a new one."""
-
-    def __init__(self, database_url: str, *, max_batch: int, threads: int):
-        context = multiprocessing.get_context("spawn")  # not fork: this process has threads
-        self._pipe, child_end = context.Pipe(duplex=True)
-        self._child = context.Process(target=_database_process_main, name="crowdset-db", daemon=True,
-                                      args=(child_end, database_url, max_batch, threads))
-        self._child.start()
-        child_end.close()
-        self._lock = threading.Lock()  # guards the two below and the pipe's sending side
-        self._pending: dict[int, _Call] = {}
-        self._outbox: list[tuple] = []
-        self._next_key = 0
-        self._flush_scheduled = False
-        self.alive = True
-        self._reader = threading.Thread(target=self._read, name="crowdset-db-results", daemon=True)
-        self._reader.start()
-
-    def submit(self, item: _Call, loop: asyncio.AbstractEventLoop) -> None:
-        with self._lock:
-            if not self.alive:
-                _fail([item])
-                return
-            self._next_key += 1
-            item.key = self._next_key
-            self._pending[item.key] = item
-            self._outbox.append((item.key, item.operation, item.args))
-            if self._flush_scheduled:
-                return
-            self._flush_scheduled = True
-        loop.call_soon(self._flush)
-
-    def _flush(self) -> None:
-        """What this turn of the loop queued, as one message."""
-        with self._lock:
-            calls, self._outbox, self._flush_scheduled = self._outbox, [], False
-            if not calls:
-                return
-            try:
-                message = pickle.dumps(calls, pickle.HIGHEST_PROTOCOL)
-            except Exception:  # an argument that does not pickle: that call fails, the others go
-                message, calls = self._without_unpicklable(calls)
-            try:
-                self._pipe.send_bytes(message)
-            except (OSError, ValueError):  # the child is gone
-                self._stopped()
-
-    def _without_unpicklable(self, calls: list[tuple]) -> tuple[bytes, list[tuple]]:
-        """(the message of the calls that pickle, those calls); the others fail now (the caller holds `_lock`)."""
-        kept, failed = [], []
-        for call in calls:
-            try:
-                pickle.dumps(call, pickle.HIGHEST_PROTOCOL)
-                kept.append(call)
-            except Exception as exc:
-                item = self._pending.pop(call[0])
-                item.outcome, item.failed = TypeError(f"cannot send this call to the database process: {exc}"), True
-                failed.append(item)
-        _deliver_to_loops(failed)
-        return pickle.dumps(kept, pickle.HIGHEST_PROTOCOL), kept
-
-    def _read(self) -> None:
-        try:
-            while True:
-                results = pickle.loads(self._pipe.recv_bytes())
-                done = []
-                with self._lock:
-                    for key, failed, outcome in results:
-                        item = self._pending.pop(key, None)
-                        if item is not None:  # else failed already: the child was stopped and this came late
-                            item.outcome, item.failed = outcome, failed
-                            done.append(item)
-                _deliver_to_loops(done)
-        except (EOFError, OSError):
-            pass
-        with self._lock:
-            self._stopped()
-
-    def _stopped(self) -> None:
-        """The child is gone (the caller holds `_lock`): whatever it had not answered fails with 503."""
-        self.alive = False
-        left, self._pending = list(self._pending.values()), {}
-        _fail(left)
-
-    def close(self, timeout: float = 10.0) -> None:
-        """Let the child finish what it was sent, then stop it."""
-        with self._lock:
-            try:
-                if self._outbox:
-                    self._pipe.send_bytes(pickle.dumps(self._outbox, pickle.HIGHEST_PROTOCOL))
-                    self._outbox = []
-                self._pipe.send_bytes(b"")  # the end
-            except (OSError, ValueError):
-                pass
-        self._child.join(timeout)
-        if self._child.is_alive():
-            self._child.kill()
-            self._child.join()
-        self._reader.join(timeout)
-        self._pipe.close()
-
-
-class _ChildDispatcher(WorkerDispatcher):
-    """The database process's dispatcher: results go back through the pipe instead of to a loop."""
-
-    def __init__(self, engine: Engine, pipe, **kwargs):
-        super().__init__(engine, on_loop=False, **kwargs)
-        self._pipe, self._send_lock = pipe, threading.Lock()
-
-    def _deliver(self, items: list[_Call]) -> None:
-        message = _dump_results(items)
-        with self._send_lock:
-            try:
-                self._pipe.send_bytes(message)
-            except (OSError, ValueError):
-                pass  # the serving process is gone: nobody waits for these (what they wrote is committed)
-
-
-def _dump_results(items: list[_Call]) -> bytes:
-    results = [(item.key, item.failed, item.outcome) for item in items]
-    try:
-        return pickle.dumps(results, pickle.HIGHEST_PROTOCOL)
-    except Exception:  # something that does not pickle (a driver's error): its text, as a failure (a 500)
-        return pickle.dumps([(key, failed, outcome) if _pickles(outcome) else (key, True, RuntimeError(repr(outcome)))
-                             for key, failed, outcome in results], pickle.HIGHEST_PROTOCOL)
-
-
-def _pickles(value: Any) -> bool:
-    try:
-        pickle.dumps(value, pickle.HIGHEST_PROTOCOL)
-        return True
-    except Exception:
-        return False
-
-
-def _database_process_main(pipe, database_url: str, max_batch: int, threads: int) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent says when to stop
-    from app.db import make_engine
-
-    engine = make_engine(database_url)
-    dispatcher = _ChildDispatcher(engine, pipe, max_batch=max_batch, threads=threads)
-    try:
-        while True:
-            try:
-                message = pipe.recv_bytes()
-            except (EOFError, OSError):
-                break  # the parent is gone
-            if not message:
-                break
-            dispatcher._enqueue([_Call(operation, args, None, None, key=key)
-                                 for key, operation, args in pickle.loads(message)])
-    finally:
-        dispatcher.close()
-        engine.dispose()
-        pipe.close()
-
-
-def _fail(items: list[_Call]) -> None:
-    for item in items:
-        item.outcome, item.failed = Unavailable("the database process stopped: try again"), True
-    _deliver_to_loops(items)
-
-
-def _deliver_to_loops(items: list[_Call]) -> None:
-    by_loop: dict[asyncio.AbstractEventLoop, list[_Call]] = {}
-    for item in items:
-        by_loop.setdefault(item.loop, []).append(item)
-    for loop, calls in by_loop.items():
-        try:
-            loop.call_soon_threadsafe(_resolve, calls)
-        except RuntimeError:
-            pass  # that loop has closed: nobody is waiting any more
-
-
-_RETRY = object()
-_DONE, _BUSY, _THREAD = object(), object(), object()
-_ANSWERING = (scheduling.answer_and_advance, scheduling.answer_and_lease_next)  # what `answer_many` takes
-
-
-def _resolve(calls: list[_Call]) -> None:
-    for item in calls:
-        if item.future.done():
-            continue  # the request was cancelled (client went away); its work is committed anyway
-        if item.failed:
-            item.future.set_exception(item.outcome)
-        else:
-            item.future.set_result(item.outcome)
