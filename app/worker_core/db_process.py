@@ -9,6 +9,7 @@ import signal
 import threading
 from typing import Callable
 
+from app.db import make_engine
 from app.worker_core.calls import Call, deliver_to_loops, dump_results, fail_unavailable
 
 
@@ -145,8 +146,6 @@ class _PipeDelivery:
 def _database_process_main(pipe, database_url: str, max_batch: int, threads: int, dispatcher_class: type,
                            setup: Callable[[], None] | None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent says when to stop
-    from app.db import make_engine
-
     if setup is not None:
         setup()
     engine = make_engine(database_url)

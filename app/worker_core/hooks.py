@@ -18,18 +18,17 @@ if it had no such rule.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Callable
+from typing import Callable
 
 from sqlalchemy.orm import Session
 
-if TYPE_CHECKING:  # for the annotations only
-    from app.worker_core.requests import SubmitResult
-    from app.worker_core.worker_sql import WorkerTx
+from app.worker_core.requests import SubmitResult
+from app.worker_core.worker_sql import WorkerTx
 
 CompletionRule = Callable[[Session, int, int, int, int], tuple[str, int]]  # (session, project, task, count,
 #                                                                            required) -> (status, required)
 GoldCheck = Callable[[Session, int, int], None]  # (session, project, worker)
-AfterAnswer = Callable[["WorkerTx", "SubmitResult"], None]
+AfterAnswer = Callable[[WorkerTx, SubmitResult], None]
 
 
 @dataclass
