@@ -6,10 +6,13 @@ look one up by name without importing anything of the web layer.
 from __future__ import annotations
 
 import math
+from collections import Counter
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from annotation_tasks.review import canonical, canonical_key, empty_scene, json_summary
 
 
 class AnswerInvalid(ValueError):
@@ -86,14 +89,18 @@ def first_duplicate(values: Iterable[Any]) -> Any | None:
     return None
 
 
+def _no_confidence(result: dict) -> float | None:
+    return None
+
+
 @dataclass(frozen=True)
 class TaskKind:
-    """One annotation task kind.
+    """One annotation task kind: everything the service knows about it, in one place.
 
     `check_answer(payload, answer)` raises `AnswerInvalid` when the answer does not fit the
     payload; both arguments are already parsed by `payload_model` / `answer_model`.
-    `answer_type` tells consolidation how to merge: "binary", "categorical", "set", "multilabel",
-    "angle", "ranking", "keypoints".
+    `answer_type` tells consolidation which methods apply: "binary", "categorical", "set",
+    "multilabel", "angle", "ranking", "keypoints".
     """
 
     name: str
@@ -109,8 +116,35 @@ class TaskKind:
     #: dataset (plain records in, plain payload dicts out); None when a kind has none.
     generate_tasks: Callable[..., list[dict]] | None = None
     #: `answers_agree(answer, gold) -> bool` for gold checks where exact equality is too strict
-    #: (angles, clicks); None compares the answers as sets/values.
+    #: (angles, clicks); None compares the answers as sets/values (`agrees`).
     answers_agree: Callable[[dict, dict], bool] | None = None
+    #: What one stored answer votes, as consolidation, gold and the console's statistics read it: the
+    #: label of a yes/no kind, the list of ids of a set, multi-label or ranking kind, an angle. None
+    #: where the vote is the whole answer (keypoints), which nothing reads as one value.
+    vote: Callable[[dict], Any] | None = None
+    #: The release format a project of this kind exports (`exports/<format>.py`; "votes" fits every kind).
+    export_format: str | None = None
+    #: One line for the console: `summarize_answer(answer, payload)`, `summarize_result(record, payload)`
+    #: (the record with its correction applied).
+    summarize_answer: Callable[[dict, dict | None], str] = json_summary
+    summarize_result: Callable[[dict, dict | None], str] = json_summary
+    #: `result_confidence(record) -> [0, 1] | None` when the method's record has no `confidence` of its own.
+    result_confidence: Callable[[dict], float | None] = _no_confidence
+    #: `review_scene(scene, payload, answers, record)` draws the payload, the counted answers and the
+    #: (corrected) record into `scene` (annotation_tasks/review.py); None shows the image alone.
+    review_scene: Callable[[dict, dict, list[dict], dict], None] | None = None
+    #: `agreement_units(task ids, votes, payloads) -> (units, values, level)` for Fleiss' kappa and
+    #: Krippendorff's alpha (level "nominal" or "interval"); None when the kind has no such units.
+    agreement_units: Callable[[list, list, dict], tuple[list, list, str]] | None = None
+    agreement_note: str = ""
+    #: Whether `agreement_units` needs the tasks' payloads (`{task id: payload}`; else `{}` is passed).
+    agreement_reads_payloads: bool = False
+    #: `vote_spread(votes of one task) -> degrees`, for circular votes, whose agreement is their spread.
+    vote_spread: Callable[[list], float] | None = None
+    #: The console's plots for every project of the kind (app/services/quality.py `PLOTS`).
+    plots: tuple[str, ...] = ()
+    #: An example correction (the fields of a record an author may replace), shown on the task page.
+    override_hint: str = '{"label": 1}'
 
     def parse_payload(self, data: Any) -> BaseModel:
         return self.payload_model.model_validate(data)
@@ -122,6 +156,60 @@ class TaskKind:
         answer = self.answer_model.model_validate(data)
         self.check_answer(payload, answer)
         return answer
+
+    @property
+    def single_label(self) -> bool:
+        """Whether the yes/no label methods apply: `vote` is 0 or 1."""
+        return self.answer_type == "binary"
+
+    @property
+    def votes_are_lists(self) -> bool:
+        """Whether `vote` is a list of ids (kept as a ragged column, not a Python list a vote)."""
+        return self.answer_type in ("set", "multilabel", "ranking")
+
+    @property
+    def votes_are_sets(self) -> bool:
+        """Whether `vote` is a set of ids, each a yes/no vote on that item (k-of-n rules apply)."""
+        return self.answer_type in ("set", "multilabel")
+
+    def agrees(self, answer: dict, gold: dict) -> bool:
+        """Whether a worker's answer matches the gold answer of its task."""
+        if self.answers_agree is not None:
+            return bool(self.answers_agree(answer, gold))
+        return canonical(answer) == canonical(gold)
+
+    def disagreement(self, answers: list[dict]) -> float:
+        """Share of a task's answers that differ from its most common answer (0 = unanimous); for
+        circular votes, their spread over 90 degrees."""
+        if len(answers) < 2:
+            return 0.0
+        if self.vote_spread is not None and self.vote is not None:
+            return min(1.0, self.vote_spread([self.vote(a) for a in answers]) / 90.0)
+        keys = Counter(canonical_key(a) for a in answers)
+        return 1.0 - keys.most_common(1)[0][1] / len(answers)
+
+    def answer_summary(self, answer: dict | None, payload: dict | None = None) -> str:
+        return "–" if not answer else self.summarize_answer(answer, payload)
+
+    def result_summary(self, record: dict | None, payload: dict | None = None) -> str:
+        if not record:
+            return "–"
+        return self.summarize_result({**record, **record.get("override", {})}, payload)
+
+    def confidence(self, record: dict | None) -> float | None:
+        """One number in [0, 1] for "how sure is the consolidated result", whatever the method."""
+        if not record:
+            return None
+        if record.get("confidence") is not None:
+            return float(record["confidence"])
+        return self.result_confidence(record)
+
+    def scene(self, payload: dict, answers: list[dict], record: dict | None) -> dict[str, Any]:
+        """Shapes to draw over the task's image: the payload as shown, the votes, the consolidated result."""
+        scene = empty_scene(payload)
+        if self.review_scene is not None:
+            self.review_scene(scene, payload, answers, {**(record or {}), **((record or {}).get("override") or {})})
+        return scene
 
 
 ImageUrl = str | Callable[[Mapping[str, Any]], str]

@@ -24,6 +24,7 @@ from annotation_tasks.base import (
     TaskKind,
     first_duplicate,
 )
+from annotation_tasks.review import BLUE, GREEN, draw_region, vote_shares_confidence
 
 INSTRUCTIONS = (
     "Select every action the person in blue is doing (with the object in green, when there is "
@@ -133,6 +134,57 @@ def external_id(payload: Mapping[str, Any]) -> str:
     return f"{image}_{payload['subject']['ann_id']}_{obj['ann_id'] if obj else -1}"
 
 
+def action_vote(answer: dict) -> list:
+    """The visual actions a worker chose (their adverbs are read by the agreement method itself)."""
+    return answer.get("visual_actions", [])
+
+
+def _action_names(ids) -> list[str]:
+    names = vvn.actions_by_id()
+    return [names[a].name if a in names else str(a) for a in ids]
+
+
+def summarize_answer(answer: dict, payload: dict | None) -> str:
+    return ", ".join(_action_names(action_vote(answer))) or "no action"
+
+
+def summarize_result(record: dict, payload: dict | None) -> str:
+    n = record.get("n_votes") or 0
+    kept = [int(a) for a, c in (record.get("action_votes") or {}).items() if n and c * 2 > n]
+    return ", ".join(_action_names(kept)) or "no majority action"
+
+
+def result_confidence(record: dict) -> float | None:
+    return vote_shares_confidence(record.get("action_votes"), record.get("n_votes"))
+
+
+def review_scene(scene: dict, payload: dict, answers: list[dict], record: dict) -> None:
+    """The subject in blue and the object (if any) in green."""
+    subject = payload.get("subject")
+    if subject:
+        draw_region(scene, subject, stroke=BLUE, fill=BLUE, opacity=0.45, width=3)
+        scene["legend"].append({"colour": BLUE, "text": f"subject {subject.get('ann_id')}"})
+    obj = payload.get("object")
+    if obj:
+        draw_region(scene, obj, stroke=GREEN, fill=GREEN, opacity=0.3, width=2)
+        scene["legend"].append({"colour": GREEN, "text": f"object: {obj.get('category', obj.get('ann_id'))}"})
+
+
+def agreement_units(tasks: list, votes: list, payloads: dict) -> tuple[list, list, str]:
+    """Units: (task, action chosen by anyone); values: chosen or not."""
+    offered: dict[Any, set] = {}
+    for task, actions in zip(tasks, votes):
+        offered.setdefault(task, set()).update(actions)
+    units: list = []
+    values: list = []
+    for task, actions in zip(tasks, votes):
+        chosen = set(actions)
+        for action in sorted(offered[task]):
+            units.append((task, action))
+            values.append(int(action in chosen))
+    return units, values, "nominal"
+
+
 KIND = TaskKind(
     name="coco_a_actions",
     title="What is this person doing?",
@@ -144,4 +196,14 @@ KIND = TaskKind(
     answer_type="multilabel",
     instructions=INSTRUCTIONS,
     generate_tasks=generate_tasks,
+    vote=action_vote,
+    export_format="cocoa",
+    summarize_answer=summarize_answer,
+    summarize_result=summarize_result,
+    result_confidence=result_confidence,
+    review_scene=review_scene,
+    agreement_units=agreement_units,
+    agreement_note="units: (task, action chosen by anyone); values: chosen or not",
+    plots=("kofn", "actions"),
+    override_hint='{"action_votes": {"18": 3}}',
 )

@@ -17,6 +17,7 @@ from annotation_tasks.base import (
     first_duplicate,
     image_payload,
 )
+from annotation_tasks.review import BLUE, GREEN, WHITE, YELLOW, draw_region, vote_shares_confidence
 
 INSTRUCTIONS = (
     "Please click on all the objects (or other people) that the highlighted person is interacting "
@@ -117,6 +118,60 @@ def external_id(payload: Mapping[str, Any]) -> str:
     return f"{payload['image'].get('coco_image_id', payload['image']['url'])}_{payload['subject']['ann_id']}"
 
 
+def interaction_vote(answer: dict) -> list:
+    """The candidates a worker chose (an occluded subject chose none)."""
+    return answer.get("interactions", [])
+
+
+def summarize_answer(answer: dict, payload: dict | None) -> str:
+    if answer.get("occluded"):
+        return "occluded"
+    return "objects " + ", ".join(map(str, answer["interactions"])) if answer.get("interactions") else "none"
+
+
+def summarize_result(record: dict, payload: dict | None) -> str:
+    if record.get("occluded"):
+        return "occluded"
+    objects = record.get("object_ids", [])
+    return ("objects " + ", ".join(map(str, objects))) if objects else "no interaction"
+
+
+def result_confidence(record: dict) -> float | None:
+    return vote_shares_confidence(record.get("votes"), record.get("n_votes"))
+
+
+def review_scene(scene: dict, payload: dict, answers: list[dict], record: dict) -> None:
+    """The subject in blue; each candidate filled by its share of clicks, green when kept."""
+    scale, n = scene["scale"], len(answers)
+    subject = payload.get("subject")
+    if subject:
+        draw_region(scene, subject, stroke=BLUE, fill=BLUE, opacity=0.45, width=3)
+        scene["legend"].append({"colour": BLUE, "text": f"subject {subject.get('ann_id')}"})
+    kept = set(record.get("object_ids", []))
+    for cand in payload.get("candidates", []):
+        clicks = sum(1 for a in answers if cand["ann_id"] in interaction_vote(a))
+        colour = GREEN if cand["ann_id"] in kept else WHITE
+        draw_region(scene, cand, stroke=colour, fill=GREEN if clicks else "none",
+                    opacity=0.12 + 0.5 * clicks / max(n, 1) if clicks else 0, width=3 if colour == GREEN else 1.5)
+        x, y = cand["bbox"][0], cand["bbox"][1]
+        scene["texts"].append({"x": x + 3 * scale, "y": y + 14 * scale, "size": 15 * scale, "fill": YELLOW,
+                               "text": f"{cand.get('category', '')} {clicks}/{n}"})
+    scene["legend"].append({"colour": GREEN, "text": "kept by the consolidation (fill: share of clicks)"})
+    scene["legend"].append({"colour": WHITE, "text": "candidate not kept"})
+
+
+def agreement_units(tasks: list, votes: list, payloads: dict) -> tuple[list, list, str]:
+    """Each candidate of a task is a yes/no question every worker of that task answered."""
+    units: list = []
+    values: list = []
+    for task, interactions in zip(tasks, votes):
+        chosen = set(interactions)
+        for cand in payloads.get(task, {}).get("candidates", []):
+            units.append((task, cand["ann_id"]))
+            values.append(int(cand["ann_id"] in chosen))
+    return units, values, "nominal"
+
+
 KIND = TaskKind(
     name="coco_a_interactions",
     title="Who or what is this person interacting with?",
@@ -128,4 +183,15 @@ KIND = TaskKind(
     answer_type="set",
     instructions=INSTRUCTIONS,
     generate_tasks=generate_tasks,
+    vote=interaction_vote,
+    export_format="cocoa",
+    summarize_answer=summarize_answer,
+    summarize_result=summarize_result,
+    result_confidence=result_confidence,
+    review_scene=review_scene,
+    agreement_units=agreement_units,
+    agreement_note="units: (task, candidate); values: clicked or not",
+    agreement_reads_payloads=True,
+    plots=("kofn",),
+    override_hint='{"object_ids": [12, 34], "occluded": false}',
 )

@@ -14,6 +14,7 @@ from typing import Any
 from pydantic import Field, field_validator, model_validator
 
 from annotation_tasks.base import AnswerInvalid, Image, PayloadModel, StrictModel, TaskKind
+from annotation_tasks.review import BLUE, GREEN, WHITE, draw_region, json_summary
 
 COCO_KEYPOINT_NAMES: tuple[str, ...] = (
     "nose", "left_eye", "right_eye", "left_ear", "right_ear", "left_shoulder", "right_shoulder",
@@ -134,6 +135,48 @@ def check_answer(payload: KeypointsPayload, answer: KeypointsAnswer) -> None:
             raise AnswerInvalid(f"{names[i]} at ({x:g}, {y:g}) is outside the {width}x{height} image", field)
 
 
+def summarize_answer(answer: dict, payload: dict | None) -> str:
+    points = answer.get("keypoints") or []
+    return f"{sum(1 for p in points if len(p) == 3 and p[2] > 0)} of {len(points)} parts placed"
+
+
+def summarize_result(record: dict, payload: dict | None) -> str:
+    if "keypoints" not in record:
+        return json_summary(record)
+    placed = summarize_answer(record, payload)
+    return placed + ("" if record.get("max_risk") is None else f", worst part's risk {record['max_risk']:.2f}")
+
+
+def result_confidence(record: dict) -> float | None:
+    """1 − the risk of the least sure part (a per-part `risk` list is no one number)."""
+    if record.get("max_risk") is not None:
+        return max(0.0, 1.0 - float(record["max_risk"]))
+    risk = record.get("risk")
+    if isinstance(risk, list) and risk:
+        return max(0.0, 1.0 - max(float(r) for r in risk))
+    return None
+
+
+def review_scene(scene: dict, payload: dict, answers: list[dict], record: dict) -> None:
+    """The person's box, every worker's clicks (small, white) and the consolidated parts (green)."""
+    scale = scene["scale"]
+    if payload.get("bbox"):
+        draw_region(scene, {"bbox": payload["bbox"]}, stroke=BLUE, fill="none", opacity=0, width=2)
+    for a in answers:
+        for x, y, v in a.get("keypoints") or []:
+            if v > 0:
+                scene["circles"].append({"x": x, "y": y, "r": 2.5 * scale, "stroke": WHITE, "fill": "none",
+                                         "width": 1 * scale})
+    for x, y, v in record.get("keypoints") or []:
+        if v > 0:
+            scene["circles"].append({"x": x, "y": y, "r": 4 * scale, "stroke": GREEN, "fill": GREEN,
+                                     "width": 1 * scale})
+    if answers:
+        scene["legend"].append({"colour": WHITE, "text": "a worker's click"})
+    if record.get("keypoints"):
+        scene["legend"].append({"colour": GREEN, "text": "consolidated part"})
+
+
 KIND = TaskKind(
     name="keypoints",
     title="Click the body parts of this person",
@@ -144,6 +187,12 @@ KIND = TaskKind(
     default_method="part_clicks",
     answer_type="keypoints",
     instructions=INSTRUCTIONS,
+    export_format="coco_keypoints",
+    summarize_answer=summarize_answer,
+    summarize_result=summarize_result,
+    result_confidence=result_confidence,
+    review_scene=review_scene,
+    override_hint='{"keypoints": [[120.0, 80.0, 2], [0, 0, 0]]}',
 )
 
 

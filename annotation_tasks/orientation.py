@@ -20,6 +20,7 @@ from annotation_tasks.base import (
     image_payload,
     labelled_indexes,
 )
+from annotation_tasks.review import BLUE, draw_region, json_summary
 
 INSTRUCTIONS = (
     "Turn the dial until the little figure faces the same way as the person's torso: 0 is facing "
@@ -93,6 +94,52 @@ def answers_agree(answer: dict, gold: dict) -> bool:
     return min(diff, 360.0 - diff) <= GOLD_TOLERANCE_DEG
 
 
+def angle_vote(answer: dict) -> float:
+    return float(answer["angle_deg"])
+
+
+def vote_spread(angles: list) -> float:
+    """Circular standard deviation (degrees) of one task's angles."""
+    from consolidation import circular_std
+
+    return circular_std([float(a) for a in angles])
+
+
+def summarize_answer(answer: dict, payload: dict | None) -> str:
+    return f"{angle_vote(answer):.0f}°" if "angle_deg" in answer else json_summary(answer)
+
+
+def summarize_result(record: dict, payload: dict | None) -> str:
+    if record.get("angle_avg") is None:
+        return json_summary(record)
+    return f"{record['angle_avg']:.0f}° ± {record.get('angle_dev', 0):.0f}°"
+
+
+def result_confidence(record: dict) -> float | None:
+    return None if record.get("angle_dev") is None else max(0.0, 1.0 - float(record["angle_dev"]) / 90.0)
+
+
+def _ray(angle: float, length: float) -> tuple[float, float]:
+    # 0 = facing the camera (down on the dial, towards the viewer), 90 = facing the image's right.
+    rad = math.radians(angle)
+    return 100 + length * math.sin(rad), 100 + length * math.cos(rad)
+
+
+def review_scene(scene: dict, payload: dict, answers: list[dict], record: dict) -> None:
+    """The person's box, and a dial with every worker's angle and the consolidated mean."""
+    if payload.get("bbox"):
+        draw_region(scene, {"bbox": payload["bbox"]}, stroke=BLUE, fill="none", opacity=0, width=2)
+    dial: dict[str, Any] = {"rays": [], "mean": None}
+    for a in answers:
+        if "angle_deg" in a:
+            x, y = _ray(angle_vote(a), 80)
+            dial["rays"].append({"x": x, "y": y, "text": f"{angle_vote(a):.0f}°"})
+    if record.get("angle_avg") is not None:
+        x, y = _ray(float(record["angle_avg"]), 88)
+        dial["mean"] = {"x": x, "y": y, "text": f"{record['angle_avg']:.0f}°"}
+    scene["dial"] = dial
+
+
 KIND = TaskKind(
     name="orientation",
     title="Which way is this person facing?",
@@ -105,4 +152,14 @@ KIND = TaskKind(
     instructions=INSTRUCTIONS,
     generate_tasks=generate_tasks,
     answers_agree=answers_agree,
+    vote=angle_vote,
+    export_format="co_lsp",
+    summarize_answer=summarize_answer,
+    summarize_result=summarize_result,
+    result_confidence=result_confidence,
+    review_scene=review_scene,
+    vote_spread=vote_spread,
+    agreement_note="angles are circular: agreement is the spread of each task's angles (below)",
+    plots=("spread",),
+    override_hint='{"angle_avg": 90.0}',
 )

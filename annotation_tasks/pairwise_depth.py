@@ -7,6 +7,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from annotation_tasks.base import AnswerInvalid, Image, PayloadModel, StrictModel, TaskKind
+from annotation_tasks.review import GREEN, PINK, json_summary
 
 INSTRUCTIONS = (
     "Imagine you are holding the camera. Select which body part in the target image is closer "
@@ -43,6 +44,57 @@ def check_answer(payload: PairwiseDepthPayload, answer: PairwiseDepthAnswer) -> 
         raise AnswerInvalid("closer must be 0 or 1", "closer")
 
 
+def binary_label(answer: dict) -> int:
+    """The vote as consolidation sees it: 1 when the second keypoint of the pair is closer."""
+    return int(answer["closer"])
+
+
+def _part_name(payload: dict | None, which: int) -> str:
+    names = (payload or {}).get("keypoint_names") or []
+    pair = (payload or {}).get("pair") or [0, 1]
+    if which in (0, 1) and len(pair) == 2 and len(names) > max(pair):
+        return names[pair[which]].replace("_", " ")
+    return f"part {which + 1}"
+
+
+def summarize_answer(answer: dict, payload: dict | None) -> str:
+    return f"{_part_name(payload, binary_label(answer))} closer" if "closer" in answer else json_summary(answer)
+
+
+def summarize_result(record: dict, payload: dict | None) -> str:
+    if record.get("label") is None:
+        return json_summary(record)
+    return f"{_part_name(payload, int(record['label']))} closer"
+
+
+def result_confidence(record: dict) -> float | None:
+    return None if record.get("risk") is None else 1.0 - float(record["risk"])
+
+
+def review_scene(scene: dict, payload: dict, answers: list[dict], record: dict) -> None:
+    """The pair's two parts, each ringed in its colour (thicker: the consolidated one) with its votes."""
+    points = payload.get("keypoints", [])
+    names = payload.get("keypoint_names", [])
+    pair = payload.get("pair", [0, 1])
+    scale, n = scene["scale"], len(answers)
+    votes = [sum(1 for a in answers if binary_label(a) == i) for i in (0, 1)]
+    for i, colour in zip((0, 1), (GREEN, PINK)):
+        x, y = points[pair[i]]
+        chosen = record.get("label") == i
+        scene["circles"].append({"x": x, "y": y, "r": 11 * scale, "stroke": colour, "fill": "none",
+                                 "width": (5 if chosen else 3) * scale})
+        scene["texts"].append({"x": x + 12 * scale, "y": y + 4 * scale, "size": 16 * scale, "fill": colour,
+                               "text": f"{votes[i]}/{n}"})
+        label = names[pair[i]].replace("_", " ") if len(names) > pair[i] else f"part {i + 1}"
+        scene["legend"].append({"colour": colour, "text": f"{label}: {votes[i]} of {n} votes"
+                                + (" — consolidated" if chosen else "")})
+
+
+def agreement_units(tasks: list, votes: list, payloads: dict) -> tuple[list, list, str]:
+    """Units: the tasks; values: the part chosen as closer."""
+    return list(tasks), [int(v) for v in votes], "nominal"
+
+
 KIND = TaskKind(
     name="pairwise_depth",
     title="Which body part is closer to the camera?",
@@ -53,12 +105,17 @@ KIND = TaskKind(
     default_method="online",
     answer_type="binary",
     instructions=INSTRUCTIONS,
+    vote=binary_label,
+    export_format="lsp_relative",
+    summarize_answer=summarize_answer,
+    summarize_result=summarize_result,
+    result_confidence=result_confidence,
+    review_scene=review_scene,
+    agreement_units=agreement_units,
+    agreement_note="units: tasks; values: the part chosen as closer",
+    plots=("votes", "risk", "skills"),
+    override_hint='{"label": 1}',
 )
-
-
-def binary_label(answer: dict) -> int:
-    """The vote as consolidation sees it: 1 when the second keypoint of the pair is closer."""
-    return int(answer["closer"])
 
 
 def generate_tasks(

@@ -15,6 +15,7 @@ from annotation_tasks.base import (
     first_duplicate,
     resolve_url,
 )
+from annotation_tasks.review import json_summary, media_href
 
 INSTRUCTIONS = (
     "These portraits show the same person photographed from different distances. Drag them into "
@@ -94,6 +95,48 @@ def generate_tasks(
     return payloads
 
 
+def order_vote(answer: dict) -> list:
+    return answer.get("order", [])
+
+
+def summarize_answer(answer: dict, payload: dict | None) -> str:
+    return " < ".join(map(str, order_vote(answer)))
+
+
+def summarize_result(record: dict, payload: dict | None) -> str:
+    if not record.get("consensus_order"):
+        return json_summary(record)
+    return " < ".join(map(str, record["consensus_order"]))
+
+
+def result_confidence(record: dict) -> float | None:
+    agreement = record.get("position_agreement")
+    return float(sum(agreement) / len(agreement)) if agreement else None
+
+
+def review_scene(scene: dict, payload: dict, answers: list[dict], record: dict) -> None:
+    """The portraits in the consolidated order (or as shown), each with its position's agreement."""
+    order = record.get("consensus_order") or [p["portrait_id"] for p in payload.get("portraits", [])]
+    by_id = {str(p["portrait_id"]): p for p in payload.get("portraits", [])}
+    agreement = record.get("position_agreement") or []
+    for i, pid in enumerate(order):
+        p = by_id.get(str(pid), {})
+        scene["portraits"].append({"id": pid, "href": media_href(p.get("url")), "position": i + 1,
+                                   "agreement": agreement[i] if i < len(agreement) else None})
+    scene["href"] = None
+
+
+def agreement_units(tasks: list, votes: list, payloads: dict) -> tuple[list, list, str]:
+    """Units: (task, portrait); values: its position in the order (interval)."""
+    units: list = []
+    values: list = []
+    for task, order in zip(tasks, votes):
+        for position, item in enumerate(order):
+            units.append((task, item))
+            values.append(position)
+    return units, values, "interval"
+
+
 KIND = TaskKind(
     name="portrait_reorder",
     title="Sort these portraits from nearest to farthest",
@@ -105,4 +148,13 @@ KIND = TaskKind(
     answer_type="ranking",
     instructions=INSTRUCTIONS,
     generate_tasks=generate_tasks,
+    vote=order_vote,
+    export_format="cmdp",
+    summarize_answer=summarize_answer,
+    summarize_result=summarize_result,
+    result_confidence=result_confidence,
+    review_scene=review_scene,
+    agreement_units=agreement_units,
+    agreement_note="units: (task, portrait); values: position in the order (interval)",
+    override_hint='{"consensus_order": ["p1", "p2"]}',
 )

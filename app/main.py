@@ -122,6 +122,7 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
     # The worker routes first: routes are matched in order, and they carry nearly all of the traffic.
     for module in (assignments, health, projects, consolidations, builds, jobs, media, annotate, console):
         app.include_router(module.router)
+    app.include_router(console.front_door)  # `/` and `/console` lead to `/admin`
     app.mount("/static", StaticFiles(directory=str(STATIC_DIR)), name="static")
 
     app.add_middleware(assignments.WorkerFastPath)  # inside the body limit and the security headers

@@ -27,6 +27,7 @@ from app.schemas import SessionIn, SessionOut
 from app.security import hash_token, normalise_worker_id, participant_code
 from app.services import errors
 from app.services.scheduling import _WRONG_MODE, IDENTITY_SOURCES, open_session
+from app.statuses import fills_a_slot
 from app.templating import templates
 
 router = APIRouter()
@@ -227,11 +228,7 @@ def annotate_page(project_id: int, request: Request, session: ReadSessionDep) ->
                             "This project uses a task kind that this server cannot show.") from None
         lease = None
         if visitor.preview:
-            payload = _sample_payload(session, project_id)
-            lease = None if payload is None else {
-                "assignment_id": None, "submit_token": None, "expires_at": None,
-                "task": {"id": None, "kind": project.kind, "payload": payload},
-            }
+            lease = _preview_lease(project, _sample_payload(session, project_id))
         else:
             if _MODE_OF_SOURCE[visitor.source] != project.identity:
                 raise PageError(403, "Wrong link",
@@ -240,7 +237,27 @@ def annotate_page(project_id: int, request: Request, session: ReadSessionDep) ->
                 raise PageError(403, "No tasks for you", "Your account cannot take tasks in this project.")
     except PageError as error:
         return _message(request, error)
+    return _render(request, project, kind, visitor, lease)
 
+
+def _preview_lease(project: Project, payload: dict | None) -> dict | None:
+    """A stand-in lease of a task shown read-only: no assignment, no token, nothing leased."""
+    return None if payload is None else {
+        "assignment_id": None, "submit_token": None, "expires_at": None,
+        "task": {"id": None, "kind": project.kind, "payload": payload},
+    }
+
+
+def preview_page(request: Request, project: Project, payload: dict | None, banner: str) -> HTMLResponse:
+    """The task page as a worker sees it, showing `payload` read-only (the console's preview): it leases
+    nothing and cannot submit."""
+    kind = annotation_tasks.get_kind(project.kind)
+    return _render(request, project, kind, Visitor(source="local", external_id=None, preview=True),
+                   _preview_lease(project, payload), preview_banner=banner)
+
+
+def _render(request: Request, project: Project, kind: annotation_tasks.TaskKind, visitor: Visitor, lease: dict | None,
+            preview_banner: str | None = None) -> HTMLResponse:
     mturk = None
     if visitor.source == "mturk" and not visitor.preview:
         mturk = {
@@ -266,6 +283,7 @@ def annotate_page(project_id: int, request: Request, session: ReadSessionDep) ->
                                  else project.instructions),
         "project_name": project.name,
         "preview": visitor.preview,
+        "preview_banner": preview_banner,
         "page_data": page_data,
         **_kind_context(kind.name),
     }
@@ -333,7 +351,7 @@ def done_page(project_id: int, request: Request, session: ReadSessionDep) -> HTM
     submitted = 0 if held is None else session.scalar(
         select(func.count()).select_from(Assignment).where(
             Assignment.project_id == project_id, Assignment.worker_id == held.worker_id,
-            Assignment.status.in_(("submitted", "approved"))))
+            fills_a_slot(Assignment.status)))
     min_tasks = max(1, int(config.get("min_tasks", 1) or 1))
     earned = submitted >= min_tasks
     mturk = project.identity == "mturk"

@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session
 from app.deps import AdminDep, ReadSessionDep
 from app.models import Export, Job
 from app.services.errors import NotFound
+from app.statuses import JobStatus
 
 router = APIRouter(prefix="/api/v1", tags=["admin: jobs"])
 
@@ -35,7 +36,7 @@ class JobOut(BaseModel):
 
 def job_out(session: Session, job: Job) -> JobOut:
     progress = job.progress
-    if job.kind == "export" and job.status != "done":  # the export row carries the writer's progress
+    if job.kind == "export" and job.status != JobStatus.DONE:  # the export row carries the writer's progress
         export = session.get(Export, job.payload.get("export_id"))
         progress = export.progress if export is not None else progress
     return JobOut(id=job.id, kind=job.kind, status=job.status, payload=job.payload, attempts=job.attempts,

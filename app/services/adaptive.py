@@ -18,8 +18,10 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 import consolidation as cons
+from annotation_tasks import get_kind
 from app.models import Answer, Assignment, Project, Task, Worker
-from app.services.consolidate import LABEL_OF, counted_votes
+from app.services.consolidate import counted_votes, label_column
+from app.statuses import counts_as_vote
 
 # project id -> (votes seen, last answer id seen, fitted model, worker code of each worker name)
 _cache: dict[int, tuple[int, int, cons.OnlineBinary, dict[str, int]]] = {}
@@ -43,7 +45,7 @@ def _model(session: Session, project: Project) -> tuple[cons.OnlineBinary, dict[
     model = cons.OnlineBinary(min_risk=policy.get("min_risk", 0.02), min_votes=policy.get("min_votes", 2),
                               max_votes=policy.get("max_votes", 5))
     last_id = session.scalar(select(func.max(Answer.id)).where(Answer.project_id == project.id)) or 0
-    votes = counted_votes(session, project.id, {"label": LABEL_OF[project.kind]})
+    votes = counted_votes(session, project.id, {"label": label_column(project.kind)})
     if len(votes):
         model.fit(votes.task_ids, votes.worker_codes, votes["label"])
     code_of = {name: code for code, name in enumerate(votes.worker_names)}
@@ -55,7 +57,7 @@ def _model(session: Session, project: Project) -> tuple[cons.OnlineBinary, dict[
 def task_risk(session: Session, project: Project, task: Task) -> tuple[float, float, int]:
     """(P(label = 1), risk, votes) of one task under the project's current crowd model."""
     rows = _counted_task_answers(session, task)
-    extract = LABEL_OF[project.kind]
+    extract = label_column(project.kind)
     model, code_of = _model(session, project)
     # A worker the fit has not seen keeps their name: no code, so the model's pooled prior.
     prob, risk = model.task_posterior([code_of.get(w, w) for w, _ in rows], [extract(a) for _, a in rows])
@@ -68,8 +70,7 @@ def _counted_task_answers(session: Session, task: Task) -> list[tuple[str, dict]
         select(Worker.source, Worker.external_id, Answer.answer)
         .join(Worker, Worker.id == Answer.worker_id)
         .join(Assignment, Assignment.id == Answer.assignment_id)
-        .where(Answer.task_id == task.id, Assignment.status.in_(("submitted", "approved")),
-               Worker.blocked.is_(False))
+        .where(Answer.task_id == task.id, counts_as_vote(Assignment.status, Worker.blocked))
         .order_by(Answer.id)
     ).all()
     return [(f"{s}:{e}", a) for s, e, a in rows]
@@ -98,7 +99,7 @@ def needs_more_votes(session: Session, project: Project, task: Task) -> bool:
         if n >= int(policy.get("max_votes", 5)):
             return False
         return not (n >= int(policy.get("min_votes", 2)) and max(risk) <= float(policy.get("min_risk", 0.02)))
-    if project.kind not in LABEL_OF:
+    if not get_kind(project.kind).single_label:
         return False
     _, risk, n = task_risk(session, project, task)
     max_votes = int(policy.get("max_votes", 5))

@@ -21,16 +21,24 @@ from sqlalchemy.orm import Session
 import exports
 import exports._io
 import exports.manifest
+from annotation_tasks import KINDS, get_kind
 from app.db import keyset_batches, read_only_bind
 from app.models import Answer, Build, Consolidation, Export, Project, Task
 from app.services import answer_rows, consolidate, projects
 from app.services import results as results_store
 from app.services.errors import Conflict, Invalid, NotFound, ServiceError
+from app.statuses import RunStatus
 from consolidation import kendall_tau, position_accuracy
 
-FORMAT_OF_KIND = {"coco_a_actions": "cocoa", "coco_a_interactions": "cocoa", "pairwise_depth": "lsp_relative",
-                  "orientation": "co_lsp", "portrait_reorder": "cmdp", "keypoints": "coco_keypoints"}
-FORMATS = set(FORMAT_OF_KIND.values()) | {"votes"}
+#: Every format an export can write: each kind's release format (`TaskKind.export_format`), and the raw
+#: votes, which fit every kind.
+FORMATS = {kind.export_format for kind in KINDS.values() if kind.export_format} | {"votes"}
+
+
+def formats_for(kind_name: str) -> list[str]:
+    """The formats a project of the kind can export, its release format first."""
+    own = get_kind(kind_name).export_format
+    return [own, "votes"] if own else ["votes"]
 
 
 TASK_BATCH = 2_000  # task rows per query
@@ -462,11 +470,11 @@ def start(session: Session, project: Project, fmt: str | None, consolidation_id:
     (still running, failed) cannot be exported: 409, instead of an export of nothing."""
     from app import jobs
 
-    fmt = fmt or FORMAT_OF_KIND.get(project.kind)
+    fmt = fmt or get_kind(project.kind).export_format
     if fmt not in FORMATS:
         raise Invalid([{"loc": ["body", "format"], "msg": f"unknown format {fmt!r}; choose one of {sorted(FORMATS)}",
                         "type": "value_error"}])
-    if fmt != "votes" and FORMAT_OF_KIND.get(project.kind) != fmt:
+    if fmt not in formats_for(project.kind):
         raise Invalid([{"loc": ["body", "format"], "msg": f"format {fmt!r} does not fit a {project.kind} project",
                         "type": "value_error"}])
     if consolidation_id is not None:
@@ -474,7 +482,7 @@ def start(session: Session, project: Project, fmt: str | None, consolidation_id:
     version = (session.scalar(select(func.max(Export.version)).where(Export.project_id == project.id,
                                                                       Export.format == fmt)) or 0) + 1
     export = Export(project_id=project.id, build_id=project.build_id, consolidation_id=consolidation_id, format=fmt,
-                    version=version, status="pending", progress=0.0, manifest={}, created_at=now)
+                    version=version, status=RunStatus.PENDING, progress=0.0, manifest={}, created_at=now)
     session.add(export)
     session.flush()
     jobs.enqueue(session, "export", job_key(export.id), {"export_id": export.id}, delay=job_delay)
@@ -483,7 +491,7 @@ def start(session: Session, project: Project, fmt: str | None, consolidation_id:
 
 
 def _require_done(run: Consolidation) -> Consolidation:
-    if run.status != "done":
+    if run.status != RunStatus.DONE:
         reason = f": {run.error}" if run.error else ""
         raise Conflict(f"consolidation {run.id} is {run.status}{reason}; only a done consolidation can be "
                        "exported (wait for it, or run a new one)")
@@ -539,14 +547,14 @@ def execute(make_session, export_id: int, exports_root: Path) -> None:
 
     with make_session() as session:
         export = session.get(Export, export_id)
-        if export is None or export.status in ("done", "failed"):
+        if export is None or export.status in (RunStatus.DONE, RunStatus.FAILED):
             session.commit()
             return
         project = session.get(Project, export.project_id)
         if export.consolidation_id is not None:
             _require_done(session.get(Consolidation, export.consolidation_id))
         root = claim_root(session, exports_root)
-        export.status, export.error, export.progress = "running", None, 0.0
+        export.status, export.error, export.progress = RunStatus.RUNNING, None, 0.0
         session.commit()
         out = export_dir(root, export)
         partial = out.with_name(out.name + ".partial")
@@ -574,7 +582,7 @@ def execute(make_session, export_id: int, exports_root: Path) -> None:
         export.path = str(out)
         export.manifest = manifest
         export.archive_bytes, export.archive_sha256 = size, digest
-        export.status = "done"
+        export.status = RunStatus.DONE
         export.progress = 1.0
         if project.build_id:
             build = session.get(Build, project.build_id)
@@ -597,15 +605,15 @@ def run_now(make_session, export_id: int, exports_root: Path) -> None:
 def mark_failed(session: Session, export_id: int, reason: str) -> None:
     """The export's final failure, in its job's transaction: nothing of it stays on disk to be served."""
     export = session.get(Export, export_id)
-    if export is None or export.status == "done":
+    if export is None or export.status == RunStatus.DONE:
         return
-    export.status, export.error = "failed", reason
+    export.status, export.error = RunStatus.FAILED, reason
 
 
 def mark_retrying(session: Session, export_id: int, reason: str) -> None:
     export = session.get(Export, export_id)
-    if export is not None and export.status != "done":
-        export.status, export.error = "pending", reason
+    if export is not None and export.status != RunStatus.DONE:
+        export.status, export.error = RunStatus.PENDING, reason
 
 
 def _fsync_tree(directory: Path) -> None:
@@ -681,7 +689,7 @@ class Gone(ServiceError):
 def zip_file(export: Export) -> Path:
     """The zip to send, checked: every file of the manifest still there and the zip whole (its size and
     digest as written). Files gone: 410 with what is missing, never an empty or partial zip."""
-    if export.status != "done" or not export.path:
+    if export.status != RunStatus.DONE or not export.path:
         raise Conflict(f"export {export.id} is {export.status}; the file is there once it is done")
     directory = Path(export.path)
     missing = [name for name in (*export.manifest.get("files", {}), exports.manifest.MANIFEST)

@@ -4,8 +4,9 @@ from __future__ import annotations
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from annotation_tasks import get_kind
 from app.models import Answer, Assignment, GoldAnswer, Project, Worker
-from app.services.projects import answers_agree
+from app.statuses import counts_as_vote
 
 DEFAULT_MIN_GOLD_ANSWERS = 3
 
@@ -16,7 +17,8 @@ def worker_gold_record(session: Session, project: Project, worker_id: int) -> tu
         select(Answer.answer, GoldAnswer.answer).join(GoldAnswer, GoldAnswer.task_id == Answer.task_id)
         .where(Answer.project_id == project.id, Answer.worker_id == worker_id)
     ).all()
-    return len(rows), sum(answers_agree(project.kind, given, gold) for given, gold in rows)
+    kind = get_kind(project.kind)
+    return len(rows), sum(kind.agrees(given, gold) for given, gold in rows)
 
 
 def enforce_gold_threshold(session: Session, project: Project, worker: Worker) -> bool:
@@ -47,21 +49,18 @@ def kofn_against_gold(session: Session, project: Project) -> list[dict]:
         select(Answer.task_id, Answer.answer).join(Assignment, Assignment.id == Answer.assignment_id)
         .join(Worker, Worker.id == Answer.worker_id)
         .where(Answer.project_id == project.id, Answer.task_id.in_(list(gold)),
-               Assignment.status.in_(("submitted", "approved")), Worker.blocked.is_(False))
+               counts_as_vote(Assignment.status, Worker.blocked))
     ).all()
     if not rows:
         return []
     tasks = [t for t, _ in rows]
-    if project.kind == "coco_a_interactions":
-        return cons.set_kofn_precision_recall(tasks, [a.get("interactions", []) for _, a in rows],
-                                              {t: g.get("interactions", []) for t, g in gold.items()})
-    if project.kind == "coco_a_actions":
-        return cons.set_kofn_precision_recall(tasks, [a.get("visual_actions", []) for _, a in rows],
-                                              {t: g.get("visual_actions", []) for t, g in gold.items()})
-    from app.services.consolidate import LABEL_OF
-
-    if project.kind in LABEL_OF:
-        label = LABEL_OF[project.kind]
-        return cons.kofn_precision_recall(tasks, [label(a) for _, a in rows],
-                                          {t: bool(label(g)) for t, g in gold.items()})
+    kind = get_kind(project.kind)
+    vote = kind.vote
+    if vote is None:
+        return []
+    votes = [vote(a) for _, a in rows]
+    if kind.votes_are_sets:  # each item a worker chose is a yes/no vote on that item
+        return cons.set_kofn_precision_recall(tasks, votes, {t: vote(g) for t, g in gold.items()})
+    if kind.single_label:
+        return cons.kofn_precision_recall(tasks, votes, {t: bool(vote(g)) for t, g in gold.items()})
     return []

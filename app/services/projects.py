@@ -15,6 +15,7 @@ from app.db import keyset_batches
 from app.models import Answer, Assignment, GoldAnswer, Project, Task, Worker
 from app.services.errors import Conflict, Invalid, NotFound
 from app.services.scheduling import validate_answer
+from app.statuses import AssignmentStatus, TaskStatus, fills_a_slot
 
 
 def create_project(session: Session, *, name: str, kind: str, redundancy: int, lease_seconds: int,
@@ -148,13 +149,13 @@ def list_tasks(session: Session, project: Project, status: str | None, limit: in
 
 def progress(session: Session, project: Project, now: datetime) -> dict[str, int]:
     tasks_total, tasks_complete = session.execute(
-        select(func.count(), func.coalesce(func.sum(case((Task.status == "complete", 1), else_=0)), 0))
+        select(func.count(), func.coalesce(func.sum(case((Task.status == TaskStatus.COMPLETE, 1), else_=0)), 0))
         .where(Task.project_id == project.id)
     ).one()
     answers = session.scalar(select(func.count()).select_from(Answer).join(Assignment).where(
-        Answer.project_id == project.id, Assignment.status.in_(("submitted", "approved"))))
+        Answer.project_id == project.id, fills_a_slot(Assignment.status)))
     leases = session.scalar(select(func.count()).select_from(Assignment).where(
-        Assignment.project_id == project.id, Assignment.status == "leased", Assignment.expires_at > now))
+        Assignment.project_id == project.id, Assignment.status == AssignmentStatus.LEASED, Assignment.expires_at > now))
     workers = session.scalar(select(func.count(func.distinct(Answer.worker_id))).where(
         Answer.project_id == project.id))
     return {"tasks_total": int(tasks_total), "tasks_complete": int(tasks_complete),
@@ -185,23 +186,7 @@ def iter_answer_records(session: Session, project_id: int, batch: int = 1000) ->
 
 
 def answers_agree(kind_name: str, answer: dict, gold: dict) -> bool:
-    kind = get_kind(kind_name)
-    compare = getattr(kind, "answers_agree", None)
-    if compare is not None:
-        return bool(compare(answer, gold))
-    return _canonical(answer) == _canonical(gold)
-
-
-def _canonical(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _canonical(v) for k, v in sorted(value.items())}
-    if isinstance(value, list):
-        items = [_canonical(v) for v in value]
-        try:
-            return sorted(items)
-        except TypeError:
-            return items
-    return value
+    return get_kind(kind_name).agrees(answer, gold)
 
 
 def worker_stats(session: Session, project: Project) -> list[dict[str, Any]]:
@@ -224,7 +209,7 @@ def worker_stats(session: Session, project: Project) -> list[dict[str, Any]]:
             "skill": (worker.skill or {}).get(str(project.id)),
         })
         s["answers"] += 1
-        s["rejected"] += status == "rejected"
+        s["rejected"] += status == AssignmentStatus.REJECTED
         seconds = active_ms / 1000 if active_ms is not None else (submitted - started).total_seconds()
         times.setdefault(worker.id, []).append(seconds)
         if gold is not None:

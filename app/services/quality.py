@@ -22,11 +22,13 @@ from sqlalchemy import func, select  # noqa: E402
 from sqlalchemy.orm import Session  # noqa: E402
 
 import consolidation as cons  # noqa: E402
-from annotation_tasks import get_kind  # noqa: E402
+from annotation_tasks import TaskKind, get_kind  # noqa: E402
 from app.models import Answer, Assignment, Consolidation, GoldAnswer, Project, Task  # noqa: E402
+from app.services import consolidate  # noqa: E402
 from app.services import projects as project_svc  # noqa: E402
 from app.services import results as results_store  # noqa: E402
-from app.services.consolidate import ListValued, Votes, counted_votes  # noqa: E402
+from app.services.consolidate import Votes, counted_votes, vote_column  # noqa: E402
+from app.statuses import TaskStatus, fills_a_slot  # noqa: E402
 
 PACE_WINDOW = timedelta(hours=1)
 LOW_CONFIDENCE = 0.8
@@ -42,12 +44,13 @@ def project_pace(session: Session, project: Project, now: datetime) -> dict[str,
     stats = project_svc.progress(session, project, now)
     remaining = session.scalar(
         select(func.coalesce(func.sum(Task.required_answers - Task.answers_count), 0))
-        .where(Task.project_id == project.id, Task.status == "open", Task.answers_count < Task.required_answers)
+        .where(Task.project_id == project.id, Task.status == TaskStatus.OPEN,
+               Task.answers_count < Task.required_answers)
     ) or 0
-    counted = (Assignment.status.in_(("submitted", "approved")))
     recent = session.scalar(
         select(func.count()).select_from(Answer).join(Assignment, Assignment.id == Answer.assignment_id)
-        .where(Answer.project_id == project.id, counted, Answer.submitted_at > now - PACE_WINDOW)) or 0
+        .where(Answer.project_id == project.id, fills_a_slot(Assignment.status),
+               Answer.submitted_at > now - PACE_WINDOW)) or 0
     rate = recent / PACE_WINDOW.total_seconds()
     if rate == 0 and stats["answers_submitted"]:
         first = session.scalar(select(func.min(Answer.submitted_at)).where(Answer.project_id == project.id))
@@ -86,9 +89,7 @@ def redundancy_policy(project: Project) -> str:
 # ---------------------------------------------------------------- votes and agreement
 
 def latest_consolidation(session: Session, project_id: int) -> Consolidation | None:
-    return session.scalars(select(Consolidation).where(Consolidation.project_id == project_id,
-                                                       Consolidation.status == "done")
-                           .order_by(Consolidation.id.desc()).limit(1)).first()
+    return consolidate.latest(session, project_id)
 
 
 def gold_answers(session: Session, project_id: int) -> dict[int, dict]:
@@ -97,22 +98,10 @@ def gold_answers(session: Session, project_id: int) -> dict[int, dict]:
     return {int(t): a for t, a in rows}
 
 
-# What the statistics and plots read of each answer, by answer type (the rest is never kept).
-# List-valued fields are `Ragged` columns: they read as tuples.
-QUALITY_FIELDS: dict[str, Callable[[dict], Any]] = {
-    "binary": lambda a: a.get("closer", a.get("label", 0)),
-    "set": ListValued(lambda a: a.get("interactions", [])),
-    "multilabel": ListValued(lambda a: a.get("visual_actions", [])),
-    "ranking": ListValued(lambda a: a.get("order", [])),
-    "angle": lambda a: a.get("angle_deg"),
-}
-
-
 def votes_for(session: Session, project: Project) -> Votes:
-    """The project's counted votes with the one field of each answer that the console reads
-    (`Votes["value"]`, by answer type: `QUALITY_FIELDS`)."""
-    field = QUALITY_FIELDS.get(get_kind(project.kind).answer_type)
-    return counted_votes(session, project.id, {"value": field} if field else {})
+    """The project's counted votes with what each answer votes (`Votes["value"]`, the kind's
+    `TaskKind.vote`; list votes read as tuples): the one field the console reads of an answer."""
+    return counted_votes(session, project.id, vote_column(project.kind))
 
 
 def _values(votes: Votes) -> list:
@@ -120,66 +109,25 @@ def _values(votes: Votes) -> list:
     return value.tolist() if isinstance(value, np.ndarray) else value
 
 
-def _answer_units(kind: str, votes: Votes, payloads: dict[int, dict]) -> tuple[list, list, str]:
-    """(units, values, level) for agreement: one nominal or interval value per vote and unit."""
-    units: list = []
-    values: list = []
-    answer_type = get_kind(kind).answer_type
-    tasks, answers = votes.task_ids.tolist(), _values(votes)
-    if answer_type == "binary":
-        for task, label in zip(tasks, answers):
-            units.append(task)
-            values.append(int(label))
-        return units, values, "nominal"
-    if answer_type == "set":
-        # Each candidate of a task is a yes/no question every worker of that task answered.
-        for task, interactions in zip(tasks, answers):
-            chosen = set(interactions)
-            for cand in payloads.get(task, {}).get("candidates", []):
-                units.append((task, cand["ann_id"]))
-                values.append(int(cand["ann_id"] in chosen))
-        return units, values, "nominal"
-    if answer_type == "multilabel":
-        offered: dict[int, set] = {}
-        for task, actions in zip(tasks, answers):
-            offered.setdefault(task, set()).update(actions)
-        for task, actions in zip(tasks, answers):
-            chosen = set(actions)
-            for action in sorted(offered[task]):
-                units.append((task, action))
-                values.append(int(action in chosen))
-        return units, values, "nominal"
-    if answer_type == "ranking":
-        for task, order in zip(tasks, answers):
-            for position, item in enumerate(order):
-                units.append((task, item))
-                values.append(position)
-        return units, values, "interval"
-    return units, values, ""
-
-
 def agreement(session: Session, project: Project, votes: Votes | None = None) -> dict[str, Any]:
-    """Fleiss' kappa and Krippendorff's alpha of the counted votes, with what the units are."""
+    """Fleiss' kappa and Krippendorff's alpha of the counted votes, with what the units are (the kind's
+    `agreement_units`); for circular votes, the median spread of the tasks' angles instead."""
     votes = votes if votes is not None else votes_for(session, project)
+    kind = get_kind(project.kind)
     out: dict[str, Any] = {"n_votes": len(votes), "n_tasks": len(np.unique(votes.task_ids)),
-                           "fleiss_kappa": None, "krippendorff_alpha": None, "level": None, "note": ""}
-    answer_type = get_kind(project.kind).answer_type
-    if answer_type == "angle":
-        spreads = angle_spreads(votes)
-        out["note"] = "angles are circular: agreement is the spread of each task's angles (below)"
+                           "fleiss_kappa": None, "krippendorff_alpha": None, "level": None, "note": kind.agreement_note}
+    if kind.vote_spread is not None:
+        spreads = angle_spreads(votes, kind)
         if spreads:
             out["median_angle_spread"] = float(sorted(spreads)[len(spreads) // 2])
         return out
+    if kind.agreement_units is None:
+        out["level"] = ""
+        return out
     payloads = {t.id: t.payload for t in session.scalars(select(Task).where(Task.project_id == project.id))} \
-        if answer_type == "set" else {}
-    units, values, level = _answer_units(project.kind, votes, payloads)
+        if kind.agreement_reads_payloads else {}
+    units, values, level = kind.agreement_units(votes.task_ids.tolist(), _values(votes), payloads)
     out["level"] = level
-    out["note"] = {
-        "binary": "units: tasks; values: the part chosen as closer",
-        "set": "units: (task, candidate); values: clicked or not",
-        "multilabel": "units: (task, action chosen by anyone); values: chosen or not",
-        "ranking": "units: (task, portrait); values: position in the order (interval)",
-    }.get(answer_type, "")
     if not units:
         return out
     for name, compute in (("fleiss_kappa", lambda: cons.fleiss_kappa(units, values) if level == "nominal" else None),
@@ -192,53 +140,28 @@ def agreement(session: Session, project: Project, votes: Votes | None = None) ->
     return out
 
 
-def angle_spreads(votes: Votes) -> list[float]:
-    """Circular std (degrees) of each task's angles, tasks with two or more answers."""
+def angle_spreads(votes: Votes, kind: TaskKind | None = None) -> list[float]:
+    """The spread (`TaskKind.vote_spread`, degrees) of each task's votes, tasks with two or more."""
+    spread = (kind.vote_spread if kind is not None else None) or _circular_std
     by_task: dict[int, list[float]] = {}
     for task, angle in zip(votes.task_ids.tolist(), _values(votes)):
         if angle is not None:
             by_task.setdefault(task, []).append(float(angle))
-    return [cons.circular_std(a) for a in by_task.values() if len(a) >= 2]
+    return [spread(a) for a in by_task.values() if len(a) >= 2]
+
+
+def _circular_std(angles: list) -> float:
+    return cons.circular_std(angles)
 
 
 def disagreement(kind: str, answers: list[dict]) -> float:
     """Share of a task's answers that differ from its most common answer (0 = unanimous)."""
-    if len(answers) < 2:
-        return 0.0
-    if get_kind(kind).answer_type == "angle":
-        return min(1.0, cons.circular_std([float(a["angle_deg"]) for a in answers]) / 90.0)
-    keys = Counter(_canonical_key(a) for a in answers)
-    return 1.0 - keys.most_common(1)[0][1] / len(answers)
+    return get_kind(kind).disagreement(answers)
 
 
-def _canonical_key(value: Any) -> str:
-    import json
-
-    return json.dumps(project_svc._canonical(value), sort_keys=True)
-
-
-def result_confidence(result: dict | None) -> float | None:
+def result_confidence(result: dict | None, kind: str) -> float | None:
     """One number in [0, 1] for "how sure is the consolidated result", whatever the method."""
-    if not result:
-        return None
-    if result.get("confidence") is not None:
-        return float(result["confidence"])
-    if result.get("risk") is not None:
-        return 1.0 - float(result["risk"])
-    if result.get("position_agreement"):
-        pa = result["position_agreement"]
-        return float(sum(pa) / len(pa))
-    if result.get("angle_dev") is not None:
-        return max(0.0, 1.0 - float(result["angle_dev"]) / 90.0)
-    n = result.get("n_votes")
-    if result.get("votes") and n:
-        # k-of-n sets: how far each candidate's vote share is from a coin flip, averaged.
-        shares = [c / n for c in result["votes"].values()]
-        return float(sum(abs(2 * s - 1) for s in shares) / len(shares)) if shares else 1.0
-    if result.get("action_votes") and n:
-        shares = [c / n for c in result["action_votes"].values()]
-        return float(sum(abs(2 * s - 1) for s in shares) / len(shares)) if shares else 1.0
-    return None
+    return get_kind(kind).confidence(result)
 
 
 # ---------------------------------------------------------------- plots
@@ -250,24 +173,22 @@ class Plot:
     caption: str
 
 
+PLOTS = {plot.name: plot for plot in (
+    Plot("kofn", "k-of-n rule against gold",
+         "Precision and recall of keeping an item chosen by at least k workers, on gold tasks."),
+    Plot("votes", "Votes used per task", "Counted answers per task (the online model stops early)."),
+    Plot("risk", "Risk per task", "Risk of the consolidated label, from the last consolidation."),
+    Plot("skills", "Worker skill", "True-positive vs true-negative rate of each worker, from the last consolidation."),
+    Plot("spread", "Angle spread", "Circular standard deviation of each task's angles."),
+    Plot("actions", "Visual actions (heavy tail)",
+         "How often each visual action was chosen, most frequent first (log scale)."),
+)}
+
+
 def available_plots(project: Project) -> list[Plot]:
-    answer_type = get_kind(project.kind).answer_type
-    plots: list[Plot] = []
-    if answer_type in ("set", "multilabel"):
-        plots.append(Plot("kofn", "k-of-n rule against gold",
-                          "Precision and recall of keeping an item chosen by at least k workers, on gold tasks."))
-    if answer_type == "binary" or project.adaptive:
-        plots.append(Plot("votes", "Votes used per task", "Counted answers per task (the online model stops early)."))
-        plots.append(Plot("risk", "Risk per task", "Risk of the consolidated label, from the last consolidation."))
-    if answer_type == "binary":
-        plots.append(Plot("skills", "Worker skill", "True-positive vs true-negative rate of each worker, "
-                                                    "from the last consolidation."))
-    if answer_type == "angle":
-        plots.append(Plot("spread", "Angle spread", "Circular standard deviation of each task's angles."))
-    if answer_type == "multilabel":
-        plots.append(Plot("actions", "Visual actions (heavy tail)",
-                          "How often each visual action was chosen, most frequent first (log scale)."))
-    return plots
+    """The kind's plots (`TaskKind.plots`), and the votes and risks of every adaptive project."""
+    names = set(get_kind(project.kind).plots) | ({"votes", "risk"} if project.adaptive else set())
+    return [plot for name, plot in PLOTS.items() if name in names]
 
 
 def _figure(width: float = 5.6, height: float = 3.4) -> Figure:
@@ -301,9 +222,10 @@ def _svg(fig: Figure) -> str:
 def kofn_curve(session: Session, project: Project, votes: Votes | None = None) -> list[dict]:
     votes = votes if votes is not None else votes_for(session, project)
     gold = gold_answers(session, project.id)
-    field = "interactions" if get_kind(project.kind).answer_type == "set" else "visual_actions"
-    truth = {t: a.get(field, []) for t, a in gold.items()}
-    # The votes' values are this field (QUALITY_FIELDS of the set and multilabel answer types).
+    vote = get_kind(project.kind).vote
+    if vote is None:
+        return []
+    truth = {t: vote(a) for t, a in gold.items()}
     pairs = [(t, chosen) for t, chosen in zip(votes.task_ids.tolist(), _values(votes)) if t in truth]
     if not pairs:
         return []
@@ -349,8 +271,7 @@ def _plot_risk(session, project, votes) -> Figure:
     fig = _figure()
     ax = _axes(fig, "Risk of the consolidated label", "risk", "tasks")
     run = latest_consolidation(session, project.id)
-    risks = [float(r["risk"]) for _, r in (results_store.iterate(session, run.id) if run else [])
-             if r.get("risk") is not None]
+    risks = [_risk(r) for _, r in (results_store.iterate(session, run.id) if run else []) if r.get("risk") is not None]
     if not risks:
         _empty(ax, "no consolidation with risks yet")
         return fig
@@ -360,6 +281,14 @@ def _plot_risk(session, project, votes) -> Figure:
                    label="min_risk")
         ax.legend(frameon=False)
     return fig
+
+
+def _risk(record: dict) -> float:
+    """A record's risk: a label's, or the least sure part's of a keypoints record (a list, one a part)."""
+    risk = record["risk"]
+    if isinstance(risk, list):
+        return float(max(risk)) if risk else 0.0
+    return float(risk)
 
 
 def _plot_skills(session, project, votes) -> Figure:
@@ -383,7 +312,7 @@ def _plot_skills(session, project, votes) -> Figure:
 def _plot_spread(session, project, votes) -> Figure:
     fig = _figure()
     ax = _axes(fig, "Angle spread per task", "circular std (degrees)", "tasks")
-    spreads = angle_spreads(votes)
+    spreads = angle_spreads(votes, get_kind(project.kind))
     if not spreads:
         _empty(ax, "no task with two answers yet")
         return fig

@@ -126,7 +126,8 @@ def _compute_in_ranges(engine, kind: str, run, method: str, params: dict | None,
     with Session(engine) as session:
         session.execute(update(Project).values(kind=kind))
         everything = counted_votes(session, 1, run.reads(kind))
-        with mock.patch.multiple(consolidate, counted_votes=spy, **ranges):
+        with mock.patch.object(consolidate.methods, "counted_votes", spy), \
+                mock.patch.multiple(consolidate.votes, **ranges):
             _, results, skills = consolidate.compute(session, session.get(Project, 1), method, params)
     engine.dispose()
     return everything, results, skills, read_sizes
@@ -137,7 +138,7 @@ def _compute_in_ranges(engine, kind: str, run, method: str, params: dict | None,
 def test_batched_reads_give_the_votes_of_one_plain_read_as_compact_columns(crowd, batch):
     workers, answers, n_tasks = crowd
     engine = _seeded(workers, answers, n_tasks)
-    label = consolidate.LABEL_OF["pairwise_depth"]
+    label = consolidate.label_column("pairwise_depth")
     with Session(engine) as session:
         for pid in (1, 2):
             tasks, names, raw = _plain_read(session, pid)
@@ -189,9 +190,9 @@ def test_yes_no_em_models_fitted_on_votes_spilled_range_by_range_give_the_fit_on
     _, spy = _counting_reads(read_sizes)
     with Session(engine) as session:
         tasks, names, raw = _plain_read(session, 1)
-        with mock.patch.object(consolidate, "TASK_RANGE", max_tasks), \
-                mock.patch.object(consolidate, "VOTE_RANGE", max_votes), \
-                mock.patch.object(consolidate, "counted_votes", spy):
+        with mock.patch.object(consolidate.votes, "TASK_RANGE", max_tasks), \
+                mock.patch.object(consolidate.votes, "VOTE_RANGE", max_votes), \
+                mock.patch.object(consolidate.methods, "counted_votes", spy):
             # Dawid–Skene for a fixed number of iterations: float32 rounding may move a stop at `tol`.
             params = None if method == "online" else {"n_iter": 20, "tol": 0.0}
             _, results, skills = consolidate.compute(session, session.get(Project, 1), method, params)
@@ -201,7 +202,8 @@ def test_yes_no_em_models_fitted_on_votes_spilled_range_by_range_give_the_fit_on
         return
     assert max(read_sizes) <= max(max_votes, max(Counter(tasks).values()))  # a range's votes, not all of them
     labels = [int(a["closer"]) for a in raw]
-    factory = {"online": cons.OnlineBinary, "ds": consolidate._bayesian_ds, "ds1": cons.OneCoinDawidSkene}[method]
+    factory = {"online": cons.OnlineBinary, "ds": consolidate.methods._bayesian_ds,
+               "ds1": cons.OneCoinDawidSkene}[method]
     model = factory(**(params or {})).fit(tasks, names, labels)
     tol = 1e-12 if method == "online" else 1e-5
     index = {int(t): i for i, t in enumerate(np.asarray(model.tasks_).tolist())}
@@ -233,19 +235,19 @@ def test_yes_no_em_models_fitted_on_votes_spilled_range_by_range_give_the_fit_on
 
 
 def test_columns_fall_back_to_lists_when_values_are_not_one_plain_scalar_type():
-    col = consolidate._Column()
+    col = consolidate.votes._Column()
     col.add([1, 2])
     col.add([3])
     assert col.finish().tolist() == [1, 2, 3]
-    col = consolidate._Column()
+    col = consolidate.votes._Column()
     col.add([1, 2])
     col.add([True])  # ints then bools: np.asarray of the whole list would make objects, so a list
     out = col.finish()
     assert out == [1, 2, True] and [type(v) for v in out] == [int, int, bool]
-    col = consolidate._Column()
+    col = consolidate.votes._Column()
     col.add([2 ** 70])
     assert col.finish() == [2 ** 70]
-    col = consolidate._Column()
+    col = consolidate.votes._Column()
     col.add([[1], []])
     assert col.finish() == [[1], []]
 
@@ -264,7 +266,7 @@ def test_reading_many_votes_holds_a_few_bytes_a_vote_not_the_answers():
         votes = [(i, i % n_tasks + 1, (i // n_tasks * 11) % n_workers + 1) for i in range(n_votes)]
         insert_votes(conn, votes, lambda i, t, w: {"closer": i % 2, "note": "x" * 40}, T0, spaced=False)
         del votes
-    label = consolidate.LABEL_OF["pairwise_depth"]
+    label = consolidate.label_column("pairwise_depth")
     with Session(engine) as session:
         consolidate.counted_votes(session, 1, {"label": label}, batch=500)  # warm: compiled statements, caches
         tracemalloc.start()
@@ -284,7 +286,7 @@ def test_reading_many_votes_holds_a_few_bytes_a_vote_not_the_answers():
 
 def test_a_kind_without_a_single_label_is_refused_only_once_there_is_a_vote_to_label():
     # As before the batched reads: a label method on such a kind gives empty results without votes.
-    refuse = consolidate._label_of("orientation")
+    refuse = consolidate.label_column("orientation")
     engine = _seeded([("local", "w1", False)], [(1, 1, 0, "submitted", {"angle_deg": 10.0})], 2)
     with Session(engine) as session:
         assert len(consolidate.counted_votes(session, 2, {"label": refuse})) == 0
@@ -318,11 +320,11 @@ def test_list_valued_columns_are_ragged_and_say_what_one_plain_read_says(crowd, 
 
 
 def test_a_list_valued_column_falls_back_to_the_values_when_one_is_not_a_list():
-    col = consolidate._RaggedColumn()
+    col = consolidate.votes._RaggedColumn()
     col.add([[1, 2], []])
     col.add([(3,), "abc", None])  # the model says what is wrong with them, as it did before
     assert col.finish() == [[1, 2], [], (3,), "abc", None]  # earlier rows as lists, this batch as it is
-    col = consolidate._RaggedColumn()
+    col = consolidate.votes._RaggedColumn()
     col.add([[1, 2], []])
     col.add([("x", 3)])
     out = col.finish()
@@ -391,7 +393,7 @@ def test_list_valued_methods_give_on_ragged_columns_the_results_of_lists(crowd, 
         return
     as_lists = consolidate.Votes(votes.task_ids, votes.worker_codes, votes.worker_names,
                                  {k: v.tolist() for k, v in votes.columns.items()})
-    (results, skills), (expected, expected_skills) = run("any", votes, {}), run("any", as_lists, {})
+    (results, skills), (expected, expected_skills) = run.fit("any", votes, {}), run.fit("any", as_lists, {})
     assert list(results.items()) == list(expected.items()) and skills == expected_skills
 
 
@@ -401,12 +403,12 @@ def test_task_ranges_cover_the_tasks_and_their_reads_give_each_tasks_votes_of_on
         crowd, max_tasks, max_votes, batch):
     workers, answers, n_tasks = crowd
     engine = _seeded(workers, answers, n_tasks)
-    label = consolidate.LABEL_OF["pairwise_depth"]
+    label = consolidate.label_column("pairwise_depth")
     with Session(engine) as session:
         for pid in (1, 2):
             task_ids = session.scalars(select(Task.id).where(Task.project_id == pid).order_by(Task.id)).all()
             answers_of = dict(session.execute(select(Task.id, Task.answers_count).where(Task.project_id == pid)).all())
-            ranges = list(consolidate._task_ranges(session, pid, tasks=max_tasks, votes=max_votes))
+            ranges = list(consolidate.votes._task_ranges(session, pid, tasks=max_tasks, votes=max_votes))
             covered = [t for first, last in ranges for t in task_ids if first <= t <= last]
             assert covered == task_ids  # consecutive, disjoint, in id order, every task once
             for first, last in ranges:
@@ -445,7 +447,7 @@ def test_per_task_methods_fitted_a_range_of_tasks_at_a_time_give_the_results_of_
         assert results == {} and skills == {}
         return
     assert max(read_sizes) <= max(max_votes, max(per_task.values()))  # a range's votes, not all of them
-    expected, totals = run(kind, everything, {})
+    expected, totals = run.fit(kind, everything, {})
     assert list(results.items()) == list(expected.items(by_task=True))
     expected_skills = {w: (s / c if c else None) for w, (s, c) in sorted(totals.items())}
     assert list(skills) == list(expected_skills)  # same workers, in name order
@@ -470,7 +472,7 @@ def test_fits_with_an_estimate_shared_across_tasks_read_all_the_votes_at_once(ki
     run = consolidate.METHODS[answer_type][method]
     everything, results, skills, read_sizes = _compute_in_ranges(engine, kind, run, method, params, TASK_RANGE=1)
     assert read_sizes == [18]  # one read of every vote
-    expected, expected_skills = run(kind, everything, params)
+    expected, expected_skills = run.fit(kind, everything, params)
     assert list(results.items()) == list(expected.items()) and skills == expected_skills
     assert run.per_task({}) and not run.per_task(params)  # without the shared estimate: range fits
 

@@ -259,13 +259,13 @@ def test_a_run_read_a_range_of_tasks_at_a_time_stores_what_one_fit_on_all_votes_
 
     engine = make_engine(database_url)
     _seed(engine)
-    monkeypatch.setattr(consolidate, "TASK_RANGE", 4)
-    monkeypatch.setattr(consolidate, "VOTE_RANGE", 7)
+    monkeypatch.setattr(consolidate.votes, "TASK_RANGE", 4)
+    monkeypatch.setattr(consolidate.votes, "VOTE_RANGE", 7)
     make_session = make_sessionmaker(engine)
     with make_session() as session:
-        votes = consolidate.counted_votes(session, 1, {"label": consolidate.LABEL_OF["pairwise_depth"]})
+        votes = consolidate.counted_votes(session, 1, {"label": consolidate.label_column("pairwise_depth")})
         model = cons.OnlineBinary().fit(votes.task_ids, votes.names_of(votes.worker_codes), votes["label"])
-        ranges = list(consolidate._task_ranges(session, 1))
+        ranges = list(consolidate.votes._task_ranges(session, 1))
         run_id = _run(session).id
     with make_session() as session:
         stored = dict(results_store.iterate(session, run_id))

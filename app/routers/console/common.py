@@ -1,0 +1,65 @@
+"""What every console tab shares: the session dependencies, page rendering, redirects."""
+from __future__ import annotations
+
+import json
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Request
+from fastapi.responses import HTMLResponse, RedirectResponse
+
+from app import console_auth as auth
+from app.templating import templates
+
+PAGE_SIZE = 50
+
+#: Every tab's routes, under /admin (each tab module adds its own).
+router = APIRouter(prefix="/admin", include_in_schema=False)
+
+
+def _session_or_login(request: Request) -> auth.ConsoleSession:
+    found = auth.current_session(request)
+    if found is None:
+        raise auth.login_redirect(request)
+    return found
+
+
+ConsoleDep = Annotated[auth.ConsoleSession, Depends(_session_or_login)]
+
+
+async def _checked_post(request: Request, console: ConsoleDep) -> auth.ConsoleSession:
+    form = await request.form()
+    auth.check_csrf(console, form.get(auth.CSRF_FIELD))
+    return console
+
+
+PostDep = Annotated[auth.ConsoleSession, Depends(_checked_post)]
+
+
+def secure(request: Request) -> bool:
+    return bool(request.app.state.settings.secure_cookies)
+
+
+def page(request: Request, console: auth.ConsoleSession | None, name: str, status_code: int = 200,
+         **context: Any) -> HTMLResponse:
+    context.update(console=console, csrf_field=auth.CSRF_FIELD,
+                   csrf_token=console.csrf_token if console else None, path=request.url.path)
+    return templates.TemplateResponse(request, f"admin/{name}", context, status_code=status_code)
+
+
+def back(url: str) -> RedirectResponse:
+    return RedirectResponse(url, status_code=303)
+
+
+def to_json(value: Any) -> str:
+    return json.dumps(value, indent=2, sort_keys=True, ensure_ascii=False)
+
+
+def skill_text(skill: Any) -> str:
+    if skill is None:
+        return "–"
+    if isinstance(skill, dict):
+        return ", ".join(f"{k} {v:.2f}" if isinstance(v, (int, float)) else f"{k} {v}"
+                         for k, v in sorted(skill.items()))
+    if isinstance(skill, (int, float)):
+        return f"{skill:.2f}"
+    return str(skill)

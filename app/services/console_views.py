@@ -1,0 +1,285 @@
+"""What each admin console page reads: the queries behind its tabs, so that the routers only render.
+
+Pages read a bounded amount whatever the project's size: the results tab reads one page of tasks (and
+their results and answers) by `LIMIT`/`OFFSET` in SQL; its filters on figures the kind computes from a
+record (confidence) or from a task's votes (disagreement) scan the tasks in keyset batches and keep only
+the matching tasks' ids and sort keys, never their records or answers.
+"""
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any, Iterator
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from annotation_tasks import get_kind
+from app.models import (
+    Answer,
+    Assignment,
+    Build,
+    Consolidation,
+    ConsolidationResult,
+    Export,
+    GoldAnswer,
+    Job,
+    Project,
+    Task,
+    Worker,
+)
+from app.services import consolidate, exporting, quality
+from app.services import projects as project_svc
+from app.services import results as results_store
+from app.statuses import counts_as_vote
+
+SCAN_BATCH = 500  # tasks a filtered results page reads at a time
+RESULT_FILTERS = ("all", "low", "disagree", "overridden")
+
+
+# ---------------------------------------------------------------- overview and project
+
+def project_card(session: Session, project: Project, now: datetime) -> dict[str, Any]:
+    pace = quality.project_pace(session, project, now)
+    return {"project": project, "pace": pace, "eta": quality.format_duration(pace["eta_seconds"]),
+            "policy": quality.redundancy_policy(project)}
+
+
+def overview(session: Session, now: datetime) -> dict[str, Any]:
+    """Every build with its stages, the projects outside builds, and the latest jobs."""
+    builds = []
+    for build in session.scalars(select(Build).order_by(Build.id.desc())):
+        stages = [{**project_card(session, p, now), "stage": p.stage} for p in build.projects]
+        builds.append({"build": build, "stages": stages, "stage_index": (build.state or {}).get("stage_index", 0)})
+    loose = [project_card(session, p, now)
+             for p in session.scalars(select(Project).where(Project.build_id.is_(None)).order_by(Project.id))]
+    jobs = list(session.scalars(select(Job).order_by(Job.id.desc()).limit(20)))
+    return {"builds": builds, "projects": loose, "jobs": jobs}
+
+
+def project_overview(session: Session, project: Project, now: datetime) -> dict[str, Any]:
+    """A project's card, its last runs (with their result counts), its exports and what it can run."""
+    kind = get_kind(project.kind)
+    runs = list(session.scalars(select(Consolidation).where(Consolidation.project_id == project.id)
+                                .order_by(Consolidation.id.desc()).limit(20)))
+    return {"card": project_card(session, project, now), "runs": runs,
+            "result_counts": results_store.counts(session, [r.id for r in runs]),
+            "exports": list(session.scalars(select(Export).where(Export.project_id == project.id)
+                                            .order_by(Export.id.desc()))),
+            "methods": sorted(consolidate.methods_for(project.kind)), "default_method": kind.default_method,
+            "formats": sorted(exporting.formats_for(project.kind)), "kind_title": kind.title}
+
+
+def first_task_payload(session: Session, project_id: int) -> dict | None:
+    """The payload the console's preview shows: the project's first task (nothing is leased)."""
+    return session.scalars(select(Task.payload).where(Task.project_id == project_id)
+                           .order_by(Task.id).limit(1)).first()
+
+
+def exports_list(session: Session) -> dict[str, Any]:
+    rows = session.execute(select(Export, Project.name).outerjoin(Project, Project.id == Export.project_id)
+                           .order_by(Export.id.desc())).all()
+    return {"exports": [{"export": e, "project_name": n} for e, n in rows],
+            "projects": list(session.scalars(select(Project).order_by(Project.id)))}
+
+
+# ---------------------------------------------------------------- workers
+
+def answer_seconds(answer: Answer) -> float:
+    """Active time on the task when the page measured it, else the time from lease to submit."""
+    if answer.active_ms is not None:
+        return answer.active_ms / 1000
+    return (answer.submitted_at - answer.started_at).total_seconds()
+
+
+def worker_answers(session: Session, worker_id: int, project_id: int | None, limit: int = 500) -> list[dict]:
+    """A worker's latest answers (in one project, or all), each with its status and a summary."""
+    stmt = (select(Answer, Assignment.status, Project.name, Project.kind)
+            .join(Assignment, Assignment.id == Answer.assignment_id)
+            .join(Project, Project.id == Answer.project_id)
+            .where(Answer.worker_id == worker_id).order_by(Answer.id.desc()).limit(limit))
+    if project_id is not None:
+        stmt = stmt.where(Answer.project_id == project_id)
+    return [{"answer": answer, "status": status, "project_name": project_name, "kind": kind,
+             "seconds": answer_seconds(answer), "summary": get_kind(kind).answer_summary(answer.answer)}
+            for answer, status, project_name, kind in session.execute(stmt)]
+
+
+def keypoint_errors(session: Session, worker_id: int, project_id: int | None) -> list[dict]:
+    """Per keypoints project, the worker's gold answers diagnosed as pose-estimation errors (what kind
+    of mistake a worker makes says more than one accuracy figure: swapped sides can be taught)."""
+    from annotation_tasks.keypoints import COCO_KEYPOINT_NAMES
+    from evaluation.diagnosis import LABELS, worker_error_counts
+    from exports.coco_keypoints import polygon_area
+
+    stmt = (select(Answer.project_id, Answer.task_id, Answer.answer)
+            .join(Project, Project.id == Answer.project_id)
+            .join(GoldAnswer, GoldAnswer.task_id == Answer.task_id)
+            .where(Answer.worker_id == worker_id, Project.kind == "keypoints").order_by(Answer.id))
+    if project_id is not None:
+        stmt = stmt.where(Answer.project_id == project_id)
+    answers_by_project: dict[int, list[dict]] = defaultdict(list)
+    for pid, task_id, answer in session.execute(stmt):
+        answers_by_project[pid].append({"person_id": task_id, "keypoints": answer["keypoints"]})
+    out = []
+    for pid, answers in sorted(answers_by_project.items()):
+        gold = {}
+        for task, gold_answer in session.execute(select(Task, GoldAnswer.answer)
+                                                 .join(GoldAnswer, GoldAnswer.task_id == Task.id)
+                                                 .where(Task.project_id == pid)):
+            payload = task.payload
+            if list(payload.get("keypoint_names") or COCO_KEYPOINT_NAMES) != list(COCO_KEYPOINT_NAMES):
+                continue  # the OKS constants are COCO's: other skeletons have none
+            bbox = payload["bbox"]
+            image = payload["image"]
+            gold[task.id] = {"image_id": image.get("coco_image_id", image["url"]),
+                             "keypoints": gold_answer["keypoints"],
+                             "area": polygon_area(payload["segmentation"]) if payload.get("segmentation")
+                             else bbox[2] * bbox[3]}
+        counts = worker_error_counts([a for a in answers if a["person_id"] in gold], gold)
+        if not counts["n_answers"]:
+            continue
+        placed = sum(counts[label] for label in LABELS)
+        out.append({"project": session.get(Project, pid), "counts": counts, "placed": placed,
+                    "share": {label: counts[label] / placed for label in LABELS} if placed else {}})
+    return out
+
+
+def worker_rows(session: Session, project: Project) -> list[dict[str, Any]]:
+    """The workers tab: each worker's figures in the project, most answers first."""
+    rows = project_svc.worker_stats(session, project)
+    rows.sort(key=lambda r: (-r["answers"], r["worker_id"]))
+    return rows
+
+
+# ---------------------------------------------------------------- results and tasks
+
+def task_answers(session: Session, project_id: int, task_ids: list[int]) -> dict[int, list[dict]]:
+    """The answers of the given tasks in answer order, each with its worker, status and whether it counts
+    as a vote (`app.statuses.counts_as_vote`)."""
+    out: dict[int, list[dict]] = defaultdict(list)
+    if not task_ids:
+        return out
+    stmt = (select(Answer, Worker, Assignment.status).join(Worker, Worker.id == Answer.worker_id)
+            .join(Assignment, Assignment.id == Answer.assignment_id)
+            .where(Answer.project_id == project_id, Answer.task_id.in_(task_ids)).order_by(Answer.id))
+    for answer, worker, status in session.execute(stmt):
+        out[answer.task_id].append({"answer": answer, "worker": worker, "status": status,
+                                    "counts_as_vote": counts_as_vote(status, worker.blocked)})
+    return out
+
+
+def _voting_answers(session: Session, project_id: int, task_ids: list[int]) -> dict[int, list[dict]]:
+    """`{task id: [answer dict, ...]}` of the answers that count as votes, of the given tasks only."""
+    out: dict[int, list[dict]] = defaultdict(list)
+    if not task_ids:
+        return out
+    stmt = (select(Answer.task_id, Answer.answer).join(Worker, Worker.id == Answer.worker_id)
+            .join(Assignment, Assignment.id == Answer.assignment_id)
+            .where(Answer.project_id == project_id, Answer.task_id.in_(task_ids),
+                   counts_as_vote(Assignment.status, Worker.blocked)).order_by(Answer.id))
+    for task_id, answer in session.execute(stmt):
+        out[task_id].append(answer)
+    return out
+
+
+def _records(session: Session, run: Consolidation | None, task_ids: list[int]) -> dict[int, dict]:
+    if run is None or not task_ids:
+        return {}
+    return dict(session.execute(select(ConsolidationResult.task_id, ConsolidationResult.result).where(
+        ConsolidationResult.consolidation_id == run.id, ConsolidationResult.task_id.in_(task_ids))).all())
+
+
+@dataclass(frozen=True)
+class ResultsPage:
+    rows: list[dict[str, Any]]
+    total: int  # tasks that pass the filter
+    page: int
+    pages: int
+
+
+def _rows(session: Session, project: Project, run: Consolidation | None, tasks: list[Task]) -> list[dict[str, Any]]:
+    kind = get_kind(project.kind)
+    ids = [t.id for t in tasks]
+    records = _records(session, run, ids)
+    votes = _voting_answers(session, project.id, ids)
+    rows = []
+    for task in tasks:
+        counted = votes.get(task.id, [])
+        record = records.get(task.id)
+        rows.append({"task": task, "n_answers": len(counted), "result": record, "confidence": kind.confidence(record),
+                     "disagreement": kind.disagreement(counted), "overridden": bool(record and "override" in record),
+                     "summary": kind.result_summary(record, task.payload)})
+    return rows
+
+
+def _sort_key(confidence: float | None, disagreement: float) -> tuple[float, float]:
+    return (confidence if confidence is not None else 2, -disagreement)
+
+
+def _scan(session: Session, project: Project, run: Consolidation | None, show: str,
+          threshold: float) -> Iterator[tuple[tuple[float, float], int]]:
+    """`(sort key, task id)` of the tasks that pass a `low` or `disagree` filter, read `SCAN_BATCH` tasks
+    at a time in task-id order (each batch's results and votes, then dropped)."""
+    kind = get_kind(project.kind)
+    last = 0
+    while True:
+        batch = session.execute(select(Task.id).where(Task.project_id == project.id, Task.id > last)
+                                .order_by(Task.id).limit(SCAN_BATCH)).scalars().all()
+        if not batch:
+            return
+        last = batch[-1]
+        records = _records(session, run, list(batch))
+        votes = _voting_answers(session, project.id, list(batch))
+        for task_id in batch:
+            confidence = kind.confidence(records.get(task_id))
+            split = kind.disagreement(votes.get(task_id, []))
+            if show == "low" and not (confidence is not None and confidence < threshold):
+                continue
+            if show == "disagree" and not split > 0:
+                continue
+            yield _sort_key(confidence, split), task_id
+
+
+def results_page(session: Session, project: Project, run: Consolidation | None, *, show: str = "all",
+                 threshold: float = quality.LOW_CONFIDENCE, page: int = 1, page_size: int = 50) -> ResultsPage:
+    """One page of the results tab: every task (or the corrected ones) in task-id order, paginated in SQL;
+    the low-confidence or disagreeing tasks, least sure first."""
+    if show not in RESULT_FILTERS:
+        raise ValueError(f"show must be one of {RESULT_FILTERS}")
+    tasks_of_project = select(Task).where(Task.project_id == project.id)
+    if show in ("all", "overridden"):
+        if show == "overridden":
+            if run is None:
+                return ResultsPage([], 0, page, 1)
+            tasks_of_project = tasks_of_project.join(ConsolidationResult, ConsolidationResult.task_id == Task.id).where(
+                ConsolidationResult.consolidation_id == run.id, ConsolidationResult.overridden.is_(True))
+        total = session.scalar(select(func.count()).select_from(tasks_of_project.subquery())) or 0
+        tasks = list(session.scalars(tasks_of_project.order_by(Task.id).limit(page_size)
+                                     .offset((page - 1) * page_size)))
+    else:
+        matching = sorted(_scan(session, project, run, show, threshold))  # stable on (key, task id)
+        total = len(matching)
+        shown = [task_id for _, task_id in matching[(page - 1) * page_size: page * page_size]]
+        by_id = {t.id: t for t in session.scalars(select(Task).where(Task.id.in_(shown)))} if shown else {}
+        tasks = [by_id[t] for t in shown]
+    return ResultsPage(_rows(session, project, run, tasks), int(total), page, max(1, math.ceil(total / page_size)))
+
+
+def task_review(session: Session, project: Project, task: Task) -> dict[str, Any]:
+    """A task as the task page shows it: its answers, the latest run's record, gold and the scene."""
+    kind = get_kind(project.kind)
+    run = consolidate.latest(session, project.id)
+    record = results_store.get(session, run.id, task.id) if run else None
+    answers = task_answers(session, project.id, [task.id]).get(task.id, [])
+    for a in answers:
+        a["summary"] = kind.answer_summary(a["answer"].answer, task.payload)
+        a["seconds"] = answer_seconds(a["answer"])
+    gold = session.get(GoldAnswer, task.id)
+    return {"run": run, "result": record, "answers": answers, "gold": gold,
+            "gold_summary": kind.answer_summary(gold.answer, task.payload) if gold else None,
+            "summary": kind.result_summary(record, task.payload), "confidence": kind.confidence(record),
+            "scene": kind.scene(task.payload, [a["answer"].answer for a in answers if a["counts_as_vote"]], record),
+            "override_hint": kind.override_hint}
