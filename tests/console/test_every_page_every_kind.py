@@ -146,3 +146,67 @@ def test_the_console_preview_shows_a_task_and_leases_nothing(console, helpers):
 def test_the_front_door_leads_to_the_console(sqlite_service, path):
     res = sqlite_service.anon.get(path, follow_redirects=False)
     assert res.status_code in (302, 303, 307) and res.headers["location"] == "/admin"
+
+
+def _plain_rows(session, project, run, show: str, threshold: float) -> list[int]:
+    """The results tab as it was before SQL pagination: every task, its record and votes in memory, filtered
+    and sorted in Python. The paginated pages must list exactly these tasks, in this order."""
+    from sqlalchemy import select
+
+    from annotation_tasks import get_kind
+    from app.models import Task
+    from app.services import console_views
+    from app.services import results as results_store
+
+    kind = get_kind(project.kind)
+    records = {int(t): r for t, r in results_store.as_dict(session, run.id).items()} if run else {}
+    tasks = list(session.scalars(select(Task).where(Task.project_id == project.id).order_by(Task.id)))
+    answers = console_views.task_answers(session, project.id, [t.id for t in tasks])
+    rows = []
+    for task in tasks:
+        counted = [a["answer"].answer for a in answers.get(task.id, []) if a["counts_as_vote"]]
+        record = records.get(task.id)
+        confidence, split = kind.confidence(record), kind.disagreement(counted)
+        if show == "low" and not (confidence is not None and confidence < threshold):
+            continue
+        if show == "disagree" and not split > 0:
+            continue
+        if show == "overridden" and not (record and "override" in record):
+            continue
+        rows.append((confidence, split, task.id))
+    if show in ("low", "disagree"):
+        rows.sort(key=lambda r: (r[0] if r[0] is not None else 2, -r[1]))
+    return [task_id for _, _, task_id in rows]
+
+
+@pytest.mark.parametrize("page_size, scan_batch", [(1, 1), (2, 3), (50, 500)])
+def test_paginated_results_list_what_the_plain_in_memory_page_lists(sqlite_service, helpers, monkeypatch,
+                                                                     page_size, scan_batch):
+    from app.models import Project
+    from app.services import console_views, consolidate
+    from app.services import results as results_store
+
+    svc = sqlite_service
+    pid = helpers.seed_depth_project(svc, n_tasks=9)
+    run_id = helpers.consolidate_now(svc, pid)
+    monkeypatch.setattr(console_views, "SCAN_BATCH", scan_batch)
+    with svc.app.state.sessionmaker() as session:
+        task_ids = sorted(t for t, _ in results_store.iterate(session, run_id))
+        results_store.set_override(session, run_id, task_ids[2], {"label": 1}, note="checked")
+        session.commit()
+        project = session.get(Project, pid)
+        run = consolidate.latest(session, pid)
+        for show, threshold in (("all", 0.8), ("low", 0.8), ("low", 1.0), ("disagree", 0.8), ("overridden", 0.8)):
+            expected = _plain_rows(session, project, run, show, threshold)
+            listed, page, pages = [], 1, None
+            while True:
+                shown = console_views.results_page(session, project, run, show=show, threshold=threshold, page=page,
+                                                   page_size=page_size)
+                assert shown.total == len(expected)
+                pages = shown.pages
+                listed += [r["task"].id for r in shown.rows]
+                if page >= pages:
+                    break
+                page += 1
+            assert listed == expected, (show, threshold)
+            assert pages == max(1, -(-len(expected) // page_size))

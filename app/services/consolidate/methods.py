@@ -371,6 +371,9 @@ class Method:
     reads: Callable[[str], dict[str, Callable[[dict], Any]]] = _label
     per_task: Callable[[dict], bool] = _never
     spilled: bool = False
+    #: Whether the project's adaptive-redundancy policy (`min_risk`, `min_votes`, `max_votes`) is the fit's
+    #: default: "finished" in its results must then mean what stopped the leasing.
+    takes_stopping_policy: bool = False
 
 
 def _spilled(factory, dtype, skills_of, n_votes: bool = False) -> Method:
@@ -419,7 +422,7 @@ METHODS: dict[str, dict[str, Method]] = {
     "angle": {"circular": Method(_circular, _reads_angle, _circular_per_task)},
     "ranking": {"kemeny": Method(_ranking(cons.KemenyRanking), _reads_order, _always),
                 "borda": Method(_ranking(cons.BordaRanking), _reads_order, _always)},
-    "keypoints": {"part_clicks": Method(_part_clicks, _reads_keypoints)},
+    "keypoints": {"part_clicks": Method(_part_clicks, _reads_keypoints, takes_stopping_policy=True)},
 }
 
 
@@ -459,8 +462,7 @@ def fit_results(session: Session, project: Project, method: str | None,
         raise _bad_params(method, exc) from None
     if not len(votes):
         return method, NO_RESULTS
-    if method == "part_clicks" and project.adaptive:
-        # "finished" in the results must mean what stopped the leasing: the project's own policy.
+    if chosen.takes_stopping_policy and project.adaptive:
         for key in ("min_risk", "min_votes", "max_votes"):
             if key in project.adaptive:
                 params.setdefault(key, project.adaptive[key])
