@@ -33,6 +33,19 @@ def _basename(url: str) -> str:
     return PurePosixPath(url.split("?")[0]).name
 
 
+def _by_stored_name(folder: Path, records: Mapping[str, Any]) -> dict[str, Any]:
+    """The records by the name a build stores their image under (annotation_tasks.media): builds show
+    images under opaque names, so a task is recognised by its image's bytes."""
+    from annotation_tasks.media import stored_name_of
+
+    out = {}
+    for rel, record in records.items():
+        path = folder / rel
+        if path.is_file():
+            out[stored_name_of(path)] = record
+    return out
+
+
 class TruthIndex:
     """`truth_of(task)`: external id first, then each payload resolver in turn; None when unknown."""
 
@@ -64,6 +77,8 @@ class TruthIndex:
         doc = json.loads((path / POSE_SET_FILE if path.is_dir() else path).read_text())
         names = doc["joint_names"]
         by_file = {_basename(r["im_file"]): r for r in doc["images"]}
+        folder = path if path.is_dir() else path.parent
+        by_file.update(_by_stored_name(folder, {r["im_file"]: r for r in doc["images"]}))
 
         def resolve(task):
             payload = task.get("payload") or {}
@@ -108,6 +123,8 @@ class TruthIndex:
         with (Path(root) / "distances.csv").open(newline="") as fh:
             for row in csv.DictReader(fh):
                 by_image[_basename(row["image"])] = (row["portrait_id"], float(row["distance_cm"]))
+                by_image.update(_by_stored_name(Path(root) / row["subject_id"],
+                                                {row["image"]: by_image[_basename(row["image"])]}))
 
         def resolve(task):
             if task.get("kind") != "portrait_reorder":

@@ -6,6 +6,7 @@ completed task and whenever a build is read, under a row lock, so any process ma
 """
 from __future__ import annotations
 
+import secrets
 import shutil
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -17,6 +18,7 @@ from sqlalchemy.orm import Session
 
 import exports
 from annotation_tasks import coco_a_actions, get_kind
+from annotation_tasks import media as media_names
 from app.jobs import faults
 from app.models import Build, Project, Task
 from app.services import consolidate, projects
@@ -115,13 +117,16 @@ def _pose_meta(index: int, pose: dict, seed: int) -> dict:
 MEDIA_PLACEHOLDER = "__crowdset_media_set__"  # the media folder of payloads made before it is known
 
 
-def _copy_media(files: list[str], src_root: Path, media_root: Path) -> str:
+def _copy_media(files: list[str], src_root: Path, media_root: Path) -> tuple[str, dict[str, str]]:
     """Copy the images a build shows into the media root (tasks must not depend on the source staying
-    put); the name of their folder there, `sets/<digest>`, made of the names and bytes of the files.
+    put); the name of their folder there, `sets/<digest>`, and each source path's opaque name in it.
+
+    Opaque names: a file is stored as the SHA-256 of its bytes (and its suffix), so no URL a worker sees
+    carries the source's file name, which may hold the answer (CMDP's `s001_d090.jpg` is the distance).
 
     Content-addressed: the folder is written under a temporary name and renamed once whole, so a build
     that fails leaves no folder a later build could reuse, and two builds share a folder only if they
-    show the same bytes under the same names (a build id reused after a failure cannot show old images).
+    show the same bytes (a build id reused after a failure cannot show old images).
 
     An image is looked up at its path under the source folder, else by file name anywhere below it
     (datasets such as Human3.6M keep frames in per-sequence folders but name them by file only)."""
@@ -133,8 +138,9 @@ def _copy_media(files: list[str], src_root: Path, media_root: Path) -> str:
     sets = (media_root / "sets").resolve()
     sets.mkdir(parents=True, exist_ok=True)
     tmp = sets / f".partial-{os.getpid()}-{uuid.uuid4().hex}"
+    tmp.mkdir()
     by_name: dict[str, list[Path]] | None = None
-    digest = hashlib.sha256()
+    opaque: dict[str, str] = {}
     try:
         for rel in sorted(set(files)):
             src = (src_root / rel).resolve()
@@ -153,48 +159,57 @@ def _copy_media(files: list[str], src_root: Path, media_root: Path) -> str:
                 src = found[0].resolve()
                 if not src.is_relative_to(src_root):
                     raise _invalid("source", f"image {rel!r} links out of the source folder")
-            dest = (tmp / rel).resolve()
-            if not dest.is_relative_to(tmp):
-                raise _invalid("source", f"image path {rel!r} escapes the media root")
-            dest.parent.mkdir(parents=True, exist_ok=True)
+            part = tmp / ".copying"
             file_digest = hashlib.sha256()
-            with open(src, "rb") as fin, open(dest, "wb") as fout:
+            with open(src, "rb") as fin, open(part, "wb") as fout:
                 while block := fin.read(1 << 20):
                     file_digest.update(block)
                     fout.write(block)
-            digest.update(f"{len(rel.encode())}:{rel}:{file_digest.hexdigest()}\n".encode())
+            stored = media_names.stored_name(file_digest.hexdigest(), rel)
+            part.replace(tmp / stored)  # the same bytes twice: one file
+            opaque[rel] = stored
+        digest = hashlib.sha256("".join(f"{n}\n" for n in sorted(set(opaque.values()))).encode())
         name = f"sets/{digest.hexdigest()[:40]}"
         final = media_root.resolve() / name
         if final.is_dir():
-            shutil.rmtree(tmp)  # the same names and bytes, already stored whole
+            shutil.rmtree(tmp)  # the same bytes, already stored whole
         else:
             try:
                 tmp.rename(final)
             except OSError:  # another build stored the same set meanwhile
                 shutil.rmtree(tmp)
-        return name
+        return name, opaque
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
 
 
-def _in_media_set(payloads: list[dict], name: str) -> list[dict]:
-    """The payloads with their media urls pointing at the stored set."""
-    import json
+def _in_media_set(payloads: list[dict], name: str, opaque: dict[str, str]) -> list[dict]:
+    """The payloads with their media urls pointing at the opaque names of the stored set."""
+    prefix = f"/media/{MEDIA_PLACEHOLDER}/"
 
-    text = json.dumps(payloads)
-    return json.loads(text.replace(f"/media/{MEDIA_PLACEHOLDER}/", f"/media/{name}/"))
+    def rewrite(value: Any) -> Any:
+        if isinstance(value, dict):
+            return {k: rewrite(v) for k, v in value.items()}
+        if isinstance(value, list):
+            return [rewrite(v) for v in value]
+        if isinstance(value, str) and value.startswith(prefix):
+            return f"/media/{name}/{opaque[value[len(prefix):]]}"
+        return value
+
+    return rewrite(payloads)
 
 
 def _stage_payloads(recipe: Recipe, source: Path, images: Path | None, params: dict,
                     media_root: Path) -> tuple[list[dict], dict]:
     """Stage-1 payloads and what the export needs of the source (kept in the build's state)."""
-    payloads, meta, name = _payloads_and_media(recipe, source, images, params, MEDIA_PLACEHOLDER, media_root)
-    return _in_media_set(payloads, name), meta
+    payloads, meta, (name, opaque) = _payloads_and_media(recipe, source, images, params, MEDIA_PLACEHOLDER,
+                                                         media_root)
+    return _in_media_set(payloads, name, opaque), meta
 
 
 def _payloads_and_media(recipe: Recipe, source: Path, images: Path | None, params: dict, media_prefix: str,
-                        media_root: Path) -> tuple[list[dict], dict, str]:
+                        media_root: Path) -> tuple[list[dict], dict, tuple[str, dict[str, str]]]:
     url = f"/media/{media_prefix}/" + "{file_name}"
     seed = int(params.get("seed", 0))
     if recipe.name == "coco-a":
@@ -229,10 +244,29 @@ def _payloads_and_media(recipe: Recipe, source: Path, images: Path | None, param
         else:
             series, root = exports.load_cmdp_series(source), source
         name = _copy_media([p["image"] for s in series for p in s["portraits"]], root, media_root)
-        payloads = get_kind("portrait_reorder").generate_tasks(series, seed=seed,
+        series = _with_shown_ids(series)
+        shown = [{**s, "portraits": [{**p, "portrait_id": p["shown_id"]} for p in s["portraits"]]} for s in series]
+        payloads = get_kind("portrait_reorder").generate_tasks(shown, seed=seed,
                                                                image_url=f"/media/{media_prefix}/" + "{image}")
         return payloads, {"subjects": series}, name
     raise _invalid("recipe", f"recipe {recipe.name!r} has no source loader")  # pragma: no cover
+
+
+def _with_shown_ids(series: list[dict]) -> list[dict]:
+    """Each portrait with a random `shown_id`, the id its task shows and its answers name: a source's id
+    may carry the answer (CMDP's `s001_d090` is the distance). The export maps answers back."""
+    out = []
+    for subject in series:
+        used: set[str] = set()
+        portraits = []
+        for p in subject["portraits"]:
+            shown = secrets.token_hex(6)
+            while shown in used:  # pragma: no cover - 48 random bits
+                shown = secrets.token_hex(6)
+            used.add(shown)
+            portraits.append({**p, "shown_id": shown})
+        out.append({**subject, "portraits": portraits})
+    return out
 
 
 def _external_id(kind_name: str, payload: dict, index: int) -> str:

@@ -342,6 +342,8 @@ def _write_cmdp(job: _Job, plan: dict):
     subjects = build.state["meta"]["subjects"] if build else []
     truth = {s["subject_id"]: [p["portrait_id"] for p in sorted(s["portraits"], key=lambda p: p["distance_cm"])]
              for s in subjects}
+    # Tasks show random ids (builds._with_shown_ids); the release names the source's.
+    source_id = {p["shown_id"]: p["portrait_id"] for s in subjects for p in s["portraits"] if "shown_id" in p}
     accuracies: list[float] = []
 
     def reorder() -> Iterator[dict]:
@@ -350,7 +352,7 @@ def _write_cmdp(job: _Job, plan: dict):
             if result is None:
                 continue
             sid = payload["subject_id"]
-            order = result["consensus_order"]
+            order = [source_id.get(p, p) for p in result["consensus_order"]]
             true_order = truth.get(sid)
             accuracy = position_accuracy(order, true_order) if true_order else None
             if accuracy is not None:

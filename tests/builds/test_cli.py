@@ -14,8 +14,11 @@ def test_cli_build_and_export(tmp_path, sqlite_url, capsys):
                  "--database-url", sqlite_url, "--media-root", str(media), "--params", '{"votes": 1}']) == 0
     build = json.loads(capsys.readouterr().out)
     assert build["recipe"] == "lsp-orientation" and build["stages"][0]["progress"]["tasks_total"] == 2
-    # Under a content-addressed folder (app/services/builds.py, _copy_media), never a build id.
-    assert len(list(media.glob("sets/*/images/im0001.jpg"))) == 1
+    # Under a content-addressed folder (app/services/builds.py, _copy_media), never a build id, and under
+    # names that are the bytes' digest, never the source's file names.
+    stored = [p for p in media.glob("sets/*/*") if p.is_file()]
+    assert len(stored) == 2 and not list(media.glob("sets/**/im0001.jpg"))
+    assert {p.read_bytes() for p in stored} == {p.read_bytes() for p in (tmp_path / "poses" / "images").iterdir()}
 
     from app.clock import utcnow
     from app.db import make_engine, make_sessionmaker

@@ -30,9 +30,9 @@ def test_failed_build_leaves_no_media_and_ids_never_share_content(builder, tmp_p
     first = builder.admin.post("/api/v1/builds", json={"recipe": "lsp-orientation", "source": "b/keypoints.json"})
     assert first.status_code == 201, first.text
     shown = _images_of(builder, first.json())
-    source_bytes = {p.name: p.read_bytes() for p in (root / "b" / "images").iterdir()}
-    for url, content in shown.items():
-        assert content == source_bytes[Path(url).name]  # b's bytes, never a's
+    source_bytes = {p.read_bytes() for p in (root / "b" / "images").iterdir()}
+    assert set(shown.values()) == source_bytes  # b's bytes, never a's
+    for url in shown:
         assert "/media/sets/" in url and f"/builds/{first.json()['id']}/" not in url
     # The same source again: the same stored set; another source: another set.
     again = builder.admin.post("/api/v1/builds", json={"recipe": "lsp-orientation", "source": "b/keypoints.json"})

@@ -151,9 +151,16 @@ def test_cmdp_reorder_consensus_and_human_baseline(builder):
     pid = build["stages"][0]["project_id"]
     series = {s["subject_id"]: [p["portrait_id"] for p in s["portraits"]]
               for s in exports.load_cmdp_series(sources_root(builder) / "cmdp")}
+    from app.models import Build
+
+    with builder.app.state.sessionmaker() as session:  # the ids the tasks show, nearest first
+        meta = session.get(Build, build["id"]).state["meta"]
+    shown = {s["subject_id"]: [p["shown_id"] for p in sorted(s["portraits"], key=lambda p: p["distance_cm"])]
+             for s in meta["subjects"]}
+    assert all(set(shown[s]).isdisjoint(series[s]) for s in series)
 
     def order(w, task):
-        truth = list(series[task["payload"]["subject_id"]])
+        truth = list(shown[task["payload"]["subject_id"]])
         if w == 4:  # one worker swaps the two farthest
             truth[-1], truth[-2] = truth[-2], truth[-1]
         return {"order": truth}
