@@ -265,3 +265,19 @@ class DatabaseIdentity(Base):
 
     __tablename__ = "database_identity"
     id: Mapped[str] = mapped_column(String(36), primary_key=True)
+
+
+class TaskProblem(Base):
+    """A worker's report that a task cannot be answered (its image did not load, ...); the report gave the
+    assignment back, so the task went to someone else (migration 0008_i30_task_problems)."""
+
+    __tablename__ = "task_problems"
+    __table_args__ = (Index("ix_task_problems_project", "project_id", "id"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    project_id: Mapped[int] = mapped_column(ForeignKey("projects.id"))
+    task_id: Mapped[int] = mapped_column(ForeignKey("tasks.id"))
+    worker_id: Mapped[int] = mapped_column(ForeignKey("workers.id"))
+    assignment_id: Mapped[str] = mapped_column(String(32))
+    problem: Mapped[str] = mapped_column(String(40))
+    detail: Mapped[str | None] = mapped_column(Text)
+    created_at: Mapped[datetime]

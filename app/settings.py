@@ -33,8 +33,10 @@ class Settings(BaseSettings):
     max_tasks_per_request: int = Field(10_000, description="Most tasks one `POST .../tasks` may create.")
     default_lease_seconds: int = Field(900, description=(
         "How long a worker holds a task before it goes back to the pool, for projects that set none."))
-    min_seconds_on_task: float = Field(0.0, description=(
-        "Answers faster than this (active time on the task, seconds) flag the worker for review; 0: off."))
+    min_seconds_on_task: float | None = Field(None, ge=0, description=(
+        "Answers faster than this (active time on the task, seconds) flag the worker for review, and the "
+        "task page accepts no submission sooner; unset: each kind's own threshold "
+        "(`annotation_tasks/pacing.py`, 1 to 4 s); 0: off."))
     # Abuse limits, on by default (docs/identity.md): sized so that a study of 500 people at once, each on
     # their own connection, never meets them; 0 turns one off.
     rate_limit_per_minute: int = Field(240, ge=0, description=(
@@ -112,7 +114,7 @@ def configuration_reference() -> str:
     ]
     for name, field in Settings.model_fields.items():
         default = field.default_factory() if field.default_factory is not None else field.default
-        shown = str(default).lower() if isinstance(default, bool) else str(default)
+        shown = str(default).lower() if isinstance(default, bool) else "(unset)" if default is None else str(default)
         lines.append(f"| `{ENV_PREFIX}{name.upper()}` | `{shown}` | {field.description} |")
     return "\n".join(lines) + "\n"
 
@@ -122,7 +124,7 @@ def env_example() -> str:
     lines = ["# crowdset settings: uncomment and edit. docs/configuration.md says what each does."]
     for name, field in Settings.model_fields.items():
         default = field.default_factory() if field.default_factory is not None else field.default
-        shown = str(default).lower() if isinstance(default, bool) else str(default)
+        shown = str(default).lower() if isinstance(default, bool) else "" if default is None else str(default)
         lines.append(f"# {ENV_PREFIX}{name.upper()}={shown}")
     return "\n".join(lines) + "\n"
 

@@ -146,6 +146,9 @@ def make_settings(database_url: str, tmp_path: Path, **overrides) -> Settings:
     # Tests create `open` projects unless they say otherwise (the server's default is `invite`, tested in
     # tests/reliability/test_identity.py).
     overrides.setdefault("default_identity", "open")
+    # Tests answer at machine speed: the per-kind too-fast rule and page dwell are off unless a test turns
+    # them on (tests/reliability/test_pacing.py, tests/browser/test_keyboard_rules.py).
+    overrides.setdefault("min_seconds_on_task", 0.0)
     return Settings(database_url=database_url, media_root=media, exports_root=exports, secure_cookies=False,
                     **overrides)
 

@@ -11,21 +11,22 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any
+from typing import Any, Literal
 from urllib.parse import urlsplit
 
 from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse, JSONResponse
+from pydantic import Field
 from sqlalchemy import func, select
 
 import annotation_tasks
-from annotation_tasks import vvn
+from annotation_tasks import pacing, vvn
 from app import identity
-from app.deps import ClockDep, ReadSessionDep, SessionDep
-from app.models import Assignment, Project, Task, Worker, WorkerSession
-from app.schemas import SessionIn, SessionOut
+from app.deps import AdminDep, ClockDep, ReadSessionDep, SessionDep
+from app.models import Assignment, Project, Task, TaskProblem, Worker, WorkerSession
+from app.schemas import Body, SessionIn, SessionOut
 from app.security import hash_token, normalise_worker_id, participant_code
-from app.services import errors
+from app.services import errors, scheduling
 from app.services.scheduling import _WRONG_MODE, IDENTITY_SOURCES, open_session
 from app.templating import templates
 
@@ -248,8 +249,13 @@ def annotate_page(project_id: int, request: Request, session: ReadSessionDep) ->
             "hit_id": visitor.mturk_hit_id,
             "submit_url": f"{visitor.mturk_submit_to}/mturk/externalSubmit",
         }
+    config = project.config or {}
     page_data = {
         "project": {"id": project.id, "name": project.name, "kind": project.kind},
+        "min_seconds_on_task": pacing.min_seconds_on_task(project.kind,
+                                                          request.app.state.settings.min_seconds_on_task),
+        "progress": {"max_tasks": _cap(config)},
+        "problem_url": f"/annotate/{project.id}/problem",
         "worker": {"id": visitor.external_id, "source": visitor.source},
         "claim": visitor.claim,
         "session_url": f"/annotate/{project.id}/session",
@@ -270,6 +276,20 @@ def annotate_page(project_id: int, request: Request, session: ReadSessionDep) ->
         **_kind_context(kind.name),
     }
     return templates.TemplateResponse(request, kind.template, context, headers=PAGE_HEADERS)
+
+
+def _cap(config: dict) -> int | None:
+    try:
+        cap = int(config.get("max_tasks_per_worker") or 0)
+    except (TypeError, ValueError):
+        return None
+    return cap if cap > 0 else None
+
+
+def _submitted(session, project_id: int, worker_id: int) -> int:
+    return int(session.scalar(select(func.count()).select_from(Assignment).where(
+        Assignment.project_id == project_id, Assignment.worker_id == worker_id,
+        Assignment.status.in_(("submitted", "approved")))) or 0)
 
 
 def _blocked(session, visitor: Visitor) -> bool:
@@ -306,19 +326,74 @@ def page_session(project_id: int, body: SessionIn, request: Request, session: Se
         worker = session.get(Worker, held.worker_id)
         if (worker is not None and worker.external_id == claim.external_id
                 and worker.source == IDENTITY_SOURCES.get(claim.mode)):
+            submitted = _submitted(session, project_id, worker.id)
             session.commit()
-            return JSONResponse(SessionOut(worker_id=worker.external_id, project_id=project_id, resumed=True)
-                                .model_dump(), headers=PAGE_HEADERS)
+            return JSONResponse({**SessionOut(worker_id=worker.external_id, project_id=project_id, resumed=True)
+                                 .model_dump(), **_progress(session, project_id, submitted)}, headers=PAGE_HEADERS)
     state.rate_limiter.check_session(client_ip)
     opened = open_session(session, project_id, claim, now, state.settings.max_active_leases_per_address)
-    response = JSONResponse(SessionOut(worker_id=opened.external_id, project_id=project_id).model_dump(),
-                            status_code=201, headers=PAGE_HEADERS)
     project = session.get(Project, project_id)
+    response = JSONResponse({**SessionOut(worker_id=opened.external_id, project_id=project_id).model_dump(),
+                             "submitted": 0, "max_tasks": _cap((project.config if project else None) or {})},
+                            status_code=201, headers=PAGE_HEADERS)
     framed = project is not None and project.identity == "mturk" and state.settings.secure_cookies
     response.set_cookie(identity.cookie_name(project_id), opened.worker_token, max_age=14 * 24 * 3600, path="/",
                         httponly=True, secure=state.settings.secure_cookies or framed,
                         samesite="none" if framed else "strict")
     return response
+
+
+def _progress(session, project_id: int, submitted: int) -> dict[str, Any]:
+    """What the page's "k of n" shows: this worker's answers, and the project's cap on them."""
+    project = session.get(Project, project_id)
+    return {"submitted": submitted, "max_tasks": _cap((project.config if project else None) or {})}
+
+
+class ProblemIn(Body):
+    assignment_id: str = Field(max_length=64)
+    submit_token: str = Field(max_length=200)
+    problem: Literal["image_failed", "unanswerable"]
+    detail: str | None = Field(None, max_length=2000)
+
+
+@router.post("/annotate/{project_id}/problem", tags=["annotate"],
+             responses={401: {"description": "no worker session"},
+                        403: {"description": "another session's assignment, or a cross-site request"},
+                        409: {"description": "the assignment is no longer leased"}})
+def report_problem(project_id: int, body: ProblemIn, request: Request, session: SessionDep,
+                   clock: ClockDep) -> JSONResponse:
+    """The page's "report a problem": records why the task cannot be answered and gives the assignment
+    back, so its slot goes to another worker (this worker never gets the task again)."""
+    if not identity.same_origin_json(request.scope):
+        raise errors.Forbidden("this route takes same-origin JSON only")
+    assignment = session.get(Assignment, body.assignment_id)
+    if assignment is None or assignment.project_id != project_id:
+        raise errors.NotFound(f"assignment {body.assignment_id} not found in project {project_id}")
+    task_id, worker_id = assignment.task_id, assignment.worker_id
+    # Added first so that the return's commit stores both, or neither when the return is refused.
+    session.add(TaskProblem(project_id=project_id, task_id=task_id, worker_id=worker_id,
+                            assignment_id=body.assignment_id, problem=body.problem,
+                            detail=(body.detail or None), created_at=clock()))
+    scheduling.return_assignment(session, body.assignment_id, body.submit_token,
+                                 identity.credentials(request.scope, project_id))
+    return JSONResponse({"status": "returned", "problem": body.problem}, headers=PAGE_HEADERS)
+
+
+@router.get("/api/v1/projects/{project_id}/problems", tags=["admin"])
+def list_problems(project_id: int, session: ReadSessionDep, _: AdminDep) -> list[dict[str, Any]]:
+    """Workers' reports of tasks that cannot be answered, newest first, with how many reports each task has."""
+    if session.get(Project, project_id) is None:
+        raise errors.NotFound(f"project {project_id} not found")
+    rows = session.execute(
+        select(TaskProblem, Worker.external_id, Task.external_id)
+        .join(Worker, Worker.id == TaskProblem.worker_id).join(Task, Task.id == TaskProblem.task_id)
+        .where(TaskProblem.project_id == project_id).order_by(TaskProblem.id.desc()).limit(1000)).all()
+    per_task: dict[int, int] = {}
+    for problem, _w, _t in rows:
+        per_task[problem.task_id] = per_task.get(problem.task_id, 0) + 1
+    return [{"id": p.id, "task_id": p.task_id, "task_external_id": ext, "worker_id": worker, "problem": p.problem,
+             "detail": p.detail, "created_at": p.created_at.isoformat(), "reports_of_task": per_task[p.task_id]}
+            for p, worker, ext in rows]
 
 
 @router.get("/annotate/{project_id}/done", response_class=HTMLResponse, tags=["annotate"])

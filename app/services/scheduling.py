@@ -25,7 +25,7 @@ from pydantic import ValidationError
 from sqlalchemy import Connection, func, select
 from sqlalchemy.orm import Session
 
-from annotation_tasks import AnswerInvalid, get_kind
+from annotation_tasks import AnswerInvalid, get_kind, pacing
 from app.models import Assignment, Project, Task, Worker, WorkerSession
 from app.security import hash_token, new_assignment_id, new_submit_token, new_worker_token, token_matches
 from app.services.errors import Conflict, Forbidden, Invalid, NotFound, ServiceError, TooMany, Unauthorized
@@ -737,7 +737,7 @@ def answer_rule(credential_hash: str | tuple[str, ...] | None, session_hash: str
 
 
 def answer_in(tx: WorkerTx, assignment_id: str, submit_token: str, answer: Any, client_submission_id: str | None,
-              active_ms: int | None, now: datetime, min_seconds_on_task: float = 0.0,
+              active_ms: int | None, now: datetime, min_seconds_on_task: float | None = 0.0,
               credential_hash: str | None = None) -> SubmitResult:
     """Store the answer of the session whose token hashes to `credential_hash`, in `tx`. A ServiceError
     raised after a write means: keep that write. The receipt is the caller's to sign (`receipt_for`)."""
@@ -774,10 +774,11 @@ def answer_in(tx: WorkerTx, assignment_id: str, submit_token: str, answer: Any, 
             tx.run("expire", {"aid": aid})
             raise Conflict("the lease expired and its slot was given to another worker")
 
-    flagged_fast = _too_fast(active_ms, min_seconds_on_task)
+    flagged_fast = _too_fast(active_ms, min_seconds_on_task, kind)
     if flagged_fast and not flagged:
+        limit = pacing.min_seconds_on_task(kind, min_seconds_on_task)
         tx.run("flag_worker", {"wid": worker_id, "yes": True,
-                               "reason": f"answered in {active_ms} ms (minimum {min_seconds_on_task:g} s)"})
+                               "reason": f"answered in {active_ms} ms (minimum {limit:g} s)"})
     answers_count += 1
     adaptive = bool(tx.dialect.read_json(adaptive))
     params = {"aid": aid, "pid": project_id, "tid": task_id, "wid": worker_id, "answer": json.dumps(stored_answer),
@@ -804,8 +805,12 @@ def answer_in(tx: WorkerTx, assignment_id: str, submit_token: str, answer: Any, 
                         worker=worker, credential_hash=session_hash)
 
 
-def _too_fast(active_ms: int | None, min_seconds_on_task: float) -> bool:
-    return bool(min_seconds_on_task and active_ms is not None and active_ms < min_seconds_on_task * 1000)
+def _too_fast(active_ms: int | None, min_seconds_on_task: float | None, kind: str) -> bool:
+    """Sooner than the kind's threshold (annotation_tasks.pacing); `min_seconds_on_task` None: the kind's."""
+    if active_ms is None:
+        return False
+    limit = pacing.min_seconds_on_task(kind, min_seconds_on_task)
+    return bool(limit and active_ms < limit * 1000)
 
 
 @dataclass(frozen=True)
@@ -817,7 +822,7 @@ class AnswerRequest:
     client_submission_id: str | None
     active_ms: int | None
     now: datetime
-    min_seconds_on_task: float = 0.0
+    min_seconds_on_task: float | None = 0.0
     credential_hash: str | None = None
 
 
@@ -849,7 +854,7 @@ def answer_many(tx: WorkerTx, requests: list[AnswerRequest]) -> list[SubmitResul
         (aid, status, token_hash, task_id, worker_id, project_id, leased_at, expires_at, blocked, flagged,
          payload, _, required, answers_count, is_gold, kind, adaptive, build_id, worker_source,
          worker_external_id, session_hash) = row
-        flagged_fast = _too_fast(request.active_ms, request.min_seconds_on_task)
+        flagged_fast = _too_fast(request.active_ms, request.min_seconds_on_task, kind)
         count = counted.get(task_id, (answers_count, ""))[0] + 1
         stored_answer = None
         if not (aid in seen or task_id in alone or status != "leased" or blocked or is_gold
@@ -926,7 +931,7 @@ def after_stored(tx: WorkerTx, result: SubmitResult, now: datetime) -> SubmitRes
 
 def answer_and_advance(tx: WorkerTx, assignment_id: str, submit_token: str, answer: Any,
                        client_submission_id: str | None, active_ms: int | None, now: datetime,
-                       min_seconds_on_task: float = 0.0, credential_hash: str | None = None) -> SubmitResult:
+                       min_seconds_on_task: float | None = 0.0, credential_hash: str | None = None) -> SubmitResult:
     """`answer_in`, then `after_answer`: what an answer does, in `tx`."""
     result = answer_in(tx, assignment_id, submit_token, answer, client_submission_id, active_ms, now,
                        min_seconds_on_task, credential_hash)
@@ -945,7 +950,7 @@ class NextLease:
 
 def answer_and_lease_next(tx: WorkerTx, assignment_id: str, submit_token: str, answer: Any,
                           client_submission_id: str | None, active_ms: int | None, now: datetime,
-                          min_seconds_on_task: float = 0.0,
+                          min_seconds_on_task: float | None = 0.0,
                           credential_hash: str | None = None) -> tuple[SubmitResult, NextLease]:
     """`answer_and_advance`, then the same worker's next lease in the same project, in `tx`: one round trip
     per task for an annotator instead of two. The answer stands whatever the lease part gives; an error
@@ -977,7 +982,7 @@ def next_lease(lease: Lease | None) -> NextLease:
 
 def submit_answer(session: Session, assignment_id: str, submit_token: str, answer: Any,
                   client_submission_id: str | None, active_ms: int | None, now: datetime,
-                  min_seconds_on_task: float = 0.0, credential_hash: str | None = None) -> SubmitResult:
+                  min_seconds_on_task: float | None = 0.0, credential_hash: str | None = None) -> SubmitResult:
     """`answer_and_advance` in the session's own transaction (for scripts and tests)."""
     return in_session(session, answer_and_advance, assignment_id, submit_token, answer, client_submission_id,
                       active_ms, now, min_seconds_on_task, credential_hash)

@@ -8,8 +8,14 @@
  *   answer(state)         the answer object, or null while the answer is not valid yet
  *   hint(state)           optional: a short text saying what is still missing
  *   onKey(event, ctx)     optional: handle a key; return true when handled
+ *   confirm(state)        optional: a question to ask before this answer is sent (e.g. "no part placed?")
  * The core owns undo (a stack of states), time on task, submission with retries, platform hand-off
- * (MTurk external submit, completion page) and the messages a worker sees.
+ * (MTurk external submit, completion page) and the messages a worker sees, and the rules that keep a
+ * worker from sending what they did not choose: Enter submits only a state the worker changed, never on
+ * auto-repeat and never before the kind's minimum time on task; a pointer click leaves no button focused
+ * (so Enter cannot press it again); an image that fails to load blocks Submit and offers "report a
+ * problem", which gives the task back. The answer in progress is kept per assignment in localStorage, so
+ * a reload resumes it.
  */
 (function () {
   "use strict";
@@ -105,10 +111,17 @@
     this.stored = false;
     this.timer = new ActiveTimer();
     this.submissionId = newSubmissionId();
+    this.minMs = Math.max(0, Number(data.min_seconds_on_task) || 0) * 1000;
+    this.dwellTimer = null;
+    this.broken = [];  // image URLs of this task that failed to load
+    this.asked = false; // the kind's confirm question was answered "send it"
+    this.submitted = 0; // answers of this worker in this project, as the server counts them
+    this.cap = data.progress && data.progress.max_tasks ? Number(data.progress.max_tasks) : 0;
     this.els = {
       submit: $("submit-button"), undo: $("undo-button"), message: $("message"), hint: $("hint"),
       progress: $("progress-count"), instructions: $("instructions"), start: $("start-button"),
-      help: $("help-button"), closeHelp: $("close-help-button"),
+      help: $("help-button"), closeHelp: $("close-help-button"), total: $("progress-total"),
+      report: $("report-button"),
     };
   }
 
@@ -117,10 +130,16 @@
     this.kind.setup(this);
     this.els.submit.addEventListener("click", function () { self.submit(); });
     this.els.undo.addEventListener("click", function () { self.undo(); });
-    if (this.els.start) this.els.start.addEventListener("click", function () { self.closeInstructions(); });
+    if (this.els.start) this.els.start.addEventListener("click", function () { self.closeInstructions(); window.scrollTo(0, 0); });
     if (this.els.help) this.els.help.addEventListener("click", function () { self.toggleInstructions(); });
     if (this.els.closeHelp) this.els.closeHelp.addEventListener("click", function () { self.closeInstructions(); });
+    if (this.els.report) this.els.report.addEventListener("click", function () { self.offerReport(); });
     document.addEventListener("keydown", function (e) { self.onKey(e); });
+    // A button clicked with a pointer gives up the focus: Enter must submit, not press it again.
+    document.addEventListener("click", function (e) {
+      var b = e.target && e.target.closest ? e.target.closest("button, input[type=checkbox], input[type=radio]") : null;
+      if (b && e.detail > 0 && b !== self.els.submit && b.blur) b.blur();
+    }, true);
     this.showProgress();
     var seen = this.instructionsSeen();
     if (seen || this.data.preview) {
@@ -131,7 +150,7 @@
       document.body.classList.add("intro");
       if (this.els.start) this.els.start.focus();
     }
-    if (!document.body.classList.contains("intro")) this.timer.start();
+    if (!document.body.classList.contains("intro")) this.startTimer();
     if (this.els.start) this.els.start.disabled = false;
     if (this.lease || this.data.preview) {
       if (this.lease) this.loadTask(this.lease);
@@ -151,7 +170,13 @@
       return res.text().then(function (text) {
         var json = null;
         try { json = text ? JSON.parse(text) : null; } catch (e) { json = null; }
-        if (res.status === 200 || res.status === 201) { self.nextTask(true); return; }
+        if (res.status === 200 || res.status === 201) {
+          if (json && typeof json.submitted === "number") self.submitted = json.submitted;
+          if (json && json.max_tasks) self.cap = Number(json.max_tasks);
+          self.showProgress();
+          self.nextTask(true);
+          return;
+        }
         var detail = errorDetail(json);
         if (res.status === 409) {
           self.say("error", "This worker id is already in use in another browser or device. Continue there, " +
@@ -181,7 +206,7 @@
     this.els.instructions.hidden = true;
     document.body.classList.remove("intro");
     if (this.els.help) this.els.help.setAttribute("aria-expanded", "false");
-    if (wasIntro) this.timer.start();
+    if (wasIntro) this.startTimer();
   };
   App.prototype.toggleInstructions = function () {
     if (this.els.instructions.hidden) {
@@ -193,21 +218,48 @@
     }
   };
 
-  /* ---- progress in this browser session ---- */
-  App.prototype.progressKey = function () { return "crowdset.done." + this.data.project.id; };
-  App.prototype.doneCount = function () {
-    var s = storage("session");
-    var n = 0;
-    try { n = parseInt((s && s.getItem(this.progressKey())) || "0", 10) || 0; } catch (e) { n = 0; }
-    return n;
-  };
+  /* ---- progress: the server's count of this worker's answers, "k of n" where the project caps it ---- */
   App.prototype.showProgress = function () {
-    if (this.els.progress) this.els.progress.textContent = String(this.doneCount());
+    if (this.els.progress) this.els.progress.textContent = String(this.submitted);
+    if (this.els.total) {
+      this.els.total.textContent = this.cap ? String(this.cap) : "";
+      var box = this.els.total.parentNode;
+      if (box && box.classList) box.classList.toggle("capped", !!this.cap);
+    }
   };
   App.prototype.countDone = function () {
-    var s = storage("session");
-    try { if (s) s.setItem(this.progressKey(), String(this.doneCount() + 1)); } catch (e) { /* ignore */ }
+    this.submitted += 1;
     this.showProgress();
+  };
+
+  /* ---- the answer in progress, kept per assignment so that a reload resumes it ---- */
+  App.prototype.draftKey = function (lease) {
+    return "crowdset.draft." + this.data.project.id + "." + ((lease || this.lease || {}).assignment_id || "");
+  };
+  App.prototype.saveDraft = function () {
+    if (!this.lease || !this.lease.assignment_id || this.stored || this.state === null) return;
+    var s = storage("local");
+    try { if (s) s.setItem(this.draftKey(), JSON.stringify({ state: this.state, history: this.history.slice(-50) })); }
+    catch (e) { /* full or private mode: the draft is only a convenience */ }
+  };
+  App.prototype.dropDrafts = function (keep) {
+    var s = storage("local");
+    if (!s) return;
+    var prefix = "crowdset.draft." + this.data.project.id + ".";
+    try {
+      for (var i = s.length - 1; i >= 0; i--) {
+        var k = s.key(i);
+        if (k && k.indexOf(prefix) === 0 && k !== keep) s.removeItem(k);
+      }
+    } catch (e) { /* ignore */ }
+  };
+  App.prototype.readDraft = function (lease) {
+    var s = storage("local");
+    try {
+      var raw = s && s.getItem(this.draftKey(lease));
+      var d = raw ? JSON.parse(raw) : null;
+      return d && d.state !== undefined && d.state !== null ? d : null;
+    } catch (e) { return null; }
   };
 
   /* ---- state and undo ---- */
@@ -217,16 +269,97 @@
     this.pending = null;
     this.stored = false;
     this.submissionId = newSubmissionId();
+    this.broken = [];
+    this.asked = false;
     this.state = this.kind.load(clone(lease.task.payload), this);
+    var draft = lease.assignment_id ? this.readDraft(lease) : null;
+    this.dropDrafts(lease.assignment_id ? this.draftKey(lease) : null);
+    if (draft) {
+      this.state = draft.state;
+      this.history = Array.isArray(draft.history) ? draft.history : [];
+    }
     this.clearMessage();
+    if (draft) this.say("info", "Your answer in progress was restored.");
     this.refresh();
+    this.watchImages();
     document.body.setAttribute("data-task-id", lease.task.id == null ? "" : String(lease.task.id));
+  };
+  App.prototype.startTimer = function () { this.timer.start(); this.refresh(); };
+  /* Milliseconds of active time still needed before this task may be submitted. */
+  App.prototype.dwellLeft = function () {
+    if (!this.minMs || !this.timer.running) return this.minMs && !this.timer.running ? this.minMs : 0;
+    return Math.max(0, this.minMs - this.timer.ms());
+  };
+
+  /* ---- images that fail to load: no answer can be given; the task can be reported and given back ---- */
+  App.prototype.watchImages = function () {
+    var self = this;
+    var lease = this.lease;
+    var urls = [];
+    var root = $("workspace") || document;
+    Array.prototype.forEach.call(root.querySelectorAll("image, img"), function (node) {
+      var u = node.getAttribute("href") || node.getAttribute("src");
+      if (u && urls.indexOf(u) < 0) urls.push(u);
+    });
+    urls.forEach(function (u) {
+      var probe = new Image();
+      probe.onerror = function () { if (self.lease === lease) self.imageFailed(u); };
+      probe.src = u;
+    });
+  };
+  App.prototype.imageFailed = function (url) {
+    if (this.broken.indexOf(url) >= 0) return;
+    this.broken.push(url);
+    document.body.setAttribute("data-image-failed", "1");
+    this.refresh();
+    var self = this;
+    this.say("error", "An image of this task did not load, so it cannot be answered. Report the problem to " +
+      "get another task.", [{ label: "Report a problem and skip", id: "report-image-button",
+        run: function () { self.reportProblem("image_failed"); } }]);
+  };
+  App.prototype.offerReport = function () {
+    if (!this.lease || this.stored || this.busy || this.data.preview) return;
+    var self = this;
+    this.say("info", "What is wrong with this task? It goes back to the pool and you get another one.", [
+      { label: "An image does not load", id: "report-image-failed", run: function () { self.reportProblem("image_failed"); } },
+      { label: "It cannot be answered", id: "report-unanswerable", run: function () { self.reportProblem("unanswerable"); } },
+      { label: "Cancel", id: "report-cancel", run: function () { self.clearMessage(); } },
+    ]);
+  };
+  App.prototype.reportProblem = function (problem) {
+    var self = this;
+    var lease = this.lease;
+    if (!lease || !lease.assignment_id || this.busy || this.stored) return;
+    this.busy = true;
+    this.refresh();
+    var body = { assignment_id: lease.assignment_id, submit_token: lease.submit_token, problem: problem,
+      detail: this.broken.slice(0, 3).join(" ") };
+    this.post(this.data.problem_url, body).then(function (res) {
+      self.busy = false;
+      if (res.ok) {
+        self.stored = true;
+        self.dropDrafts(null);
+        self.refresh();
+        self.say("ok", "Thank you, the problem was reported. Loading another task…");
+        if (self.data.mturk) { self.finish(); return; }
+        self.nextTask();
+      } else {
+        self.refresh();
+        self.say("error", "The report was not accepted (HTTP " + res.status + ").");
+      }
+    }, function () {
+      self.busy = false;
+      self.refresh();
+      self.say("error", "Could not reach the server to report the problem.");
+    });
   };
   App.prototype.commit = function (next) {
     if (JSON.stringify(next) === JSON.stringify(this.state)) return;
     this.history.push(clone(this.state));
     this.state = next;
+    this.asked = false;
     this.refresh();
+    this.saveDraft();
   };
   App.prototype.replace = function (next) { this.state = next; this.refresh(); };
   App.prototype.begin = function () { this.pending = clone(this.state); };
@@ -234,23 +367,32 @@
     if (this.pending !== null && JSON.stringify(this.pending) !== JSON.stringify(this.state)) this.history.push(this.pending);
     this.pending = null;
     this.refresh();
+    this.saveDraft();
   };
   App.prototype.undo = function () {
     if (!this.history.length || this.busy) return;
     this.state = this.history.pop();
     this.refresh();
+    this.saveDraft();
   };
   App.prototype.refresh = function () {
     if (this.state === null) return;
     this.kind.render(this.state, this);
     var answer = this.kind.answer(this.state);
-    var blocked = this.data.preview || this.busy || this.stored || !this.lease;
-    this.els.submit.disabled = blocked || answer === null;
+    var blocked = this.data.preview || this.busy || this.stored || !this.lease || this.broken.length > 0;
+    var wait = this.dwellLeft();
+    this.els.submit.disabled = blocked || answer === null || wait > 0;
     this.els.undo.disabled = this.busy || this.stored || this.history.length === 0;
+    if (this.els.report) this.els.report.disabled = this.data.preview || this.busy || this.stored || !this.lease;
     var hint = "";
     if (this.data.preview) hint = "Preview: accept the HIT to start working.";
     else if (answer === null && this.kind.hint) hint = this.kind.hint(this.state) || "";
+    else if (wait > 0 && answer !== null) hint = "Take a moment to check your answer.";
     if (this.els.hint) this.els.hint.textContent = hint;
+    if (this.dwellTimer) window.clearTimeout(this.dwellTimer);
+    this.dwellTimer = null;
+    var self = this;
+    if (wait > 0 && !blocked) this.dwellTimer = window.setTimeout(function () { self.refresh(); }, Math.min(wait, 1000) + 25);
   };
 
   /* ---- keyboard ---- */
@@ -272,12 +414,30 @@
       e.preventDefault(); this.undo(); return;
     }
     if (e.key === "Enter" && (e.ctrlKey || e.metaKey || (!typing && !e.altKey && !e.shiftKey && !this.buttonFocused(e.target)))) {
-      e.preventDefault(); this.submit(); return;
+      e.preventDefault();
+      this.submitByKey(e);
+      return;
     }
+    if (e.repeat && e.key === "Enter") { e.preventDefault(); return; }  // a held Enter presses no button
     if (this.kind.onKey && this.kind.onKey(e, this)) { e.preventDefault(); return; }
     if (typing || e.ctrlKey || e.metaKey || e.altKey) return;
     if (e.key === "u" || e.key === "U" || e.key === "Backspace") { e.preventDefault(); this.undo(); return; }
     if (e.key === "?" || e.key === "h" || e.key === "H") { e.preventDefault(); this.toggleInstructions(); }
+  };
+  /* Enter submits only a deliberate state: a fresh press (not auto-repeat), on a state the worker made
+     (not the task as it loaded), after the kind's minimum time on task. */
+  App.prototype.submitByKey = function (e) {
+    if (e.repeat) return;
+    if (!this.lease || this.stored || this.busy) return;
+    if (this.history.length === 0 && this.kind.answer(this.state) !== null) {
+      if (this.els.hint) this.els.hint.textContent = "Nothing changed yet: make your choice, or press the Submit button to send this answer as it is.";
+      return;
+    }
+    if (this.dwellLeft() > 0) {
+      if (this.els.hint) this.els.hint.textContent = "Too quick: look at the task once more, then press Enter again.";
+      return;
+    }
+    this.submit();
   };
   App.prototype.buttonFocused = function (target) {
     return !!(target && target.tagName && target.tagName.toLowerCase() === "button");
@@ -321,9 +481,17 @@
   };
   App.prototype.submit = function () {
     var self = this;
-    if (this.busy || this.stored || this.data.preview || !this.lease) return;
+    if (this.busy || this.stored || this.data.preview || !this.lease || this.broken.length) return;
     var answer = this.kind.answer(this.state);
-    if (answer === null) return;
+    if (answer === null || this.dwellLeft() > 0) return;
+    var question = this.kind.confirm ? this.kind.confirm(this.state) : null;
+    if (question && !this.asked) {
+      this.say("warn", question, [
+        { label: "Yes, submit it", id: "confirm-submit", run: function () { self.asked = true; self.submit(); } },
+        { label: "No, go back", id: "confirm-cancel", run: function () { self.clearMessage(); } },
+      ]);
+      return;
+    }
     this.busy = true;
     this.refresh();
     this.say("info", "Saving your answer…");
@@ -374,6 +542,7 @@
   };
   App.prototype.afterStored = function (body) {
     this.countDone();
+    this.dropDrafts(null);
     var s = storage("local");
     try { if (s) s.setItem(this.instructionsKey(), "1"); } catch (e) { /* ignore */ }
     if (this.data.mturk) { this.mturkSubmit(body.receipt || ""); return; }
@@ -384,7 +553,7 @@
   };
   App.prototype.showTask = function (lease) {
     this.loadTask(lease);
-    this.timer.start();
+    this.startTimer();
     window.scrollTo(0, 0);
   };
   App.prototype.mturkSubmit = function (receipt) {
@@ -415,7 +584,7 @@
         if (res.status === 201 || res.status === 200) {
           if (first) {
             self.loadTask(json);
-            if (!document.body.classList.contains("intro")) self.timer.start();
+            if (!document.body.classList.contains("intro")) self.startTimer();
           } else self.showTask(json);
         } else {
           self.say("error", "Could not get the next task (HTTP " + res.status + (errorDetail(json) ? ": " + errorDetail(json) : "") + ").",

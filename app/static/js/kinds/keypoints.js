@@ -209,6 +209,10 @@
       if (state.points.some(function (p) { return p === null; })) return null;
       return { keypoints: state.points.map(function (p) { return p[2] === 0 ? [0, 0, 0] : [p[0], p[1], p[2]]; }) };
     },
+    confirm: function (state) {
+      if (!state.points.every(function (p) { return p && p[2] === 0; })) return null;
+      return "Every part is marked \u201cnot in the image\u201d: this person gets no keypoints at all. Send it like that?";
+    },
     hint: function (state) {
       var left = state.points.filter(function (p) { return p === null; }).length;
       return left + " part" + (left === 1 ? "" : "s") + " left: click each, or press N when it is outside the photo.";
