@@ -123,7 +123,7 @@
       }
       if (inFilter) {
         if (e.key === "Enter") {
-          if (!els.filter.value) { ctx.submit(); return true; }
+          if (!els.filter.value) { ctx.submitByKey(e); return true; }
           var first = firstMatch();
           if (first) toggleAction(ctx, parseInt(first.value, 10));
           els.filter.value = "";
