@@ -70,11 +70,11 @@ def wait_for_next_task(page, previous_task_id: str) -> None:
 def scene_point(page, x: float, y: float, selector: str = "#scene") -> tuple[float, float]:
     """Screen coordinates of an image pixel in a scene (the SVG's viewBox is the image)."""
     box = page.locator(selector).bounding_box()
-    vb = page.eval_on_selector(selector, "s => [s.viewBox.baseVal.width, s.viewBox.baseVal.height]")
+    vb = page.eval_on_selector(selector, "s => { const v = s.viewBox.baseVal; return [v.width, v.height, v.x, v.y]; }")
     scale = min(box["width"] / vb[0], box["height"] / vb[1])
     ox = box["x"] + (box["width"] - vb[0] * scale) / 2
     oy = box["y"] + (box["height"] - vb[1] * scale) / 2
-    return ox + x * scale, oy + y * scale
+    return ox + (x - vb[2]) * scale, oy + (y - vb[3]) * scale  # a zoomed scene's viewBox starts inside the image
 
 
 def coco_sample() -> dict:

@@ -24,10 +24,10 @@ def page_event_fails():
 
 def scene_point(page, x: float, y: float) -> tuple[float, float]:
     box = page.locator("#scene").bounding_box()
-    vb = page.eval_on_selector("#scene", "s => [s.viewBox.baseVal.width, s.viewBox.baseVal.height]")
+    vb = page.eval_on_selector("#scene", "s => { const v = s.viewBox.baseVal; return [v.width, v.height, v.x, v.y]; }")
     scale = min(box["width"] / vb[0], box["height"] / vb[1])
-    return (box["x"] + (box["width"] - vb[0] * scale) / 2 + x * scale,
-            box["y"] + (box["height"] - vb[1] * scale) / 2 + y * scale)
+    return (box["x"] + (box["width"] - vb[0] * scale) / 2 + (x - vb[2]) * scale,
+            box["y"] + (box["height"] - vb[1] * scale) / 2 + (y - vb[3]) * scale)
 
 
 def test_clicking_every_part_stores_a_coco_answer(page, live_server):

@@ -271,6 +271,7 @@
     this.submissionId = newSubmissionId();
     this.broken = [];
     this.asked = false;
+    document.body.removeAttribute("data-image-failed");
     this.state = this.kind.load(clone(lease.task.payload), this);
     var draft = lease.assignment_id ? this.readDraft(lease) : null;
     this.dropDrafts(lease.assignment_id ? this.draftKey(lease) : null);
