@@ -21,7 +21,7 @@ from typing import Any
 from pydantic import ValidationError
 from sqlalchemy.orm import Session
 
-from annotation_tasks import AnswerInvalid, get_kind
+from annotation_tasks import AnswerInvalid, get_kind, pacing
 from app.models import Assignment, WorkerSession
 from app.security import token_matches
 from app.services.errors import Conflict, Forbidden, Invalid, NotFound, ServiceError, Unauthorized
@@ -114,8 +114,13 @@ class AnswerObstacle(StrEnum):
     ADAPTIVE_COMPLETION = "it reaches the required answers under adaptive redundancy: the crowd model decides"
 
 
-def too_fast(active_ms: int | None, min_seconds_on_task: float) -> bool:
-    return bool(min_seconds_on_task and active_ms is not None and active_ms < min_seconds_on_task * 1000)
+def too_fast(active_ms: int | None, min_seconds_on_task: float | None, kind: str) -> bool:
+    """Sooner than the threshold in force (annotation_tasks/pacing.py): the server's setting, or the
+    kind's own when it is None."""
+    if active_ms is None:
+        return False
+    limit = pacing.min_seconds_on_task(kind, min_seconds_on_task)
+    return bool(limit and active_ms < limit * 1000)
 
 
 def answer_obstacles(ctx: AnswerContext, request: AnswerRequest, count: int) -> frozenset[AnswerObstacle]:
@@ -133,7 +138,7 @@ def answer_obstacles(ctx: AnswerContext, request: AnswerRequest, count: int) -> 
         obstacles.add(AnswerObstacle.BLOCKED)
     if ctx.status == AssignmentStatus.EXPIRED or ctx.expires_at <= request.now:
         obstacles.add(AnswerObstacle.EXPIRED)
-    if too_fast(request.active_ms, request.min_seconds_on_task) and not ctx.flagged:
+    if too_fast(request.active_ms, request.min_seconds_on_task, ctx.kind) and not ctx.flagged:
         obstacles.add(AnswerObstacle.NEWLY_TOO_FAST)
     if ctx.is_gold:
         obstacles.add(AnswerObstacle.GOLD)
@@ -180,11 +185,11 @@ def answer_in(tx: WorkerTx, request: AnswerRequest) -> SubmitResult:
             tx.run("expire", {"aid": aid})
             raise Conflict("the lease expired and its slot was given to another worker")
 
-    flagged_fast = too_fast(request.active_ms, request.min_seconds_on_task)
+    flagged_fast = too_fast(request.active_ms, request.min_seconds_on_task, ctx.kind)
     if AnswerObstacle.NEWLY_TOO_FAST in obstacles:
+        limit = pacing.min_seconds_on_task(ctx.kind, request.min_seconds_on_task)
         tx.run("flag_worker", {"wid": worker_id, "yes": True,
-                               "reason": f"answered in {request.active_ms} ms "
-                                         f"(minimum {request.min_seconds_on_task:g} s)"})
+                               "reason": f"answered in {request.active_ms} ms (minimum {limit:g} s)"})
     params = {"aid": aid, "pid": project_id, "tid": task_id, "wid": worker_id, "answer": json.dumps(stored_answer),
               "csid": request.client_submission_id, "started": ctx.leased_at, "now": tx.dialect.when(now),
               "active_ms": request.active_ms, "flagged_fast": flagged_fast, "count": answers_count}
@@ -260,7 +265,8 @@ def answer_many(tx: WorkerTx, requests: list[AnswerRequest]) -> list[SubmitResul
                                      build_id=ctx.build_id, worker=ctx.worker, credential_hash=ctx.session_hash)
         answers.append((i, (ctx.assignment_id, ctx.project_id, ctx.task_id, ctx.worker_id, json.dumps(stored_answer),
                             request.client_submission_id, ctx.leased_at, tx.dialect.when(request.now),
-                            request.active_ms, too_fast(request.active_ms, request.min_seconds_on_task)), result))
+                            request.active_ms, too_fast(request.active_ms, request.min_seconds_on_task, ctx.kind)),
+                        result))
     if not answers:
         return out
     columns = [list(column) for column in zip(*(values for _, values, _ in answers))]
@@ -333,7 +339,7 @@ def answer_request(tx: WorkerTx, request: AnswerRequest):
 
 def submit_answer(session: Session, assignment_id: str, submit_token: str, answer: Any,
                   client_submission_id: str | None, active_ms: int | None, now: datetime,
-                  min_seconds_on_task: float = 0.0, credential_hash: str | tuple[str, ...] | None = None
+                  min_seconds_on_task: float | None = 0.0, credential_hash: str | tuple[str, ...] | None = None
                   ) -> SubmitResult:
     """`answer_and_advance` in the session's own transaction (for scripts and tests)."""
     return in_session(session, answer_and_advance, AnswerRequest(

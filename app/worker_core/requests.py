@@ -35,7 +35,7 @@ class AnswerRequest:
     client_submission_id: str | None
     active_ms: int | None
     now: datetime
-    min_seconds_on_task: float = 0.0
+    min_seconds_on_task: float | None = 0.0  # None: each kind's own threshold (annotation_tasks/pacing.py)
     credential_hash: str | tuple[str, ...] | None = None
     lease_next: bool = False
 

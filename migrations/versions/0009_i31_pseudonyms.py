@@ -1,7 +1,7 @@
 """worker pseudonyms in exports
 
-Revision ID: 0008_i31_pseudonyms
-Revises: 0007_i27_jobs
+Revision ID: 0009_i31_pseudonyms
+Revises: 0008_i30_task_problems
 
 Exports name workers by a pseudonym (a keyed HMAC of their platform and id, made once per worker and
 kept, so it is the same in every export of the deployment) unless the admin asks for raw ids, which the
@@ -12,8 +12,8 @@ from __future__ import annotations
 import sqlalchemy as sa
 from alembic import op
 
-revision = "0008_i31_pseudonyms"
-down_revision = "0007_i27_jobs"
+revision = "0009_i31_pseudonyms"
+down_revision = "0008_i30_task_problems"
 branch_labels = None
 depends_on = None
 
