@@ -30,7 +30,12 @@ class OnlineMulticlass:
     by EM, warm-started on every :meth:`partial_fit`.
 
     A task is finished when ``n_votes >= max_votes`` or ``n_votes >= min_votes`` and
-    ``risk = 1 - max_k P(z = k | votes) <= min_risk`` (:meth:`is_finished`). Between refits the
+    ``risk = 1 - max_k P(z = k | votes) <= min_risk`` (:meth:`is_finished`). Workers named in
+    ``machine_workers`` (a predictor's votes, one on every task, unlike any person's) get their own
+    record learned like anyone's, but do not shape the pooled prior a new person starts from, and
+    with more than two classes their record is one accuracy (errors spread evenly): a model voting
+    as several score-bin workers has few votes per bin, and a full confusion matrix fitted on them
+    would read chance agreements as skill. Between refits the
     service gets one task's posterior from its votes and the stored worker records with
     :meth:`task_posterior`, which costs O(votes of that task).
 
@@ -51,6 +56,7 @@ class OnlineMulticlass:
         n_iter: int = 50,
         partial_iter: int = 10,
         tol: float = 1e-6,
+        machine_workers: Sequence[Any] = (),
     ):
         self.classes = classes
         self.min_risk = min_risk
@@ -62,6 +68,7 @@ class OnlineMulticlass:
         self.n_iter = n_iter
         self.partial_iter = partial_iter
         self.tol = tol
+        self.machine_workers = machine_workers
 
     # -- fitting --------------------------------------------------------------------------------
     def fit(self, tasks, workers, labels) -> "OnlineMulticlass":
@@ -159,7 +166,13 @@ class OnlineMulticlass:
             log_obs = self._log_obs_for(votes.n_workers)
             _, class_totals, by_vote = matrix.posterior(_by_vote(log_obs), self.log_prior_, out=proba, next_soft=True)
         else:
-            counts = vote_counts(votes.t, votes.y, n_tasks, k)
+            if self.machine_workers:
+                # Start from the people's votes alone: started from every vote, EM can settle where
+                # the machine (on every task) is the truth and the people are noise.
+                human = ~self._machine_mask(votes.n_workers)[votes.w]
+                counts = vote_counts(votes.t[human], votes.y[human], n_tasks, k)
+            else:
+                counts = vote_counts(votes.t, votes.y, n_tasks, k)
             proba[:] = (counts + 1.0 / k) / (counts.sum(axis=1, keepdims=True) + 1.0)
             class_totals, by_vote = proba.sum(axis=0), matrix.soft_counts(proba)
         previous = None
@@ -251,15 +264,39 @@ class OnlineMulticlass:
         """`soft[w, true, observed]` expected counts, `class_totals` the posteriors summed over
         tasks -> pooled prior and per-worker log confusions."""
         k = soft.shape[1]
-        pooled = soft.sum(axis=0) + self.pooled_strength * self._base_belief(k)
+        machine = self._machine_mask(soft.shape[0]) if self.machine_workers else None
+        pooled_from = soft if machine is None else soft[~machine]
+        pooled = pooled_from.sum(axis=0) + self.pooled_strength * self._base_belief(k)
         pooled /= pooled.sum(axis=1, keepdims=True)
         per_worker = soft + self.prior_strength * pooled
+        if machine is not None and machine.any():
+            # A machine starts from knowing nothing (uniform rows), not from the crowd's prior.
+            per_worker[machine] = soft[machine] + self.prior_strength / k
+        if machine is not None and k > 2 and machine.any():
+            # One coin: right with probability `right`, each wrong label alike.
+            counts = per_worker[machine]
+            right = np.trace(counts, axis1=1, axis2=2) / counts.sum(axis=(1, 2))
+            coin = np.broadcast_to(((1.0 - right) / (k - 1))[:, None, None], counts.shape).copy()
+            idx = np.arange(k)
+            coin[:, idx, idx] = right[:, None]
+            per_worker[machine] = coin
         per_worker /= per_worker.sum(axis=2, keepdims=True)
         class_totals = class_totals + 1.0
         self.pooled_ = pooled
         self.log_pooled_ = np.log(pooled)
         self.log_obs_ = np.log(per_worker)
         self.log_prior_ = np.log(class_totals / class_totals.sum())
+
+    def _machine_ids(self) -> set:
+        return set(self.machine_workers)
+
+    def _machine_mask(self, n_workers: int) -> np.ndarray:
+        mask = np.zeros(n_workers, dtype=bool)
+        for worker in self.machine_workers:
+            code = self._worker_index.get(worker)
+            if code is not None and code < n_workers:
+                mask[code] = True
+        return mask
 
     def _prior_state(self) -> None:
         if not hasattr(self, "_task_index"):
@@ -276,7 +313,9 @@ class OnlineMulticlass:
         have = self.log_obs_.shape[0]
         if have >= n_workers:
             return self.log_obs_[:n_workers]
-        extra = np.broadcast_to(self.log_pooled_, (n_workers - have,) + self.log_pooled_.shape)
+        extra = np.broadcast_to(self.log_pooled_, (n_workers - have,) + self.log_pooled_.shape).copy()
+        if self.machine_workers:
+            extra[self._machine_mask(n_workers)[have:]] = -np.log(self.log_pooled_.shape[0])
         return np.concatenate([self.log_obs_, extra])
 
     # -- per-task queries (cheap: no refit) ----------------------------------------------------
@@ -299,7 +338,12 @@ class OnlineMulticlass:
             if label is None or label >= self.log_obs_.shape[1]:
                 raise ValueError(f"vote {vote!r} is not one of the model's classes {self.classes_.tolist()}")
             code = self._worker_index.get(worker)
-            table = self.log_obs_[code] if code is not None and code < len(self.log_obs_) else self.log_pooled_
+            if code is not None and code < len(self.log_obs_):
+                table = self.log_obs_[code]
+            elif self.machine_workers and worker in self._machine_ids():
+                table = np.full_like(self.log_pooled_, -np.log(len(self.log_prior_)))  # knows nothing yet
+            else:
+                table = self.log_pooled_
             log_post += table[:, label]
         proba, _ = normalise_log(log_post[None, :])
         return proba[0], float(1.0 - proba[0].max())
@@ -362,6 +406,7 @@ class OnlineBinary(OnlineMulticlass):
         n_iter: int = 50,
         partial_iter: int = 10,
         tol: float = 1e-6,
+        machine_workers: Sequence[Any] = (),
     ):
         super().__init__(
             classes=None,
@@ -374,6 +419,7 @@ class OnlineBinary(OnlineMulticlass):
             n_iter=n_iter,
             partial_iter=partial_iter,
             tol=tol,
+            machine_workers=machine_workers,
         )
 
     def _reset(self) -> None:
