@@ -312,8 +312,9 @@ def test_two_exports_of_the_same_data_are_the_same_bytes_and_list_votes_parquet(
     engine.dispose()
     first, second, votes_only = (Path(e.path) for e in done)
     names = sorted(p.name for p in first.iterdir())
-    assert names == ["manifest.json", "relative_depth_lsp_v1.json", "votes.csv", "votes.jsonl", "votes.parquet"]
-    for name in names:
+    assert names == ["CITATION.cff", "README.md", "croissant.json", "manifest.json", "relative_depth_lsp_v1.json",
+                     "votes.csv", "votes.jsonl", "votes.parquet"]
+    for name in names:  # the card too: it holds no time of its own
         if name != "manifest.json":
             assert (first / name).read_bytes() == (second / name).read_bytes(), name
     assert done[0].manifest["files"] == done[1].manifest["files"]
