@@ -5,6 +5,8 @@ import json
 import sys
 from pathlib import Path
 
+from app.cli import describe_error
+
 
 def add_commands(subparsers) -> None:
     from app.services.builds import RECIPES
@@ -72,7 +74,7 @@ def cmd_build(args) -> int:
                                         images=Path(args.images).resolve() if args.images else None, params=params,
                                         media_root=Path(settings.media_root), now=utcnow())
         except ServiceError as exc:
-            return _fail(json.dumps(exc.detail) if not isinstance(exc.detail, str) else exc.detail)
+            return _fail(describe_error(exc))
         described = builds.describe(session, build, utcnow())
     print(json.dumps(described, indent=2, default=str))
     return 0
@@ -98,7 +100,7 @@ def cmd_export(args) -> int:
             export = exporting.start(session, project, args.format, None, utcnow(),
                                      raw_worker_ids=args.raw_worker_ids)
         except ServiceError as exc:
-            return _fail(json.dumps(exc.detail) if not isinstance(exc.detail, str) else exc.detail)
+            return _fail(describe_error(exc))
         export_id = export.id
     from app.jobs import JobRunner, job_for
 

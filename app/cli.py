@@ -181,7 +181,11 @@ COMMAND_MODULES = {
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    from app.services.provenance import crowdset_version
+
     parser = argparse.ArgumentParser(prog="crowdset", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"crowdset {crowdset_version()}")
+    parser.add_argument("--debug", action="store_true", help="show a failing command's traceback")
     sub = parser.add_subparsers(dest="command", required=True)
 
     def db_option(p):
@@ -245,17 +249,61 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def describe_error(exc: BaseException, limit: int = 500) -> str:
+    """One line a person can act on: a refused request's fields and reasons (never its raw JSON), the
+    database's own reason when it cannot be used, else the error's first line, cut at `limit`."""
+    from sqlalchemy.exc import OperationalError
+
+    from app.services.errors import ServiceError
+
+    if isinstance(exc, ServiceError):
+        detail = exc.detail
+        if isinstance(detail, list):
+            parts = []
+            for item in detail:
+                if isinstance(item, dict):
+                    where = ".".join(str(x) for x in item.get("loc", []) if x != "body")
+                    parts.append(f"{where}: {item.get('msg', item)}" if where else str(item.get("msg", item)))
+                else:
+                    parts.append(str(item))
+            text = "; ".join(parts)
+        else:
+            text = str(detail)
+    elif isinstance(exc, OperationalError):
+        reason = str(exc.orig if exc.orig is not None else exc).strip().splitlines() or [type(exc).__name__]
+        text = f"cannot use the database: {reason[0]}"
+    else:
+        first = str(exc).strip().splitlines()
+        text = f"{type(exc).__name__}: {first[0]}" if first else type(exc).__name__
+    return text if len(text) <= limit else text[:limit - 1] + "…"
+
+
+def _command_of(argv: list[str]) -> str | None:
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run a command; an error is one line on stderr (exit 1; 2 for a schema that needs `migrate`), and
+    its traceback only with `--debug`."""
     from app.migrate import SchemaNotAtHead
 
     argv = sys.argv[1:] if argv is None else argv
-    parser = build_parser(argv[0] if argv else None)
+    parser = build_parser(_command_of(argv))
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except SchemaNotAtHead as exc:
         print(f"crowdset {args.command}: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"crowdset {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - the one place a command's failure becomes a line for a person
+        if args.debug:
+            raise
+        print(f"crowdset {args.command}: {describe_error(exc)} (run with --debug for the traceback)",
+              file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":
