@@ -159,11 +159,6 @@ def disagreement(kind: str, answers: list[dict]) -> float:
     return get_kind(kind).disagreement(answers)
 
 
-def result_confidence(result: dict | None, kind: str) -> float | None:
-    """One number in [0, 1] for "how sure is the consolidated result", whatever the method."""
-    return get_kind(kind).confidence(result)
-
-
 # ---------------------------------------------------------------- plots
 
 @dataclass(frozen=True)
