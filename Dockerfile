@@ -5,7 +5,7 @@
 FROM python:3.11-slim
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PORT=8000 WEB_CONCURRENCY=1 \
     CROWDSET_DATABASE_URL=sqlite:////data/crowdset.db \
-    CROWDSET_MEDIA_ROOT=/data/media CROWDSET_EXPORTS_ROOT=/data/exports CROWDSET_SOURCES_ROOT=/data/sources
+    CROWDSET_LOG_FORMAT=json CROWDSET_MEDIA_ROOT=/data/media CROWDSET_EXPORTS_ROOT=/data/exports CROWDSET_SOURCES_ROOT=/data/sources
 # pg_dump for `crowdset backup` on PostgreSQL.
 RUN apt-get update && apt-get install -y --no-install-recommends postgresql-client \
     && rm -rf /var/lib/apt/lists/*

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import os
 import secrets
 import sys
@@ -45,6 +46,7 @@ def cmd_serve(args) -> int:
     if args.no_job_worker:
         os.environ["CROWDSET_JOB_WORKER"] = "false"
     os.environ.setdefault("CROWDSET_FREEZE_GC", "true")
+    os.environ.setdefault("CROWDSET_CONFIGURE_LOGGING", "true")  # each process's root logger: log_format
     # PostgreSQL: each serving process's batches in a database process of its own, where a core is left for it.
     os.environ.setdefault("CROWDSET_DISPATCH_PROCESS", "true" if args.workers < (os.cpu_count() or 1) else "false")
     try:
@@ -54,14 +56,16 @@ def cmd_serve(args) -> int:
     except SchemaNotAtHead as exc:
         print(f"crowdset serve: {exc}", file=sys.stderr)
         return 2
+    # uvicorn's own log config off: its records go through the app's handler (request ids, `log_format`);
+    # the access lines are the app's (`crowdset.access`, with route template, status and duration).
+    logging.getLogger("crowdset.access").disabled = args.no_access_log
     uvicorn.run("app.main:create_app", factory=True, host=args.host, port=args.port, workers=args.workers,
-                log_level=args.log_level, access_log=not args.no_access_log)
+                log_level=args.log_level, access_log=False, log_config=None)
     return 0
 
 
 def cmd_worker(args) -> int:
     """Run jobs until SIGTERM or Ctrl-C: the job being run goes back to the queue, untouched."""
-    import logging
     import signal
 
     from app.db import make_engine, make_sessionmaker
@@ -78,7 +82,10 @@ def cmd_worker(args) -> int:
     settings = Settings(**overrides)
     engine = make_engine(settings.database_url)
     check_schema_at_head(engine)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    from app.observability import configure_logging
+    from app.settings import Settings
+
+    configure_logging(Settings().log_format, args.log_level)
     runner = JobRunner(make_sessionmaker(engine), settings)
 
     def stop(signum, _frame):

@@ -19,6 +19,7 @@ from app.clock import Clock
 from app.db import make_engine, make_sessionmaker
 from app.middleware import BodyLimitMiddleware, SecurityHeadersMiddleware, WorkerFastPath
 from app.migrate import check_schema_at_head
+from app.observability import RequestContextMiddleware, configure_logging
 from app.ratelimit import RateLimiter
 from app.services import worker_hooks
 from app.services.errors import ServiceError
@@ -74,6 +75,8 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
 
     # FastAPI's native OpenTelemetry looks up the global providers on every request; off unless asked for.
     telemetry = None if settings.telemetry else {"tracing": False, "metrics": False, "logs": False}
+    if settings.configure_logging:
+        configure_logging(settings.log_format)
     app = FastAPI(title="crowdset", version="1", description=API_DESCRIPTION, lifespan=lifespan, telemetry=telemetry)
     app.state.settings = settings
     app.state.engine = engine
@@ -132,4 +135,5 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
     app.add_middleware(WorkerFastPath, routes=assignments.FAST_ROUTES)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes, max_depth=settings.max_json_depth)
     app.add_middleware(SecurityHeadersMiddleware)
+    app.add_middleware(RequestContextMiddleware)  # outermost: every response has its X-Request-ID
     return app

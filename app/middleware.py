@@ -262,12 +262,15 @@ class WorkerFastPath:
     def __init__(self, app: ASGIApp, routes: Sequence[FastRoute]):
         self.app = app
         self.routes = tuple(routes)
+        # the route's template for metrics and logs (app/observability.py): the pattern with `{id}` per group
+        self.templates = tuple(re.sub(r"\([^)]*\)", "{id}", pattern.pattern) for pattern, _, _ in self.routes)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] == "http" and scope["method"] == "POST":
-            for pattern, path_value, handler in self.routes:
+            for (pattern, path_value, handler), template in zip(self.routes, self.templates, strict=True):
                 match = pattern.fullmatch(scope["path"])
                 if match is not None:
+                    scope["crowdset.route"] = template
                     await self._serve(scope, receive, send, handler, path_value(match))
                     return
         await self.app(scope, receive, send)

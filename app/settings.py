@@ -63,6 +63,12 @@ class Settings(BaseSettings):
     telemetry: bool = Field(False, description=(
         "FastAPI's native OpenTelemetry (traces, metrics and logs to the globally configured providers). It "
         "costs a look-up of the providers on every request, so it is off unless an exporter is set up."))
+    log_format: Literal["text", "json"] = Field("text", description=(
+        "`json`: every log record one JSON object a line (time, level, logger, message, request_id, fields); "
+        "`text`: readable lines. Used by `crowdset serve` and `crowdset worker`."))
+    configure_logging: bool = Field(False, description=(
+        "Let the app set up the root logger in `log_format` (`crowdset serve` sets it for its processes; "
+        "an app embedded elsewhere keeps its host's logging)."))
     freeze_gc: bool = Field(False, description=(
         "Freeze the loaded app's objects out of the garbage collector at start: full collections then take "
         "milliseconds instead of stalling requests for hundreds (`crowdset serve` sets it; test processes, "

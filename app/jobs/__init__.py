@@ -27,6 +27,7 @@ from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.exc import DataError, DBAPIError, IntegrityError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
+from app import observability
 from app.clock import utcnow
 from app.models import Job
 
@@ -274,6 +275,9 @@ class JobRunner:
                                 name=f"crowdset-job-{job.id}-heartbeat")
         beat.start()
         outcome: BaseException | None = None
+        started = time.perf_counter()
+        log.info("job %s (%s) started, attempt %s", job.id, job.kind, job.attempts,
+                 extra={"job_id": job.id, "job_kind": job.kind})
         try:
             handler_ = HANDLERS.get(job.kind)
             if handler_ is None:
@@ -287,6 +291,11 @@ class JobRunner:
             raise
         finally:
             beat_stop.set()
+        seconds = time.perf_counter() - started
+        observability.job_finished(job.kind, "failed" if outcome is not None else "done", seconds)
+        log.info("job %s (%s) %s in %.2f s", job.id, job.kind, "failed" if outcome is not None else "done", seconds,
+                 extra={"job_id": job.id, "job_kind": job.kind, "outcome": "failed" if outcome else "done",
+                        "duration_s": round(seconds, 3)})
         self._finish(job, outcome)
 
     def _finish(self, job: Job, outcome: BaseException | None) -> None:

@@ -1,11 +1,14 @@
 """Liveness and readiness probes for load balancers and orchestrators (`/healthz/live`, `/healthz/ready`)."""
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter, HTTPException, Request
+from fastapi.responses import PlainTextResponse
+from prometheus_client import CONTENT_TYPE_LATEST
 from sqlalchemy import text
 
-from app.deps import ReadSessionDep
+from app.deps import AdminDep, ReadSessionDep
 from app.migrate import current_revision, head_revision
+from app.observability import metrics_text
 from app.services.provenance import crowdset_version
 
 router = APIRouter(tags=["health"])
@@ -35,3 +38,10 @@ def ready(session: ReadSessionDep) -> dict[str, str]:
             responses={503: {"description": "database unreachable, or its schema not at head"}})
 def healthz(session: ReadSessionDep) -> dict[str, str]:
     return ready(session)
+
+
+@router.get("/metrics", summary="Prometheus metrics of this process and its database (admin token)",
+            response_class=PlainTextResponse,
+            responses={401: {"description": "no admin token"}, 200: {"content": {"text/plain": {}}}})
+def metrics(request: Request, _: AdminDep) -> PlainTextResponse:
+    return PlainTextResponse(metrics_text(request.app.state), media_type=CONTENT_TYPE_LATEST)
