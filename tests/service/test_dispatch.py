@@ -425,3 +425,24 @@ def test_a_call_that_cannot_reach_the_database_process_fails_alone(pg_notes):
     dispatcher.close()
     assert results[0] == 1 and results[2] == 2
     assert isinstance(results[1], TypeError) and "database process" in str(results[1])
+
+
+def _answer_hooks_registered(tx) -> bool:
+    from app.worker_core import hooks
+
+    return hooks.HOOKS.completion is not None and hooks.HOOKS.gold_answered is not None \
+        and bool(hooks.HOOKS.after_answer)
+
+
+@pytest.mark.postgres
+def test_the_database_process_registers_what_the_app_registers(pg_notes):
+    """The child answers adaptive, gold and build-stage tasks too: `child_setup` (the app passes
+    `worker_hooks.install`) runs there first; without it the child has no after-answer hooks."""
+    from app.services import worker_hooks
+
+    with_setup = WorkerDispatcher(pg_notes, process=True, child_setup=worker_hooks.install)
+    assert _gather(with_setup, [(_answer_hooks_registered,)]) == [True]
+    with_setup.close()
+    without = WorkerDispatcher(pg_notes, process=True)
+    assert _gather(without, [(_answer_hooks_registered,)]) == [False]
+    without.close()
