@@ -5,6 +5,7 @@ from sqlalchemy.orm import Session
 
 from app.models import Project, Task
 from app.services.adaptive import needs_more_votes
+from app.statuses import TaskStatus
 
 
 def next_state(session: Session, project_id: int, task_id: int, answers_count: int, required: int,
@@ -13,8 +14,8 @@ def next_state(session: Session, project_id: int, task_id: int, answers_count: i
 
     Called in the answer's transaction, after the answer row is written."""
     if answers_count < required:
-        return "open", required
+        return TaskStatus.OPEN, required
     if adaptive:
         if needs_more_votes(session, session.get(Project, project_id), session.get(Task, task_id)):
-            return "open", answers_count + 1
-    return "complete", required
+            return TaskStatus.OPEN, answers_count + 1
+    return TaskStatus.COMPLETE, required

@@ -28,7 +28,7 @@ from app.services.errors import Conflict, Forbidden, Invalid, NotFound, ServiceE
 from app.statuses import AssignmentStatus, TaskStatus
 from app.worker_core import leasing
 from app.worker_core.hooks import HOOKS
-from app.worker_core.requests import AnswerRequest, LeaseRequest, NextLease, SubmitResult
+from app.worker_core.requests import AnswerRequest, LeaseRequest, NextLease, NextStatus, SubmitResult
 from app.worker_core.sessions import CREDENTIAL_REQUIRED
 from app.worker_core.worker_sql import MIN_BATCH, Dialect, RetryLater, WorkerTx, in_session
 
@@ -309,12 +309,12 @@ def lease_after_answer(tx: WorkerTx, result: SubmitResult, now: datetime) -> Nex
         lease = leasing.lease_in(tx, next_request(result, now))
     except (RetryLater, ServiceError):
         # Not raised: a RetryLater would run the answer again, and the answer is already written.
-        return NextLease("retry")
+        return NextLease(NextStatus.RETRY)
     return next_lease(lease)
 
 
 def next_lease(lease) -> NextLease:
-    return NextLease("leased", lease) if lease is not None else NextLease("nothing_left")
+    return NextLease(NextStatus.LEASED, lease) if lease is not None else NextLease(NextStatus.NOTHING_LEFT)
 
 
 def answer_and_lease_next(tx: WorkerTx, request: AnswerRequest) -> tuple[SubmitResult, NextLease]:

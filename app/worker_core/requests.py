@@ -9,6 +9,7 @@ import json
 import random
 from dataclasses import dataclass
 from datetime import datetime
+from enum import StrEnum
 from typing import Any
 
 from app.statuses import AssignmentStatus
@@ -96,12 +97,17 @@ class SubmitResult:
         return cls(AssignmentStatus.SUBMITTED, "", task_complete, **fields)
 
 
+class NextStatus(StrEnum):
+    """An answer's `next_status` when it asked for the worker's next task."""
+    LEASED = "leased"  # the lease is in `next`
+    NOTHING_LEFT = "nothing_left"  # the project has nothing more for them, or is not active
+    RETRY = "retry"  # no slot could be taken in this transaction: lease with the lease route
+
+
 @dataclass
 class NextLease:
-    """What an answer that asked for the worker's next task got: `status` is "leased" (with `lease`),
-    "nothing_left" (the project has nothing more for them, or is not active) or "retry" (no slot could
-    be taken in this transaction: lease with the lease route)."""
-    status: str
+    """What an answer that asked for the worker's next task got (`lease` when `status` is LEASED)."""
+    status: NextStatus
     lease: Lease | None = None
 
 

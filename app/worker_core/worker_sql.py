@@ -25,6 +25,8 @@ from sqlalchemy import Connection
 from sqlalchemy.orm import Session
 
 from app.services.errors import Conflict, ServiceError
+from app.statuses import AssignmentStatus as A
+from app.statuses import TaskStatus as T
 
 # One candidate a round: on PostgreSQL every row the query returns stays locked until the batch commits,
 # and seven spare locked tasks per lease made other batches' answers wait for them.
@@ -44,13 +46,13 @@ class NeedsThread(Exception):
 
 # A task's slots as every lease counts them, written once: its active leases (with `t` the task), and
 # its active leases plus counted answers (the recount after the lock, of the task id and time given).
-ACTIVE_LEASES = ("(SELECT count(*) FROM assignments l WHERE l.task_id = t.id AND l.status = 'leased' "
+ACTIVE_LEASES = (f"(SELECT count(*) FROM assignments l WHERE l.task_id = t.id AND l.status = '{A.LEASED}' "
                   "AND l.expires_at > :now)")
 
 
 def used_slots_sql(task_id: str, now: str) -> str:
-    return (f"(SELECT count(*) FROM assignments u WHERE u.task_id = {task_id} AND (u.status IN ('submitted', "
-            f"'approved') OR (u.status = 'leased' AND u.expires_at > {now})))")
+    return (f"(SELECT count(*) FROM assignments u WHERE u.task_id = {task_id} AND (u.status IN ('{A.SUBMITTED}', "
+            f"'{A.APPROVED}') OR (u.status = '{A.LEASED}' AND u.expires_at > {now})))")
 
 
 # What an answer needs to know of its assignment, worker, task and project.
@@ -75,16 +77,16 @@ SQL = {
         f"SELECT {LEASE_CONTEXT_COLUMNS}, h.id, h.task_id, h.expires_at, CAST(ht.payload AS TEXT), ht.external_id, "
         f"h.session_id FROM projects p {_SESSION_OF.format(th=':th')} "
         "LEFT JOIN LATERAL (SELECT a.id, a.task_id, a.expires_at, a.session_id FROM assignments a "
-        "WHERE a.project_id = p.id AND a.worker_id = s.worker_id AND a.status = 'leased' AND a.expires_at > :now "
+        f"WHERE a.project_id = p.id AND a.worker_id = s.worker_id AND a.status = '{A.LEASED}' AND a.expires_at > :now "
         "ORDER BY a.leased_at LIMIT 1) h ON TRUE LEFT JOIN tasks ht ON ht.id = h.task_id WHERE p.id = :pid"),
     # The counts behind the caps, read only when a cap applies (`lease_rule` says when).
     "worker_tasks": (
         "SELECT count(*) FROM assignments WHERE worker_id = :wid AND project_id = :pid AND (status IN "
-        "('submitted', 'approved') OR (status = 'leased' AND expires_at > :now))"),
+        f"('{A.SUBMITTED}', '{A.APPROVED}') OR (status = '{A.LEASED}' AND expires_at > :now))"),
     "address_leases": (
         "SELECT count(*) FROM worker_sessions s JOIN assignments a ON a.worker_id = s.worker_id "
         "AND a.project_id = s.project_id AND a.session_id = s.id WHERE s.project_id = :pid AND s.client_ip = :ip "
-        "AND a.status = 'leased' AND a.expires_at > :now"),
+        f"AND a.status = '{A.LEASED}' AND a.expires_at > :now"),
     # First contact (`open_session_in`).
     "project_identity": "SELECT identity, config FROM projects WHERE id = :pid",
     "session_of_worker": "SELECT id FROM worker_sessions WHERE project_id = :pid AND worker_id = :wid",
@@ -101,20 +103,20 @@ SQL = {
     "held_lease": (
         "SELECT a.id, a.task_id, a.expires_at, CAST(t.payload AS TEXT), t.external_id, a.session_id "
         "FROM assignments a JOIN tasks t ON t.id = a.task_id "
-        "WHERE a.project_id = :pid AND a.worker_id = :wid AND a.status = 'leased' AND a.expires_at > :now "
+        f"WHERE a.project_id = :pid AND a.worker_id = :wid AND a.status = '{A.LEASED}' AND a.expires_at > :now "
         "ORDER BY a.leased_at LIMIT 1"),
     "new_token": "UPDATE assignments SET submit_token_hash = :token_hash WHERE id = :aid",
     "used_slots": (
-        "SELECT count(*) FROM assignments WHERE task_id = :tid AND (status IN ('submitted', 'approved') "
-        "OR (status = 'leased' AND expires_at > :now)){exclude}"),
+        f"SELECT count(*) FROM assignments WHERE task_id = :tid AND (status IN ('{A.SUBMITTED}', '{A.APPROVED}') "
+        f"OR (status = '{A.LEASED}' AND expires_at > :now)){{exclude}}"),
     "insert_assignment": (
         "INSERT INTO assignments (id, project_id, task_id, worker_id, session_id, status, submit_token_hash, "
-        "leased_at, expires_at) VALUES (:aid, :pid, :tid, :wid, :sid, 'leased', :token_hash, :now, :expires) "
+        f"leased_at, expires_at) VALUES (:aid, :pid, :tid, :wid, :sid, '{A.LEASED}', :token_hash, :now, :expires) "
         "ON CONFLICT (task_id, worker_id) DO NOTHING"),
     # PostgreSQL: the slot count read again after the task row is locked, in the insert itself.
     "insert_assignment_if_room": (
         "INSERT INTO assignments (id, project_id, task_id, worker_id, session_id, status, submit_token_hash, "
-        "leased_at, expires_at) SELECT :aid, :pid, :tid, :wid, :sid, 'leased', :token_hash, :now, :expires "
+        f"leased_at, expires_at) SELECT :aid, :pid, :tid, :wid, :sid, '{A.LEASED}', :token_hash, :now, :expires "
         f"WHERE {used_slots_sql(':tid', ':now')} < :required ON CONFLICT (task_id, worker_id) DO NOTHING"),
     # PostgreSQL: SKIP LOCKED, and the caller retries after its batch commits: a batch never waits for a
     # row lock while it holds others, so two processes' batches cannot deadlock on each other's tasks.
@@ -125,12 +127,12 @@ SQL = {
     "stored_answer": (
         "SELECT an.client_submission_id, t.status FROM answers an JOIN tasks t ON t.id = an.task_id "
         "WHERE an.assignment_id = :aid"),
-    "expire": "UPDATE assignments SET status = 'expired' WHERE id = :aid",
+    "expire": f"UPDATE assignments SET status = '{A.EXPIRED}' WHERE id = :aid",
     "insert_answer": (
         "INSERT INTO answers (assignment_id, project_id, task_id, worker_id, answer, client_submission_id, "
         "started_at, submitted_at, active_ms, flagged_fast) VALUES (:aid, :pid, :tid, :wid, {json:answer}, "
         ":csid, :started, :now, :active_ms, :flagged_fast)"),
-    "mark_submitted": "UPDATE assignments SET status = 'submitted', submitted_at = :now WHERE id = :aid",
+    "mark_submitted": f"UPDATE assignments SET status = '{A.SUBMITTED}', submitted_at = :now WHERE id = :aid",
     "flag_worker": "UPDATE workers SET flagged = :yes, flag_reason = :reason WHERE id = :wid",
     "count_answer": (
         "UPDATE tasks SET answers_count = :count, status = :status, required_answers = :required WHERE id = :tid"),
@@ -139,7 +141,7 @@ SQL = {
         "WITH stored AS (INSERT INTO answers (assignment_id, project_id, task_id, worker_id, answer, "
         "client_submission_id, started_at, submitted_at, active_ms, flagged_fast) VALUES (:aid, :pid, :tid, :wid, "
         "{json:answer}, :csid, :started, :now, :active_ms, :flagged_fast)), "
-        "submitted AS (UPDATE assignments SET status = 'submitted', submitted_at = :now WHERE id = :aid) "
+        f"submitted AS (UPDATE assignments SET status = '{A.SUBMITTED}', submitted_at = :now WHERE id = :aid) "
         "UPDATE tasks SET answers_count = :count, status = :status, required_answers = :required WHERE id = :tid"),
     # PostgreSQL, `answer_many`: `record_answer` for many answers at once; a task answered more than once in
     # them is updated once, to its last count.
@@ -151,7 +153,8 @@ SQL = {
         "stored AS (INSERT INTO answers (assignment_id, project_id, task_id, worker_id, answer, client_submission_id, "
         "started_at, submitted_at, active_ms, flagged_fast) SELECT aid, pid, tid, wid, answer, csid, started, now, "
         "active_ms, flagged_fast FROM v), "
-        "submitted AS (UPDATE assignments a SET status = 'submitted', submitted_at = v.now FROM v WHERE a.id = v.aid) "
+        f"submitted AS (UPDATE assignments a SET status = '{A.SUBMITTED}', submitted_at = v.now FROM v "
+        "WHERE a.id = v.aid) "
         "UPDATE tasks t SET answers_count = c.count, status = c.status FROM unnest(CAST(:task_ids AS BIGINT[]), "
         "CAST(:counts AS INTEGER[]), CAST(:statuses AS TEXT[])) AS c(tid, count, status) WHERE t.id = c.tid"),
     # PostgreSQL, `lease_many`: each request's project, worker and whether it holds a lease, in one statement.
@@ -161,14 +164,14 @@ SQL = {
         "WITH ORDINALITY AS q(pid, th, now, i) "
         f"LEFT JOIN projects p ON p.id = q.pid {_SESSION_OF.format(th='q.th')} "
         "LEFT JOIN LATERAL (SELECT a.id FROM assignments a WHERE a.project_id = p.id AND a.worker_id = s.worker_id "
-        "AND a.status = 'leased' AND a.expires_at > q.now LIMIT 1) h ON TRUE ORDER BY q.i"),
+        f"AND a.status = '{A.LEASED}' AND a.expires_at > q.now LIMIT 1) h ON TRUE ORDER BY q.i"),
     # The lease order's first tasks with a free slot, not locked: how many slots are used and which of
     # the batch's workers already hold or did each one.
     "many_candidates": (
         f"SELECT t.id, t.required_answers, CAST(t.payload AS TEXT), t.external_id, t.answers_count + {ACTIVE_LEASES}, "
         "ARRAY(SELECT m.worker_id FROM assignments m WHERE m.task_id = t.id "
         "AND m.worker_id = ANY(CAST(:wids AS BIGINT[]))) "
-        f"FROM tasks t WHERE t.project_id = :pid AND t.status = 'open' AND t.answers_count + {ACTIVE_LEASES} "
+        f"FROM tasks t WHERE t.project_id = :pid AND t.status = '{T.OPEN}' AND t.answers_count + {ACTIVE_LEASES} "
         "< t.required_answers AND t.id <> ALL(CAST(:skip AS BIGINT[])) ORDER BY t.answers_count DESC, t.id "
         "LIMIT :limit"),
     "lock_tasks": "SELECT id FROM tasks WHERE id = ANY(CAST(:ids AS BIGINT[])) FOR UPDATE SKIP LOCKED",
@@ -177,7 +180,8 @@ SQL = {
     # which its own snapshot does not show.
     "insert_assignments_if_room": (
         "INSERT INTO assignments (id, project_id, task_id, worker_id, session_id, status, submit_token_hash, "
-        "leased_at, expires_at) SELECT v.aid, v.pid, v.tid, v.wid, v.sid, 'leased', v.token_hash, v.now, v.expires "
+        f"leased_at, expires_at) SELECT v.aid, v.pid, v.tid, v.wid, v.sid, '{A.LEASED}', v.token_hash, v.now, "
+        "v.expires "
         "FROM unnest(CAST(:aids AS TEXT[]), CAST(:pids AS BIGINT[]), CAST(:tids AS BIGINT[]), "
         "CAST(:wids AS BIGINT[]), CAST(:sids AS BIGINT[]), CAST(:token_hashes AS TEXT[]), CAST(:nows AS TIMESTAMP[]), "
         "CAST(:expires AS TIMESTAMP[]), CAST(:ks AS INTEGER[]), CAST(:required AS INTEGER[])) "
@@ -203,7 +207,7 @@ def candidates_sql(orders_key: str, n_skip: int) -> str:
     skip = (" AND t.id NOT IN (" + ", ".join(f":s{i}" for i in range(n_skip)) + ")") if n_skip else ""
     return (
         "SELECT t.id, t.required_answers, CAST(t.payload AS TEXT), t.external_id FROM tasks t "
-        "WHERE t.project_id = :pid AND t.status = 'open' "
+        f"WHERE t.project_id = :pid AND t.status = '{T.OPEN}' "
         "AND NOT EXISTS (SELECT 1 FROM assignments m WHERE m.task_id = t.id AND m.worker_id = :wid) "
         f"AND t.answers_count + {ACTIVE_LEASES} < t.required_answers"
         f"{skip} ORDER BY {orders}t.answers_count DESC, t.id LIMIT {CANDIDATES_PER_ROUND}{{skip_locked}}")
