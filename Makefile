@@ -23,9 +23,10 @@ test: $(STAMP)
 	./scripts/ensure-chromium.sh
 	./scripts/with-postgres.sh $(BIN)/python -m pytest -q tests
 
-# The quick loop while changing code (under 2 minutes): no browser, no slow tests, few property examples.
+# The quick loop while changing code (under 2 minutes on 2 cores): no browser, no slow tests, few property
+# examples (tests/conftest.py's `fast` profile), two pytest-xdist workers.
 test-fast: $(STAMP)
-	HYPOTHESIS_PROFILE=fast ./scripts/with-postgres.sh $(BIN)/python -m pytest -q -m "not browser and not slow" tests
+	HYPOTHESIS_PROFILE=fast ./scripts/with-postgres.sh $(BIN)/python -m pytest -q -n 2 -m "not browser and not slow" tests
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -123,6 +123,7 @@ def test_pg_statements_needs_postgresql_among_the_backends():
     assert "needs PostgreSQL among --backends" in proc.stderr
 
 
+@pytest.mark.slow  # serves and profiles pairs under cProfile: ~6 s of CPU
 def test_profile_prints_the_cost_of_a_pair_with_batches_and_retries_and_a_cprofile_table():
     import re
 

@@ -12,6 +12,7 @@ from support import SHARED_DATA
 import exports
 
 
+@pytest.mark.slow  # two stages of crowd work and an export: ~2 s of CPU
 def test_coco_a_two_stages_and_cocoa_export(builder):
     src = sources_root(builder) / "coco"
     src.mkdir()

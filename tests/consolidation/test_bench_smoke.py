@@ -8,6 +8,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 
 
+@pytest.mark.slow  # a benchmark in a subprocess: 4-6 s of CPU
 @pytest.mark.parametrize("script", ["bench/consolidate.py", "bench/adaptive.py"])
 def test_tiny_benchmark_runs_and_prints_its_table(script):
     proc = subprocess.run([sys.executable, script, "--tiny"], cwd=ROOT, capture_output=True, text=True, timeout=120)
@@ -16,6 +17,7 @@ def test_tiny_benchmark_runs_and_prints_its_table(script):
     assert "error" not in proc.stdout
 
 
+@pytest.mark.slow  # a benchmark in a subprocess: ~2 s of CPU
 def test_iteration_timing_prints_one_row_per_crowd_in_the_given_order():
     proc = subprocess.run([sys.executable, "bench/consolidate.py", "--iterations", "2e4:40,1e5:200", "--repeats", "2"],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)

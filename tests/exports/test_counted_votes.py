@@ -250,6 +250,7 @@ def test_columns_fall_back_to_lists_when_values_are_not_one_plain_scalar_type():
     assert col.finish() == [[1], []]
 
 
+@pytest.mark.slow  # tracemalloc over many votes: ~4 s of CPU
 def test_reading_many_votes_holds_a_few_bytes_a_vote_not_the_answers():
     """A regression to keeping every answer dict (or a Python list per column) fails this: the
     answers alone are ~250 B a vote; the columns are 20 B a vote (task, worker code, label)."""
@@ -341,6 +342,7 @@ def test_a_set_kofn_fit_refuses_a_non_list_answer_read_from_the_database():
         cons.SetKofN().fit(votes.task_ids, votes.worker_codes, votes["interactions"])
 
 
+@pytest.mark.slow  # tracemalloc over many votes: ~4 s of CPU
 def test_reading_many_set_answers_holds_a_few_bytes_a_vote_not_a_list_a_vote():
     """The COCO-a stages' columns: a list per vote is ~100 B; the Ragged column is 8 B a vote and 8 B an id."""
     from consolidation.ragged import Ragged

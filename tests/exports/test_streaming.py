@@ -9,6 +9,7 @@ import tracemalloc
 import zipfile
 from pathlib import Path
 
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -111,6 +112,7 @@ def _image_record(i: int, rng: random.Random) -> dict:
     return {"im_file": f"images/im{i:05d}.jpg", "keypoints": [rng.random() for _ in range(2_000)]}
 
 
+@pytest.mark.slow  # tracemalloc over 12 MB of records: ~9 s of CPU
 def test_sorted_records_bounds_a_chunk_by_bytes_not_by_record_count():
     # 300 records of ~40 KB (12 MB of JSON), far below the record-count limit: only the byte
     # budget can keep them from all sitting in memory at once.

@@ -196,6 +196,7 @@ def test_every_kind_has_typed_answer_columns():
     assert columns["answer_keypoints"].type == pa.list_(pa.list_(pa.float64()))
 
 
+@pytest.mark.slow  # imports pandas and datasets: ~3 s of CPU
 def test_votes_parquet_reads_back_in_pandas_and_datasets_as_the_jsonl_says(sqlite_url, tmp_path):
     import pandas as pd
 

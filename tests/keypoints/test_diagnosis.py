@@ -146,6 +146,7 @@ def test_worker_answers_are_scored_by_error_type():
     assert counts["n_answers"] == 2 and counts["unknown_person"] == 1
 
 
+@pytest.mark.slow  # a report with plots: ~3 s of CPU
 def test_cli_writes_report_and_plots(tmp_path, coco_gt, make_detections, capsys):
     from app.cli import main
 

@@ -43,6 +43,7 @@ def _pg_bin() -> list[str]:
     return ["--pg-bin", os.environ.get("CROWDSET_TEST_PGBIN", "/usr/lib/postgresql/15/bin")]
 
 
+@pytest.mark.slow  # a backup and restore through the database tools: 3-4 s of CPU
 def test_backup_and_restore_round_trip(database_url, make_service, tmp_path):
     svc = make_service(database_url)
     _populate(svc)

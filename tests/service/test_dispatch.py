@@ -313,6 +313,7 @@ def _sleep_then_insert(tx, note_id: int, seconds: float):
     return _insert(tx, note_id, "slept")
 
 
+@pytest.mark.slow  # starts a database process: ~3 s of CPU
 @pytest.mark.postgres
 def test_a_database_process_keeps_the_failure_rules(pg_notes):
     dispatcher = WorkerDispatcher(pg_notes, max_batch=64, process=True)
@@ -322,6 +323,7 @@ def test_a_database_process_keeps_the_failure_rules(pg_notes):
     assert not child.is_alive() and child.exitcode == 0  # close() let it finish and stop
 
 
+@pytest.mark.slow  # starts database processes: ~3 s of CPU
 @pytest.mark.postgres
 def test_a_dead_database_process_fails_its_calls_with_503_and_the_next_call_starts_another(pg_notes):
     import os
@@ -394,6 +396,7 @@ def test_service_errors_cross_a_process_with_their_detail():
     assert (k3, f3) == (9, True) and isinstance(o3, RuntimeError) and "a result" in str(o3)
 
 
+@pytest.mark.slow  # starts a database process: ~2 s of CPU
 @pytest.mark.postgres
 def test_the_worker_api_answers_alike_from_a_database_process(tmp_path):
     """Every status and message of the worker routes (good and bad requests) equal with the batches in a
@@ -418,6 +421,7 @@ def test_the_worker_api_answers_alike_from_a_database_process(tmp_path):
     assert _scrub(exchanges[True]) == _scrub(exchanges[False])
 
 
+@pytest.mark.slow  # starts a database process: ~2 s of CPU
 @pytest.mark.postgres
 def test_a_call_that_cannot_reach_the_database_process_fails_alone(pg_notes):
     dispatcher = WorkerDispatcher(pg_notes, process=True)

@@ -1,6 +1,7 @@
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -66,6 +67,7 @@ def test_ridge_recovers_a_linear_function():
     np.testing.assert_allclose(wide.predict(X[:3]), y[:3], atol=1e-3)
 
 
+@pytest.mark.slow  # trains a model: ~2 s of CPU
 def test_noiseless_portraits_are_ordered_perfectly(tmp_path):
     write_cmdp_export(tmp_path, n_subjects=20, noise_px=0.0, seed=1)
     metrics = run_experiment(portrait_table(tmp_path), ablation=False)
@@ -75,6 +77,7 @@ def test_noiseless_portraits_are_ordered_perfectly(tmp_path):
     assert metrics["loso"]["regression_pearson_r"] > 0.8
 
 
+@pytest.mark.slow  # trains on several noise levels: ~3 s of CPU
 def test_landmark_noise_brings_ordering_towards_chance(tmp_path):
     write_cmdp_export(tmp_path / "a", n_subjects=20, noise_px=1.0, seed=2)
     write_cmdp_export(tmp_path / "b", n_subjects=20, noise_px=30.0, seed=2)
@@ -84,6 +87,7 @@ def test_landmark_noise_brings_ordering_towards_chance(tmp_path):
     assert heavy < 0.4  # chance is 1/7
 
 
+@pytest.mark.slow  # trains with ablations and plots: ~3 s of CPU
 def test_cli_writes_metrics_ablation_and_plots(tmp_path, run_hook):
     write_cmdp_export(tmp_path / "export", n_subjects=20, noise_px=0.5)
     code, metrics = run_hook(["cmdp-distance", "--export", str(tmp_path / "export"), "--out", str(tmp_path / "out"),

@@ -160,6 +160,7 @@ def test_bone_normalisation_gives_every_bone_its_mean_length():
         normalise_bones(poses, [(1, 2), (0, 1)], start=0)  # a child listed before its parent
 
 
+@pytest.mark.slow  # fits movemes: ~2 s of CPU
 def test_coefficients_stay_in_the_unit_interval_and_the_objective_falls(tmp_path):
     export, _ = write_co_lsp_export(tmp_path, n=150, n_bases=3, seed=6)
     metrics = run_experiment(load_co_lsp(export), n_bases=5, uv_steps=80, angle_steps=20)

@@ -169,6 +169,7 @@ def test_bmvc_recipe_defaults_are_the_codes():
     assert isinstance(old, RelativeDepthLifter) and (old.epochs, old.dropout, old.scale_max) == (30, 0.25, 2.0)
 
 
+@pytest.mark.slow  # trains a network: ~6 s of CPU
 def test_bmvc_learning_rate_follows_the_codes_step_schedule(tmp_path):
     write_lsp_relative_export(tmp_path, n_images=20, pairs_per_image=8, seed=1)
     data = load_lsp_relative(tmp_path)

@@ -70,6 +70,7 @@ def test_counts_per_action_category_object_and_level(tmp_path, vvn_vocabulary):
         query(data, emotion=["above"])
 
 
+@pytest.mark.slow  # trains a model: ~2.5 s of CPU
 def test_object_categories_from_a_coco_file(tmp_path, vvn_vocabulary, run_hook):
     export = write_cocoa_export(tmp_path / "e", vvn_vocabulary, seed=1)
     records = load_cocoa(export).levels[1]
@@ -88,6 +89,7 @@ def test_object_categories_from_a_coco_file(tmp_path, vvn_vocabulary, run_hook):
     assert len(matches) == metrics["query"]["n_matches"] == sum(hold in r["visual_actions"] for r in records)
 
 
+@pytest.mark.slow  # trains and plots: ~3 s of CPU
 def test_cli_on_a_planted_heavy_tail(tmp_path, vvn_vocabulary, run_hook):
     export = write_cocoa_export(tmp_path / "e", vvn_vocabulary, alpha=3.0, x_min=10)
     code, metrics = run_hook(["visual-actions", "--export", str(export), "--out", str(tmp_path / "out"),
