@@ -141,14 +141,6 @@ def normalise_log(log_scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return scores.T, total
 
 
-def softmax_rows(scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Row-wise softmax of log scores: `(posteriors, log normalisers)`."""
-    peak = scores.max(axis=1, keepdims=True)
-    e = np.exp(scores - peak)
-    total = e.sum(axis=1, keepdims=True)
-    return e / total, (np.log(total) + peak).ravel()
-
-
 def weighted_counts(votes: Votes, weights: np.ndarray | None = None) -> np.ndarray:
     """`(n_tasks, K)` sums of `weights` (one per vote; 1 without) by task and label."""
     k = votes.n_classes

@@ -6,7 +6,7 @@ from scipy.special import expit, log_expit
 
 from consolidation._encoding import encode_votes
 from consolidation._fitted import FitPredictProba, set_label_results
-from consolidation._kernels import softmax_rows, weighted_counts
+from consolidation._kernels import normalise_log, weighted_counts
 
 
 class GLAD(FitPredictProba):
@@ -112,7 +112,7 @@ class GLAD(FitPredictProba):
             x = alpha[w] * np.exp(beta[t])
             # log P(right) - log P(wrong): the only term that differs between the task's classes.
             gain = log_expit(x) - log_expit(-x) + log_wrong
-            return softmax_rows(weighted_counts(votes, gain) + log_prior)[0]
+            return normalise_log(weighted_counts(votes, gain) + log_prior)[0]
 
         def q_value(a, b, p_vote):
             q = vote_terms(a[w] * np.exp(b[t]), p_vote).sum()

@@ -7,7 +7,7 @@ from scipy.special import digamma
 
 from consolidation._encoding import encode_votes
 from consolidation._fitted import FitPredictProba, set_label_results
-from consolidation._kernels import softmax_rows, weighted_counts
+from consolidation._kernels import normalise_log, weighted_counts
 
 
 class MACE(FitPredictProba):
@@ -136,7 +136,7 @@ class MACE(FitPredictProba):
         gain = np.log(spam_part + know) - base  # extra log-likelihood when the vote is the true class
         scores = weighted_counts(votes, gain) - np.log(k)
         base_by_task = np.bincount(t, base, votes.n_tasks)
-        proba, log_norm = softmax_rows(scores)
+        proba, log_norm = normalise_log(scores)
         loglik = float((log_norm + base_by_task).sum())
         p_right = proba[t, y]  # posterior that the vote's label is the truth
         knew = p_right * know / (spam_part + know)
