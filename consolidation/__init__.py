@@ -2,7 +2,11 @@
 
 Every aggregator follows scikit-learn's estimator style: hyper-parameters in the constructor,
 ``fit(tasks, workers, labels)`` over three equal-length sequences of hashable ids returns
-``self``, fitted attributes end in ``_`` (``tasks_``, ``labels_``, ``proba_``, ``skills_``).
+``self``, fitted attributes end in ``_`` (``tasks_``, ``labels_``, ``proba_``, ``skills_``);
+``fit_predict`` (and ``fit_predict_proba`` where there is a ``proba_``) fit and return the result;
+iterative models set ``n_iter_`` and ``converged_``. Each class documents its parameters and
+fitted attributes (numpydoc). The loops they share live in the private ``_kernels`` and
+``_vote_matrix`` modules.
 """
 from consolidation.agreement import (
     fleiss_kappa,
