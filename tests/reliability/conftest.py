@@ -28,16 +28,16 @@ def servers(tmp_path):
 
 
 @pytest.fixture
-def make_service(tmp_path):
+def make_service(tmp_path, sqlite_template):
     """An in-process app on a fresh SQLite database with settings overrides, and its admin/anon clients."""
     from types import SimpleNamespace
 
+    from conftest import migrated_sqlite_url
     from fastapi.testclient import TestClient
     from support import with_credentials
 
     from app.clock import Clock
     from app.main import create_app
-    from app.migrate import upgrade_to_head
     from app.settings import Settings
     from app.tokens import create_token
 
@@ -46,9 +46,7 @@ def make_service(tmp_path):
     def make(database_url: str | None = None, **overrides):
         root = tmp_path / f"svc{len(made)}"
         (root / "media").mkdir(parents=True)
-        url = database_url or f"sqlite:///{root / 'crowdset.db'}"
-        if database_url is None:
-            upgrade_to_head(url)
+        url = database_url or migrated_sqlite_url(sqlite_template, root / "crowdset.db")
         clock = Clock()
         overrides.setdefault("default_identity", "open")  # the server's default (invite): test_identity.py
         settings = Settings(database_url=url, media_root=root / "media", exports_root=root / "exports",
