@@ -20,17 +20,26 @@ from sqlalchemy.orm import Session
 
 import exports
 import exports._io
+import exports.card
 import exports.manifest
+from annotation_tasks import KINDS, get_kind
 from app.db import keyset_batches, read_only_bind
 from app.models import Answer, Build, Consolidation, Export, Project, Task
-from app.services import answer_rows, consolidate, projects
+from app.services import answer_rows, consolidate, projects, provenance, pseudonyms
 from app.services import results as results_store
 from app.services.errors import Conflict, Invalid, NotFound, ServiceError
+from app.statuses import RunStatus
 from consolidation import kendall_tau, position_accuracy
 
-FORMAT_OF_KIND = {"coco_a_actions": "cocoa", "coco_a_interactions": "cocoa", "pairwise_depth": "lsp_relative",
-                  "orientation": "co_lsp", "portrait_reorder": "cmdp", "keypoints": "coco_keypoints"}
-FORMATS = set(FORMAT_OF_KIND.values()) | {"votes"}
+#: Every format an export can write: each kind's release format (`TaskKind.export_format`), and the raw
+#: votes, which fit every kind.
+FORMATS = {kind.export_format for kind in KINDS.values() if kind.export_format} | {"votes"}
+
+
+def formats_for(kind_name: str) -> list[str]:
+    """The formats a project of the kind can export, its release format first."""
+    own = get_kind(kind_name).export_format
+    return [own, "votes"] if own else ["votes"]
 
 
 TASK_BATCH = 2_000  # task rows per query
@@ -97,18 +106,24 @@ def _count_answers(reader: Session, project_ids: list[int]) -> int:
     return int(reader.scalar(select(func.count(Answer.id)).where(Answer.project_id.in_(project_ids))) or 0)
 
 
-def _votes_for(session: Session, project_ids: list[int], kind_of: dict[int, str]) -> Iterator[dict]:
+def _votes_for(session: Session, project_ids: list[int], kind_of: dict[int, str], *,
+               pseudonymous: bool = False) -> Iterator[dict]:
     """The plain reading of the votes (the reference of `_write_votes_files`' in the tests)."""
+    names = pseudonyms.by_worker(session, project_ids) if pseudonymous else {}
     for pid in project_ids:
         for rec in projects.iter_answer_records(session, pid):
-            yield {k: rec[k] for k in exports.votes.VOTE_FIELDS} | {"task_kind": kind_of[pid]}
+            vote = {k: rec[k] for k in exports.votes.VOTE_FIELDS} | {"task_kind": kind_of[pid]}
+            if pseudonymous:
+                vote["worker_id"] = names[(rec["worker_source"], rec["worker_id"])]
+            yield vote
 
 
 def _write_votes_files(reader: Session, project_ids: list[int], kind_of: dict[int, str], out: Path,
-                       progress: _Progress) -> dict:
+                       progress: _Progress, *, pseudonymous: bool = False) -> dict:
     """votes.jsonl, votes.csv and votes.parquet of the export's projects, written once for all its
-    formats from one statement in task order (the bytes of `write_votes` of `_votes_for`)."""
-    rows = answer_rows.vote_rows(reader, project_ids)
+    formats from one statement in task order (the bytes of `write_votes` of `_votes_for`). With
+    `pseudonymous` the workers' pseudonyms must have been assigned (`pseudonyms.assign`)."""
+    rows = answer_rows.vote_rows(reader, project_ids, pseudonymous=pseudonymous)
     return exports.votes.write_vote_rows(progress.counted(rows), out,
                                          kind_of={pid: kind_of[pid] for pid in project_ids})
 
@@ -342,6 +357,8 @@ def _write_cmdp(job: _Job, plan: dict):
     subjects = build.state["meta"]["subjects"] if build else []
     truth = {s["subject_id"]: [p["portrait_id"] for p in sorted(s["portraits"], key=lambda p: p["distance_cm"])]
              for s in subjects}
+    # Tasks show random ids (builds._with_shown_ids); the release names the source's.
+    source_id = {p["shown_id"]: p["portrait_id"] for s in subjects for p in s["portraits"] if "shown_id" in p}
     accuracies: list[float] = []
 
     def reorder() -> Iterator[dict]:
@@ -350,7 +367,7 @@ def _write_cmdp(job: _Job, plan: dict):
             if result is None:
                 continue
             sid = payload["subject_id"]
-            order = result["consensus_order"]
+            order = [source_id.get(p, p) for p in result["consensus_order"]]
             true_order = truth.get(sid)
             accuracy = position_accuracy(order, true_order) if true_order else None
             if accuracy is not None:
@@ -440,7 +457,8 @@ def _write_coco_keypoints(job: _Job, plan: dict):
                          "persons": sorted(stopping, key=lambda s: s["id"])}}
     counts = exports.write_coco_keypoints(list(images.values()), persons, job.out, keypoint_names=names or
                                           exports.coco_keypoints.COCO_KEYPOINT_NAMES,
-                                          skeleton=skeleton or exports.coco_keypoints.COCO_SKELETON, info=info)
+                                          skeleton=skeleton or exports.coco_keypoints.COCO_SKELETON, info=info,
+                                          licenses=provenance.source_licenses(job.reader, project))
     counts.update({"persons_finished": finished, "persons_unfinished": len(stopping) - finished,
                    "tasks_without_votes": n_tasks - len(stopping)})
     return counts, [project.id]
@@ -457,16 +475,17 @@ def job_key(export_id: int) -> str:
 
 
 def start(session: Session, project: Project, fmt: str | None, consolidation_id: int | None,
-          now: datetime, *, job_delay: float = 0.0) -> Export:
+          now: datetime, *, job_delay: float = 0.0, raw_worker_ids: bool = False) -> Export:
     """The export's row and its job (app/jobs), committed together. A consolidation that is not `done`
-    (still running, failed) cannot be exported: 409, instead of an export of nothing."""
+    (still running, failed) cannot be exported: 409, instead of an export of nothing. Workers are named
+    by pseudonyms unless `raw_worker_ids` (app/services/pseudonyms.py)."""
     from app import jobs
 
-    fmt = fmt or FORMAT_OF_KIND.get(project.kind)
+    fmt = fmt or get_kind(project.kind).export_format
     if fmt not in FORMATS:
         raise Invalid([{"loc": ["body", "format"], "msg": f"unknown format {fmt!r}; choose one of {sorted(FORMATS)}",
                         "type": "value_error"}])
-    if fmt != "votes" and FORMAT_OF_KIND.get(project.kind) != fmt:
+    if fmt not in formats_for(project.kind):
         raise Invalid([{"loc": ["body", "format"], "msg": f"format {fmt!r} does not fit a {project.kind} project",
                         "type": "value_error"}])
     if consolidation_id is not None:
@@ -474,7 +493,8 @@ def start(session: Session, project: Project, fmt: str | None, consolidation_id:
     version = (session.scalar(select(func.max(Export.version)).where(Export.project_id == project.id,
                                                                       Export.format == fmt)) or 0) + 1
     export = Export(project_id=project.id, build_id=project.build_id, consolidation_id=consolidation_id, format=fmt,
-                    version=version, status="pending", progress=0.0, manifest={}, created_at=now)
+                    version=version, status=RunStatus.PENDING, progress=0.0, manifest={}, created_at=now,
+                    raw_worker_ids=raw_worker_ids)
     session.add(export)
     session.flush()
     jobs.enqueue(session, "export", job_key(export.id), {"export_id": export.id}, delay=job_delay)
@@ -483,7 +503,7 @@ def start(session: Session, project: Project, fmt: str | None, consolidation_id:
 
 
 def _require_done(run: Consolidation) -> Consolidation:
-    if run.status != "done":
+    if run.status != RunStatus.DONE:
         reason = f": {run.error}" if run.error else ""
         raise Conflict(f"consolidation {run.id} is {run.status}{reason}; only a done consolidation can be "
                        "exported (wait for it, or run a new one)")
@@ -539,14 +559,14 @@ def execute(make_session, export_id: int, exports_root: Path) -> None:
 
     with make_session() as session:
         export = session.get(Export, export_id)
-        if export is None or export.status in ("done", "failed"):
+        if export is None or export.status in (RunStatus.DONE, RunStatus.FAILED):
             session.commit()
             return
         project = session.get(Project, export.project_id)
         if export.consolidation_id is not None:
             _require_done(session.get(Consolidation, export.consolidation_id))
         root = claim_root(session, exports_root)
-        export.status, export.error, export.progress = "running", None, 0.0
+        export.status, export.error, export.progress = RunStatus.RUNNING, None, 0.0
         session.commit()
         out = export_dir(root, export)
         partial = out.with_name(out.name + ".partial")
@@ -556,13 +576,18 @@ def execute(make_session, export_id: int, exports_root: Path) -> None:
         archive.unlink(missing_ok=True)
         try:
             with make_session(bind=read_only_bind(session.get_bind())) as reader:
-                counts, method, params, project_ids = _write(session, reader, project, export, partial)
+                counts, method, params, project_ids, runs = _write(session, reader, project, export, partial)
             export.progress = DATASET_SHARE
             session.commit()
             faults.point("export.files_written")
+            source = provenance.source_facts(session, project)
+            facts = _provenance(session, project, export, project_ids, runs)
+            exports.card.write_card(partial, {"format": export.format, "source": source, "counts": counts, **facts},
+                                    title=project.name,
+                                    dataset_license=str((project.config or {}).get("dataset_license", "other")))
             manifest = exports.write_manifest(
-                partial, format=export.format, created_at=export.created_at, source=_source(session, project),
-                project_ids=project_ids, method=method, params=params, counts=counts)
+                partial, format=export.format, created_at=export.created_at, source=source,
+                project_ids=project_ids, method=method, params=params, counts=counts, provenance=facts)
             _fsync_tree(partial)
             partial.rename(out)
             size, digest = _write_archive(out, archive)
@@ -574,7 +599,7 @@ def execute(make_session, export_id: int, exports_root: Path) -> None:
         export.path = str(out)
         export.manifest = manifest
         export.archive_bytes, export.archive_sha256 = size, digest
-        export.status = "done"
+        export.status = RunStatus.DONE
         export.progress = 1.0
         if project.build_id:
             build = session.get(Build, project.build_id)
@@ -597,15 +622,15 @@ def run_now(make_session, export_id: int, exports_root: Path) -> None:
 def mark_failed(session: Session, export_id: int, reason: str) -> None:
     """The export's final failure, in its job's transaction: nothing of it stays on disk to be served."""
     export = session.get(Export, export_id)
-    if export is None or export.status == "done":
+    if export is None or export.status == RunStatus.DONE:
         return
-    export.status, export.error = "failed", reason
+    export.status, export.error = RunStatus.FAILED, reason
 
 
 def mark_retrying(session: Session, export_id: int, reason: str) -> None:
     export = session.get(Export, export_id)
-    if export is not None and export.status != "done":
-        export.status, export.error = "pending", reason
+    if export is not None and export.status != RunStatus.DONE:
+        export.status, export.error = RunStatus.PENDING, reason
 
 
 def _fsync_tree(directory: Path) -> None:
@@ -631,22 +656,35 @@ def _write_archive(directory: Path, archive: Path) -> tuple[int, str]:
     return size, digest
 
 
-def _source(session: Session, project: Project) -> dict:
-    build = _build_of(session, project)
-    return {"build_id": build.id, "recipe": build.recipe, "source": build.source, "params": build.params} if build \
-        else {"project_id": project.id, "name": project.name}
+NO_LICENSE_WARNING = ("the source names no licence for its images: check the images' terms before publishing "
+                      "this dataset")
+
+
+def _provenance(session: Session, project: Project, export: Export, project_ids: list[int],
+                runs: dict[int, Consolidation | None]) -> dict:
+    """The manifest's provenance fields (exports/manifest.py), read after the files are written."""
+    licenses = provenance.source_licenses(session, project)
+    return {"software": provenance.software(),
+            **provenance.collection(session, project_ids, runs, raw_worker_ids=export.raw_worker_ids),
+            "licenses": licenses, "warnings": [] if licenses else [NO_LICENSE_WARNING]}
 
 
 def _write(session: Session, reader: Session, project: Project, export: Export, out: Path):
     kind_of = {}
+    pseudonymous = not export.raw_worker_ids
     if export.format == "votes":
         kind_of[project.id] = project.kind
+        if pseudonymous:
+            pseudonyms.assign(session, [project.id])
+            session.commit()  # before the reader's first read, so that its snapshot has them
         progress = _Progress(session, export, _count_answers(reader, [project.id]))
-        counts = _write_votes_files(reader, [project.id], kind_of, out, progress)
-        return counts, None, None, [project.id]
+        counts = _write_votes_files(reader, [project.id], kind_of, out, progress, pseudonymous=pseudonymous)
+        return counts, None, None, [project.id], {}
     run = _consolidation_for(session, project, export.consolidation_id)
     plan = _plan_cocoa(session, project, run) if export.format == "cocoa" else {"project_ids": [project.id]}
     project_ids = plan["project_ids"]
+    if pseudonymous:
+        pseudonyms.assign(session, project_ids)  # committed below, before the reader's first read
     # A consolidation run here is kept even if the export fails: it is a finished run of its own,
     # and an open transaction would hold the write slot for the whole export.
     session.commit()
@@ -657,14 +695,18 @@ def _write(session: Session, reader: Session, project: Project, export: Export, 
     job = _Job(session=session, reader=reader, project=reader.get(Project, project.id), run=run, out=out,
                progress=progress)
     counts, project_ids = WRITERS[export.format](job, plan)
-    counts.update(_write_votes_files(reader, project_ids, kind_of, out, progress))
+    counts.update(_write_votes_files(reader, project_ids, kind_of, out, progress, pseudonymous=pseudonymous))
     corrections = results_store.overrides(reader, run.id)
     if corrections:
         counts["author_corrections"] = len(corrections)
     params = {**run.params, "consolidation_id": run.id}
     if corrections:
         params["author_corrections"] = corrections
-    return counts, run.method, params, project_ids
+    runs = {project.id: run}
+    if export.format == "cocoa":
+        runs = {pid: stage_run for pid, stage_run in (plan["actions"], plan["interactions"] or (None, None))
+                if pid is not None}
+    return counts, run.method, params, project_ids, runs
 
 
 def get(session: Session, export_id: int) -> Export:
@@ -681,7 +723,7 @@ class Gone(ServiceError):
 def zip_file(export: Export) -> Path:
     """The zip to send, checked: every file of the manifest still there and the zip whole (its size and
     digest as written). Files gone: 410 with what is missing, never an empty or partial zip."""
-    if export.status != "done" or not export.path:
+    if export.status != RunStatus.DONE or not export.path:
         raise Conflict(f"export {export.id} is {export.status}; the file is there once it is done")
     directory = Path(export.path)
     missing = [name for name in (*export.manifest.get("files", {}), exports.manifest.MANIFEST)
