@@ -62,6 +62,8 @@ class OnlineMulticlass(FitPredictProba):
         Most EM iterations of a later :meth:`partial_fit` (warm-started).
     tol : float, default=1e-6
         Stop once the mean log-likelihood per vote changes by less.
+    machine_workers : sequence, default=()
+        Workers that are predictors, not people: kept out of the pooled prior (above).
 
     Attributes
     ----------
@@ -479,6 +481,8 @@ class OnlineBinary(OnlineMulticlass):
         Most EM iterations of a later :meth:`partial_fit` (warm-started).
     tol : float, default=1e-6
         Stop once the mean log-likelihood per vote changes by less.
+    machine_workers : sequence, default=()
+        Workers that are predictors, not people: kept out of the pooled prior (above).
 
     Attributes
     ----------
