@@ -27,6 +27,7 @@ from app.models import Assignment, Project, Task, TaskProblem, Worker, WorkerSes
 from app.schemas import Body, SessionIn, SessionOut
 from app.security import hash_token, normalise_worker_id, participant_code
 from app.services import errors, scheduling
+from app.services.projects import answers_agree
 from app.services.scheduling import _WRONG_MODE, IDENTITY_SOURCES, open_session
 from app.templating import templates
 
@@ -256,6 +257,7 @@ def annotate_page(project_id: int, request: Request, session: ReadSessionDep) ->
                                                           request.app.state.settings.min_seconds_on_task),
         "progress": {"max_tasks": _cap(config)},
         "problem_url": f"/annotate/{project.id}/problem",
+        "practice": _practice_for_page(project),
         "worker": {"id": visitor.external_id, "source": visitor.source},
         "claim": visitor.claim,
         "session_url": f"/annotate/{project.id}/session",
@@ -347,6 +349,82 @@ def _progress(session, project_id: int, submitted: int) -> dict[str, Any]:
     """What the page's "k of n" shows: this worker's answers, and the project's cap on them."""
     project = session.get(Project, project_id)
     return {"submitted": submitted, "max_tasks": _cap((project.config if project else None) or {})}
+
+
+# ---- the practice round: items with known answers, shown before real tasks, with feedback ----
+
+MAX_PRACTICE_ITEMS = 20
+
+
+def _practice_items(project: Project) -> list[dict]:
+    """`config.practice`: [{"payload": …, "answer": …, "explanation"?: …}, …]; items that do not fit are left out."""
+    items = (project.config or {}).get("practice")
+    if not isinstance(items, list):
+        return []
+    return [i for i in items[:MAX_PRACTICE_ITEMS]
+            if isinstance(i, dict) and isinstance(i.get("payload"), dict) and isinstance(i.get("answer"), dict)]
+
+
+def _min_correct(project: Project, n_items: int) -> int:
+    try:
+        wanted = int((project.config or {}).get("qualification_min_correct") or 0)
+    except (TypeError, ValueError):
+        wanted = 0
+    return max(0, min(wanted, n_items))
+
+
+def _practice_for_page(project: Project) -> dict[str, Any] | None:
+    """The practice payloads (never their answers: the page asks the server whether an answer is right)."""
+    items = _practice_items(project)
+    if not items:
+        return None
+    return {"payloads": [i["payload"] for i in items], "min_correct": _min_correct(project, len(items)),
+            "check_url": f"/annotate/{project.id}/practice"}
+
+
+class PracticeIn(Body):
+    answers: list[dict[str, Any]] = Field(min_length=1, max_length=MAX_PRACTICE_ITEMS, description=(
+        "the worker's answers to the practice items so far, in order; the last one is checked"))
+
+
+@router.post("/annotate/{project_id}/practice", tags=["annotate"],
+             responses={401: {"description": "no worker session"}, 404: {"description": "no such practice item"},
+                        422: {"description": "the answer does not fit the item"}})
+def check_practice(project_id: int, body: PracticeIn, request: Request, session: SessionDep) -> JSONResponse:
+    """Whether a practice answer is right, with the expected answer and its explanation (practice items are
+    not data: showing their answers is the point). The last item's reply says whether the worker reached
+    the project's `qualification_min_correct`; a worker who did not is flagged for review, and the page
+    shows them no task."""
+    if not identity.same_origin_json(request.scope):
+        raise errors.Forbidden("this route takes same-origin JSON only")
+    held = _session_of(session, request, project_id)
+    if held is None:
+        raise errors.Unauthorized("open the task page first: practice needs a worker session")
+    project = session.get(Project, project_id)
+    items = _practice_items(project) if project is not None else []
+    index = len(body.answers) - 1
+    if project is None or index >= len(items):
+        raise errors.NotFound(f"practice item {index} not found")
+
+    def right(i: int) -> tuple[bool, dict]:
+        stored = scheduling.validate_answer(project.kind, items[i]["payload"], body.answers[i])
+        expected = scheduling.validate_answer(project.kind, items[i]["payload"], items[i]["answer"])
+        return answers_agree(project.kind, stored, expected), expected
+
+    correct, expected = right(index)
+    reply: dict[str, Any] = {"correct": correct, "expected": expected,
+                             "explanation": str(items[index].get("explanation") or "")[:2000]}
+    if index == len(items) - 1:
+        total = sum(right(i)[0] for i in range(index)) + int(correct)
+        needed = _min_correct(project, len(items))
+        reply.update(correct_total=total, needed=needed, qualified=total >= needed)
+        if total < needed:
+            worker = session.get(Worker, held.worker_id)
+            if worker is not None and not worker.flagged:
+                worker.flagged = True
+                worker.flag_reason = f"practice round: {total} of {len(items)} right (needed {needed})"
+    session.commit()
+    return JSONResponse(reply, headers=PAGE_HEADERS)
 
 
 class ProblemIn(Body):

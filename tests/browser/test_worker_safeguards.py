@@ -263,3 +263,59 @@ def test_photo_and_submit_are_on_screen_on_a_phone_for_every_kind(phone_page, li
     for kind, payloads in _layout_payloads(ui, live_server).items():
         pid = ui.make_project(live_server, kind, payloads, redundancy=1)
         _check_layout(phone_page, live_server, ui, pid, kind, f"phone_{kind}")
+
+
+def test_practice_round_gives_feedback_then_the_real_tasks(page, live_server, ui):
+    practice = [{"payload": depth_payload(ui, live_server, 10 + i), "answer": {"closer": i % 2},
+                 "explanation": f"practice item {i + 1}"} for i in range(2)]
+    pid = ui.make_project(live_server, "pairwise_depth", [depth_payload(ui, live_server, 20)], redundancy=1,
+                          config={"practice": practice, "qualification_min_correct": 1})
+    ui.open_task(page, live_server, pid)
+    assert page.evaluate("document.body.dataset.taskId") == "practice-1"
+    assert "Practice 1 of 2" in page.inner_text("#message")
+    page.keyboard.press("1")  # right (closer 0)
+    page.keyboard.press("Enter")
+    page.locator("#practice-next").wait_for()
+    assert "Right!" in page.inner_text("#message") and "practice item 1" in page.inner_text("#message")
+    page.click("#practice-next")
+    page.wait_for_function("() => document.body.dataset.taskId === 'practice-2'")
+    page.keyboard.press("1")  # wrong (closer 1 expected)
+    page.keyboard.press("Enter")
+    page.locator("#practice-next").wait_for()
+    assert "Not quite" in page.inner_text("#message")
+    page.click("#practice-next")
+    page.wait_for_function("() => /^[0-9]+$/.test(document.body.dataset.taskId || '')")
+    page.keyboard.press("2")
+    ui.submit_and_wait(page, 1)
+    (answer,) = ui.stored_answers(live_server, pid)  # practice answers are not data
+    assert answer["answer"] == {"closer": 1}
+
+
+def test_a_participant_below_the_qualification_gets_no_task(page, live_server, ui):
+    practice = [{"payload": depth_payload(ui, live_server, 30), "answer": {"closer": 1}}]
+    pid = ui.make_project(live_server, "pairwise_depth", [depth_payload(ui, live_server, 31)], redundancy=1,
+                          config={"practice": practice, "qualification_min_correct": 1})
+    ui.open_task(page, live_server, pid)
+    page.keyboard.press("1")
+    page.keyboard.press("Enter")
+    page.wait_for_selector("body[data-practice=failed]", state="attached")
+    assert "no tasks for you" in page.inner_text("#message")
+    assert ui.stored_answers(live_server, pid) == []
+    assert live_server.admin.get(f"/api/v1/projects/{pid}/progress").json()["leases_active"] == 0
+
+
+def test_prolific_participant_sees_k_of_n_and_gets_the_code_only_at_the_cap(page, live_server, ui):
+    pid = ui.make_project(live_server, "pairwise_depth", [depth_payload(ui, live_server, 40 + i) for i in range(4)],
+                          redundancy=1, identity="prolific",
+                          config={"prolific_study_id": "s1", "max_tasks_per_worker": 2, "min_tasks": 2,
+                                  "completion_code": "CAP2"})
+    ui.open_task(page, live_server, pid, query="PROLIFIC_PID=p1&STUDY_ID=s1&SESSION_ID=x1")
+    assert page.inner_text("#progress") == "Done 0 of 2"
+    page.keyboard.press("1")
+    ui.submit_and_wait(page, 1)
+    assert page.inner_text("#progress") == "Done 1 of 2"
+    page.keyboard.press("2")
+    page.click("#submit-button")
+    page.wait_for_selector("#done")
+    assert page.inner_text("#completion-code") == "CAP2"
+    assert len(ui.stored_answers(live_server, pid)) == 2  # two tasks stay for other participants

@@ -117,6 +117,7 @@
     this.asked = false; // the kind's confirm question was answered "send it"
     this.submitted = 0; // answers of this worker in this project, as the server counts them
     this.cap = data.progress && data.progress.max_tasks ? Number(data.progress.max_tasks) : 0;
+    this.practiceRun = null; // {index, answers} while the practice round runs
     this.els = {
       submit: $("submit-button"), undo: $("undo-button"), message: $("message"), hint: $("hint"),
       progress: $("progress-count"), instructions: $("instructions"), start: $("start-button"),
@@ -174,7 +175,7 @@
           if (json && typeof json.submitted === "number") self.submitted = json.submitted;
           if (json && json.max_tasks) self.cap = Number(json.max_tasks);
           self.showProgress();
-          self.nextTask(true);
+          if (self.practiceDue()) self.startPractice(); else self.nextTask(true);
           return;
         }
         var detail = errorDetail(json);
@@ -292,6 +293,67 @@
     return Math.max(0, this.minMs - this.timer.ms());
   };
 
+  /* ---- the practice round: items with known answers before real tasks; the server says what was right ---- */
+  App.prototype.practiceKey = function () { return "crowdset.practice." + this.data.project.id; };
+  App.prototype.practiceDue = function () {
+    var p = this.data.practice;
+    if (!p || !p.payloads || !p.payloads.length || this.data.preview) return false;
+    var s = storage("local");
+    try { return !(s && s.getItem(this.practiceKey()) === "passed"); } catch (e) { return true; }
+  };
+  App.prototype.startPractice = function () {
+    this.practiceRun = { index: 0, answers: [] };
+    document.body.classList.add("practice");
+    this.showPractice(true);
+  };
+  App.prototype.showPractice = function (first) {
+    var p = this.data.practice, i = this.practiceRun.index;
+    this.loadTask({ assignment_id: null, submit_token: null, expires_at: null,
+      task: { id: "practice-" + (i + 1), kind: this.data.project.kind, payload: p.payloads[i] } });
+    this.say("info", "Practice " + (i + 1) + " of " + p.payloads.length + ": not recorded as data. After you " +
+      "submit you will see the expected answer." + (p.min_correct ? " You need " + p.min_correct + " right to go on." : ""));
+    if (first) { if (!document.body.classList.contains("intro")) this.startTimer(); this.ready(); }
+    else { this.startTimer(); window.scrollTo(0, 0); }
+  };
+  App.prototype.checkPractice = function (answer) {
+    var self = this, run = this.practiceRun, p = this.data.practice;
+    this.busy = true;
+    this.refresh();
+    this.post(p.check_url, { answers: run.answers.concat([answer]) }).then(function (res) {
+      return res.json().then(function (body) { return { ok: res.ok, status: res.status, body: body }; });
+    }).then(function (r) {
+      self.busy = false;
+      if (!r.ok) { self.refresh(); self.say("error", "The practice answer was not checked (HTTP " + r.status + ")."); return; }
+      run.answers.push(answer);
+      self.stored = true;
+      self.refresh();
+      var b = r.body, last = run.index === p.payloads.length - 1;
+      var text = (b.correct ? "Right! " : "Not quite. ") + (b.explanation || "") +
+        (b.correct ? "" : " The expected answer: " + JSON.stringify(b.expected) + ".");
+      if (last && b.qualified === false) {
+        self.say("error", text + " You got " + b.correct_total + " of " + p.payloads.length + " right and " +
+          b.needed + " were needed, so there are no tasks for you in this study. Thank you for trying.");
+        document.body.setAttribute("data-practice", "failed");
+        return;
+      }
+      var next = { label: last ? "Start the real tasks" : "Next practice item", id: "practice-next", run: function () {
+        if (last) {
+          var s = storage("local");
+          try { if (s) s.setItem(self.practiceKey(), "passed"); } catch (e) { /* ignore */ }
+          self.practiceRun = null;
+          document.body.classList.remove("practice");
+          self.nextTask();
+        } else { run.index += 1; self.showPractice(false); }
+      } };
+      self.say(b.correct ? "ok" : "warn", text, [next]);
+      document.body.setAttribute("data-practice", last ? "done" : "feedback");
+    }, function () {
+      self.busy = false;
+      self.refresh();
+      self.say("error", "Could not reach the server to check the practice answer.");
+    });
+  };
+
   /* ---- images that fail to load: no answer can be given; the task can be reported and given back ---- */
   App.prototype.watchImages = function () {
     var self = this;
@@ -384,7 +446,7 @@
     var wait = this.dwellLeft();
     this.els.submit.disabled = blocked || answer === null || wait > 0;
     this.els.undo.disabled = this.busy || this.stored || this.history.length === 0;
-    if (this.els.report) this.els.report.disabled = this.data.preview || this.busy || this.stored || !this.lease;
+    if (this.els.report) this.els.report.disabled = this.data.preview || this.busy || this.stored || !this.lease || !!this.practiceRun;
     var hint = "";
     if (this.data.preview) hint = "Preview: accept the HIT to start working.";
     else if (answer === null && this.kind.hint) hint = this.kind.hint(this.state) || "";
@@ -493,6 +555,7 @@
       ]);
       return;
     }
+    if (this.practiceRun) { this.checkPractice(answer); return; }
     this.busy = true;
     this.refresh();
     this.say("info", "Saving your answer…");
