@@ -77,11 +77,11 @@ def run_demo(args) -> int:
     upgrade_to_head(url)
     # The demo's projects are `open` (its simulated crowd names itself, and you can try a page with any
     # worker_id); its whole crowd is this machine, so the per-address and per-worker limits, sized for
-    # people, are off.
+    # people, are off, and so is the too-fast rule (simulated workers answer in milliseconds).
     settings = Settings(database_url=url, media_root=demo / "media", exports_root=exports_root, sources_root=sources,
                         secure_cookies=False, default_identity="open", rate_limit_per_minute=0,
                         address_rate_limit_per_minute=0, address_sessions_per_minute=0,
-                        max_active_leases_per_address=0)
+                        max_active_leases_per_address=0, min_seconds_on_task=0.0)
     app = create_app(settings)
     with app.state.sessionmaker() as session:
         token = create_token(session, "demo", app.state.clock())
