@@ -53,7 +53,8 @@ def test_annotate_page_autoescapes_hostile_strings(live_server, browser, kind):
     response = page.goto(f"{live_server.url}/annotate/{pid}?worker_id=x", wait_until="load")
     assert response.status == 200
     page.wait_for_timeout(500)  # let onerror/onload handlers fire if anything was injected
-    for button in page.locator("button:visible").all()[:6]:  # reveal panels that render payload text late
+    # Reveal panels that render payload text late (not "report a problem", which leaves the page).
+    for button in page.locator("button:visible:not([id^=report])").all()[:6]:
         try:
             button.click(timeout=500)
         except Exception:
