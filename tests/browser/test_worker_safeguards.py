@@ -232,6 +232,8 @@ def _check_layout(page, live, ui, pid: int, kind: str, name: str) -> None:
     page.wait_for_selector("#workspace", state="visible")
     assert page.evaluate("window.scrollY") == 0  # after Start the page is at its top
     assert page.evaluate("document.documentElement.scrollWidth <= window.innerWidth"), "horizontal scroll"
+    assert page.evaluate("(s => s.scrollHeight <= s.clientHeight + 2)(document.getElementById('stage'))"), \
+        f"{name}: the photo's box does not hold its content (it spills over the controls)"
     submit = _in_viewport(page, "#submit-button")
     assert 0 <= submit["top"] and submit["bottom"] <= submit["h"], f"{name}: Submit is off screen: {submit}"
     image = _in_viewport(page, IMAGE_OF_KIND.get(kind, "#scene"))
