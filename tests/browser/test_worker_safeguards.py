@@ -321,3 +321,26 @@ def test_prolific_participant_sees_k_of_n_and_gets_the_code_only_at_the_cap(page
     page.wait_for_selector("#done")
     assert page.inner_text("#completion-code") == "CAP2"
     assert len(ui.stored_answers(live_server, pid)) == 2  # two tasks stay for other participants
+
+
+def test_pinch_zooms_the_keypoints_photo_on_a_phone(phone_page, live_server, ui):
+    pid = ui.make_project(live_server, "keypoints", [keypoints_payload(ui, live_server)], redundancy=1)
+    phone_page.goto(f"{live_server.url}/annotate/{pid}?worker_id=pincher")
+    phone_page.wait_for_selector("body[data-ready]", state="attached")
+    phone_page.tap("#start-button")
+    assert phone_page.get_attribute("#scene", "data-zoom") == "1"
+    box = phone_page.locator("#scene").bounding_box()
+    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    cdp = phone_page.context.new_cdp_session(phone_page)
+
+    def touch(kind: str, spread: float) -> None:
+        fingers = [{"x": cx - spread, "y": cy, "id": 0}, {"x": cx + spread, "y": cy, "id": 1}]
+        points = [] if kind == "touchEnd" else fingers
+        cdp.send("Input.dispatchTouchEvent", {"type": kind, "touchPoints": points})
+
+    touch("touchStart", 20)
+    for spread in (30, 45, 60, 80):
+        touch("touchMove", spread)
+    touch("touchEnd", 0)
+    assert float(phone_page.get_attribute("#scene", "data-zoom")) > 2  # fingers 4x further apart
+    assert phone_page.locator(".kp-handle").count() == 0  # a pinch places no part
