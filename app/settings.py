@@ -7,7 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 ENV_PREFIX = "CROWDSET_"
@@ -96,6 +96,12 @@ class Settings(BaseSettings):
         "proxy keep it on; for a console reached over plain HTTP from another host, turn it off."))
     check_schema: bool = Field(True, description=(
         "Refuse to start on a database whose schema is not at this version's head (`crowdset migrate`)."))
+
+    @field_validator("min_seconds_on_task", mode="before")
+    @classmethod
+    def _empty_is_unset(cls, value):
+        """`CROWDSET_MIN_SECONDS_ON_TASK=` (as `.env.example` writes it) means unset: each kind's threshold."""
+        return None if isinstance(value, str) and not value.strip() else value
 
 
 def configuration_reference() -> str:

@@ -186,3 +186,10 @@ def test_a_worker_below_the_qualification_threshold_is_flagged(service):
     assert (last["correct_total"], last["qualified"]) == (2, False)
     worker = _worker(service, "w")
     assert worker.flagged and "practice round: 2 of 3 right (needed 3)" in worker.flag_reason
+
+
+def test_the_setting_left_empty_as_env_example_writes_it_means_per_kind(monkeypatch, tmp_path):
+    monkeypatch.setenv("CROWDSET_MIN_SECONDS_ON_TASK", "")
+    assert Settings(database_url=f"sqlite:///{tmp_path / 'x.db'}").min_seconds_on_task is None
+    monkeypatch.setenv("CROWDSET_MIN_SECONDS_ON_TASK", "0")
+    assert Settings(database_url=f"sqlite:///{tmp_path / 'x.db'}").min_seconds_on_task == 0.0
