@@ -285,6 +285,7 @@ def test_practice_round_gives_feedback_then_the_real_tasks(page, live_server, ui
     page.keyboard.press("Enter")
     page.locator("#practice-next").wait_for()
     assert "Not quite" in page.inner_text("#message")
+    assert "The expected answer: pink (Left ankle) is closer" in page.inner_text("#message")
     page.click("#practice-next")
     page.wait_for_function("() => /^[0-9]+$/.test(document.body.dataset.taskId || '')")
     page.keyboard.press("2")

@@ -9,6 +9,7 @@
  *   hint(state)           optional: a short text saying what is still missing
  *   onKey(event, ctx)     optional: handle a key; return true when handled
  *   confirm(state)        optional: a question to ask before this answer is sent (e.g. "no part placed?")
+ *   describe(answer)      optional: an answer in words (the practice round's feedback)
  * The core owns undo (a stack of states), time on task, submission with retries, platform hand-off
  * (MTurk external submit, completion page) and the messages a worker sees, and the rules that keep a
  * worker from sending what they did not choose: Enter submits only a state the worker changed, never on
@@ -329,7 +330,7 @@
       self.refresh();
       var b = r.body, last = run.index === p.payloads.length - 1;
       var text = (b.correct ? "Right! " : "Not quite. ") + (b.explanation || "") +
-        (b.correct ? "" : " The expected answer: " + JSON.stringify(b.expected) + ".");
+        (b.correct ? "" : " The expected answer: " + (self.kind.describe ? self.kind.describe(b.expected) : JSON.stringify(b.expected)) + ".");
       if (last && b.qualified === false) {
         self.say("error", text + " You got " + b.correct_total + " of " + p.payloads.length + " right and " +
           b.needed + " were needed, so there are no tasks for you in this study. Thank you for trying.");

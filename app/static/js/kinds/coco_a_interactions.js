@@ -111,6 +111,14 @@
       var ids = candidates.map(function (c) { return c.ann_id; }).filter(function (id) { return state.selected.indexOf(id) >= 0; });
       return { occluded: false, interactions: ids };
     },
+    describe: function (answer) {
+      if (answer.occluded) return "the person is mostly occluded or invisible";
+      if (!answer.interactions.length) return "no interactions";
+      return "interacts with " + answer.interactions.map(function (id) {
+        var i = candidates.map(function (c) { return c.ann_id; }).indexOf(id);
+        return i < 0 ? String(id) : (i + 1) + " " + (candidates[i].category || "object");
+      }).join(", ");
+    },
     onKey: function (e, ctx) {
       if (e.ctrlKey || e.metaKey || e.altKey) return false;
       if (/^[0-9]$/.test(e.key)) {

@@ -84,6 +84,7 @@
       els.dial.setAttribute("aria-valuetext", set ? state.angle + " degrees, " + WORDS[Math.round(state.angle / 45) % 8] : "not set");
     },
     answer: function (state) { return state.angle === null ? null : { angle_deg: state.angle }; },
+    describe: function (answer) { return "the torso faces " + Math.round(answer.angle_deg) + "° on the dial"; },
     hint: function () { return "Set the dial to the direction the torso faces."; },
     onKey: function (e, ctx) {
       if (e.ctrlKey || e.metaKey || e.altKey) return false;

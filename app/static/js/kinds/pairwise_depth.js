@@ -100,6 +100,10 @@
       els.buttons.forEach(function (button, i) { button.setAttribute("aria-pressed", String(state.closer === i)); });
     },
     answer: function (state) { return state.closer === 0 || state.closer === 1 ? { closer: state.closer } : null; },
+    describe: function (answer) {
+      var name = document.getElementById("name-" + answer.closer);
+      return (answer.closer === 0 ? "green" : "pink") + " (" + (name ? name.textContent : "") + ") is closer";
+    },
     hint: function () { return "Choose the closer part: click a button or press 1 or 2."; },
     onKey: function (e, ctx) {
       if (e.ctrlKey || e.metaKey || e.altKey) return false;
