@@ -83,8 +83,8 @@ def simulated_predictions(truth: Sequence[int], n_classes: int, accuracy: float 
     than on others. ``accuracy=None``: a useless predictor (uniform labels, uniform scores).
     """
     rng = np.random.default_rng(seed)
-    truth = np.asarray(truth, dtype=np.int64)
-    n = len(truth)
+    true = np.asarray(truth, dtype=np.int64)
+    n = len(true)
     if accuracy is None:
         return rng.integers(n_classes, size=n), rng.random(n)
     if not 1.0 / n_classes <= accuracy <= 1.0:
@@ -92,8 +92,8 @@ def simulated_predictions(truth: Sequence[int], n_classes: int, accuracy: float 
     half = min(accuracy - 1.0 / n_classes, 1.0 - accuracy)
     confidence = rng.uniform(accuracy - half, accuracy + half, size=n)
     right = rng.random(n) < confidence
-    wrong = (truth + rng.integers(1, max(n_classes, 2), size=n)) % n_classes
-    return np.where(right, truth, wrong), confidence
+    wrong = (true + rng.integers(1, max(n_classes, 2), size=n)) % n_classes
+    return np.where(right, true, wrong), confidence
 
 
 def machine_records(model, machine: MachineWorker) -> dict[str, dict[str, Any]]:
@@ -113,5 +113,9 @@ def predictions_as_votes(predictions: Mapping[Any, tuple[Any, float | None]], ma
                          tasks: Sequence[Any] | None = None) -> tuple[list, list[str], list]:
     """Votes of `predictions` (task -> (label, score or None)), for `tasks` only if given."""
     keys = list(predictions) if tasks is None else [t for t in tasks if t in predictions]
-    workers = [machine.worker_of(None if predictions[t][1] is None else float(predictions[t][1])) for t in keys]
+    workers = [machine.worker_of(_score(predictions[t][1])) for t in keys]
     return keys, workers, [predictions[t][0] for t in keys]
+
+
+def _score(value) -> float | None:
+    return None if value is None else float(value)

@@ -38,13 +38,11 @@ def next_task(risk, n_votes, waited, eligible, fairness_wait: int | None = 50) -
     if not len(candidates):
         return None
     waited = np.asarray(waited)[candidates]
-    if fairness_wait is not None:
-        starved = waited >= fairness_wait
-        if starved.any():
-            longest = np.where(starved, waited, np.iinfo(np.int64).min)
-            return int(candidates[np.argmax(longest)])  # ties: the first, the lower index
     risk = np.asarray(risk, dtype=float)[candidates]
-    top = np.flatnonzero(risk == risk.max())
-    if len(top) > 1:
-        top = top[np.argmin(np.asarray(n_votes)[candidates][top])]
-    return int(candidates[np.atleast_1d(top)[0]])
+    n_votes = np.asarray(n_votes)[candidates]
+    pool = np.arange(len(candidates))
+    if fairness_wait is not None and (waited >= fairness_wait).any():
+        pool = np.flatnonzero(waited == waited.max())  # the longest-waiting (starved) tasks
+    pool = pool[risk[pool] == risk[pool].max()]
+    pool = pool[n_votes[pool] == n_votes[pool].min()]
+    return int(candidates[pool[0]])
