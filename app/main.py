@@ -117,10 +117,22 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
         status, detail, headers = http_errors.render(exc)
         return JSONResponse({"detail": detail}, status_code=status, headers=headers or None)
 
-    from app.routers import annotate, assignments, builds, console, consolidations, health, jobs, media, projects
+    from app.routers import (
+        annotate,
+        assignments,
+        builds,
+        console,
+        consolidations,
+        health,
+        jobs,
+        media,
+        predictions,
+        projects,
+    )
 
     # The worker routes first: routes are matched in order, and they carry nearly all of the traffic.
-    for module in (assignments, health, projects, consolidations, builds, jobs, media, annotate, console):
+    for module in (assignments, health, projects, predictions, consolidations, builds, jobs, media, annotate,
+                   console):
         app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=str(STATIC_DIR)), name="static")
 

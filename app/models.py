@@ -90,6 +90,25 @@ class Task(Base):
     answers_count: Mapped[int] = mapped_column(Integer, default=0)
     is_gold: Mapped[bool] = mapped_column(Boolean, default=False)
     created_at: Mapped[datetime]
+    # The online model's last risk of this task, machine votes included (adaptive projects; NULL: not
+    # scored yet). Read by the "risk_first" lease order (app/services/lease_policy.py).
+    risk: Mapped[float | None] = mapped_column(Float)
+
+
+class MachineVote(Base):
+    """A predictor's answer to a task: a vote of a worker whose source is "machine" (docs/machine-worker.md).
+
+    Not an Answer: it takes no assignment and no slot, and never counts towards `answers_count`."""
+    __tablename__ = "machine_votes"
+    __table_args__ = (UniqueConstraint("task_id", "worker_id", name="uq_machine_votes_task_worker"),
+                      Index("ix_machine_votes_project", "project_id", "id"))
+    id: Mapped[int] = mapped_column(primary_key=True)
+    project_id: Mapped[int] = mapped_column(ForeignKey("projects.id"))
+    task_id: Mapped[int] = mapped_column(ForeignKey("tasks.id"))
+    worker_id: Mapped[int] = mapped_column(ForeignKey("workers.id"))
+    answer: Mapped[dict[str, Any]]
+    score: Mapped[float | None] = mapped_column(Float)
+    created_at: Mapped[datetime]
 
 
 class GoldAnswer(Base):

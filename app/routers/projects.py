@@ -27,6 +27,8 @@ from app.services import answer_rows
 from app.services import projects as svc
 from app.services.errors import Invalid
 from app.services.gold import kofn_against_gold
+from app.services.lease_policy import check_config
+from app.services.predictions import machine_votes_jsonl
 
 router = APIRouter(prefix="/api/v1", tags=["admin: projects"])
 
@@ -49,6 +51,8 @@ def create_project(body: ProjectCreate, session: SessionDep, clock: ClockDep, _:
     if adaptive_dict and adaptive_dict["min_votes"] > adaptive_dict["max_votes"]:
         raise Invalid([{"loc": ["body", "adaptive", "min_votes"], "msg": "min_votes must not exceed max_votes",
                         "type": "value_error"}])
+    if check_config(body.config):
+        raise Invalid(check_config(body.config))
     project = svc.create_project(
         session, name=body.name, kind=body.kind, redundancy=body.redundancy, lease_seconds=body.lease_seconds,
         adaptive=adaptive_dict, instructions=body.instructions, config=body.config, now=clock(),
@@ -70,6 +74,8 @@ def get_project(project_id: int, session: ReadSessionDep, _: AdminDep) -> Projec
 @router.patch("/projects/{project_id}", response_model=ProjectOut)
 def update_project(project_id: int, body: ProjectUpdate, session: SessionDep, _: AdminDep) -> ProjectOut:
     project = svc.get_project(session, project_id)
+    if body.config is not None and check_config(body.config):
+        raise Invalid(check_config(body.config))
     for field, value in body.model_dump(exclude_none=True).items():
         setattr(project, field, value)
     session.commit()
@@ -113,8 +119,13 @@ def get_progress(project_id: int, session: ReadSessionDep, clock: ClockDep, _: A
 @router.get("/projects/{project_id}/answers", response_class=StreamingResponse,
             responses={200: {"content": {"application/x-ndjson": {}, "text/csv": {}}}})
 def get_answers(project_id: int, request: Request, session: ReadSessionDep, _: AdminDep,
-                format: Literal["jsonl", "csv"] = "jsonl") -> StreamingResponse:
+                format: Literal["jsonl", "csv"] = "jsonl",
+                include_machine: bool = Query(False, description=(
+                    "also the machine votes (JSONL only), each marked `\"machine\": true`"))) -> StreamingResponse:
     svc.get_project(session, project_id)
+    if include_machine and format == "csv":
+        raise Invalid([{"loc": ["query", "include_machine"], "type": "value_error",
+                        "msg": "machine votes are listed in the JSONL answers only (format=jsonl)"}])
     make_session = request.app.state.sessionmaker
     bind = read_only_bind(request.app.state.engine)
     encode = answer_rows.answers_csv if format == "csv" else answer_rows.answers_jsonl
@@ -123,6 +134,8 @@ def get_answers(project_id: int, request: Request, session: ReadSessionDep, _: A
         # Its own session: the response streams after the request's dependencies have closed.
         with make_session(bind=bind) as stream_session:
             yield from encode(stream_session, project_id)
+            if include_machine:
+                yield from machine_votes_jsonl(stream_session, project_id)
 
     if format == "csv":
         return StreamingResponse(chunks(), media_type="text/csv",

@@ -7,6 +7,11 @@ makes a task ask for a vote more or less, it can never break the leasing invaria
 Keypoints: a person is finished when every part's risk under a PartClicks fit is at most `min_risk`.
 The fit uses that person's answers only (a few rows, milliseconds), so workers' records come from
 the model's priors; the project-wide consolidation still learns them.
+
+Machine votes (app/services/predictions.py) enter the binary model as the votes of machine workers,
+one per predictor and score bin (consolidation.machine): their records are learned from the people's
+votes, they never count towards `min_votes`/`max_votes` (people's votes), and each task's risk, the
+machine vote included, is written to `tasks.risk` for the "risk_first" lease order.
 """
 from __future__ import annotations
 
@@ -20,6 +25,8 @@ from sqlalchemy.orm import Session
 import consolidation as cons
 from app.models import Answer, Assignment, Project, Task, Worker
 from app.services.consolidate import LABEL_OF, counted_votes
+from app.services.predictions import machine_votes
+from consolidation.machine import MACHINE_PREFIX, MachineWorker
 
 # project id -> (votes seen, last answer id seen, fitted model, worker code of each worker name)
 _cache: dict[int, tuple[int, int, cons.OnlineBinary, dict[str, int]]] = {}
@@ -40,16 +47,40 @@ def _model(session: Session, project: Project) -> tuple[cons.OnlineBinary, dict[
         if seen + new <= seen * REFIT_GROWTH + 20:
             return model, code_of
     policy = project.adaptive or {}
-    model = cons.OnlineBinary(min_risk=policy.get("min_risk", 0.02), min_votes=policy.get("min_votes", 2),
-                              max_votes=policy.get("max_votes", 5))
     last_id = session.scalar(select(func.max(Answer.id)).where(Answer.project_id == project.id)) or 0
     votes = counted_votes(session, project.id, {"label": LABEL_OF[project.kind]})
+    code_of: dict[str, int] = {name: code for code, name in enumerate(votes.worker_names)}
+    extract = LABEL_OF[project.kind]
+    voted = set(np.asarray(votes.task_ids).tolist()) if len(votes) else set()
+    mt, mw, ml = [], [], []
+    for task_id, predictor, answer, score in machine_votes(session, project.id):
+        name = machine_name(predictor, score)
+        code = code_of.setdefault(name, len(code_of))
+        if task_id in voted:  # a task with no person's vote teaches nothing about the machine
+            mt.append(task_id)
+            mw.append(code)
+            ml.append(extract(answer))
+    machine_codes = [code for name, code in code_of.items() if name.startswith(MACHINE_PREFIX)]
+    model = cons.OnlineBinary(min_risk=policy.get("min_risk", 0.02), min_votes=policy.get("min_votes", 2),
+                              max_votes=policy.get("max_votes", 5), machine_workers=machine_codes)
     if len(votes):
-        model.fit(votes.task_ids, votes.worker_codes, votes["label"])
-    code_of = {name: code for code, name in enumerate(votes.worker_names)}
+        model.fit(np.concatenate([np.asarray(votes.task_ids), np.asarray(mt, dtype=np.int64)]),
+                  np.concatenate([np.asarray(votes.worker_codes), np.asarray(mw, dtype=np.int64)]),
+                  np.concatenate([np.asarray(votes["label"]), np.asarray(ml, dtype=np.int64)]))
     with _lock:
         _cache[project.id] = (len(votes), last_id, model, code_of)
     return model, code_of
+
+
+def machine_name(predictor: str, score: float | None) -> str:
+    """The model's worker of a machine vote: one per predictor and score bin."""
+    return MachineWorker(name=predictor).worker_of(score)
+
+
+def forget(project_id: int) -> None:
+    """Drop the cached fit (new machine votes: the records must be learned again)."""
+    with _lock:
+        _cache.pop(project_id, None)
 
 
 def task_risk(session: Session, project: Project, task: Task) -> tuple[float, float, int]:
@@ -57,9 +88,26 @@ def task_risk(session: Session, project: Project, task: Task) -> tuple[float, fl
     rows = _counted_task_answers(session, task)
     extract = LABEL_OF[project.kind]
     model, code_of = _model(session, project)
-    # A worker the fit has not seen keeps their name: no code, so the model's pooled prior.
-    prob, risk = model.task_posterior([code_of.get(w, w) for w, _ in rows], [extract(a) for _, a in rows])
+    machine = [(machine_name(p, score), a) for _, p, a, score in machine_votes(session, project.id, task.id)]
+    # A worker the fit has not seen keeps their name: no code, so the model's pooled prior (a machine
+    # worker the fit has not seen: no information).
+    prob, risk = model.task_posterior([code_of.get(w, w) for w, _ in rows + machine],
+                                      [extract(a) for _, a in rows + machine])
     return prob, risk, len(rows)
+
+
+def refresh_risks(session: Session, project: Project) -> int:
+    """Write `tasks.risk` of every open task of a binary project (after an upload of machine votes);
+    returns how many were scored. Refits the model first."""
+    if project.kind not in LABEL_OF:
+        return 0
+    forget(project.id)
+    n = 0
+    for task in session.scalars(select(Task).where(Task.project_id == project.id, Task.status == "open")):
+        task.risk = task_risk(session, project, task)[1]
+        n += 1
+    session.flush()
+    return n
 
 
 def _counted_task_answers(session: Session, task: Task) -> list[tuple[str, dict]]:
@@ -95,12 +143,14 @@ def needs_more_votes(session: Session, project: Project, task: Task) -> bool:
     policy = project.adaptive or {}
     if project.kind == "keypoints":
         risk, n = keypoints_risk(session, project, task)
+        task.risk = max(risk) if risk else None
         if n >= int(policy.get("max_votes", 5)):
             return False
         return not (n >= int(policy.get("min_votes", 2)) and max(risk) <= float(policy.get("min_risk", 0.02)))
     if project.kind not in LABEL_OF:
         return False
     _, risk, n = task_risk(session, project, task)
+    task.risk = risk  # for the "risk_first" lease order
     max_votes = int(policy.get("max_votes", 5))
     if n >= max_votes:
         return False

@@ -28,6 +28,7 @@ from sqlalchemy.orm import Session
 from annotation_tasks import AnswerInvalid, get_kind
 from app.models import Assignment, Project, Task, Worker, WorkerSession
 from app.security import hash_token, new_assignment_id, new_submit_token, new_worker_token, token_matches
+from app.services import lease_policy
 from app.services.errors import Conflict, Forbidden, Invalid, NotFound, ServiceError, TooMany, Unauthorized
 
 COUNTED = ("submitted", "approved")
@@ -237,14 +238,13 @@ _PLANNED_EACH_TIME = frozenset({"many_answer_contexts", "record_answers", "many_
 
 @functools.lru_cache(maxsize=None)  # the text of a lease's query, built once per ordering and skip count
 def _candidates_sql(orders_key: str, n_skip: int) -> str:
-    orders = {"gold_first": "t.is_gold DESC, ", "gold_last": "t.is_gold ASC, ", "plain": ""}[orders_key]
     skip = (" AND t.id NOT IN (" + ", ".join(f":s{i}" for i in range(n_skip)) + ")") if n_skip else ""
     return (
         "SELECT t.id, t.required_answers, CAST(t.payload AS TEXT), t.external_id FROM tasks t "
         "WHERE t.project_id = :pid AND t.status = 'open' "
         "AND NOT EXISTS (SELECT 1 FROM assignments m WHERE m.task_id = t.id AND m.worker_id = :wid) "
         f"AND t.answers_count + {_ACTIVE_LEASES} < t.required_answers"
-        f"{skip} ORDER BY {orders}t.answers_count DESC, t.id LIMIT {CANDIDATES_PER_ROUND}{{skip_locked}}")
+        f"{skip} ORDER BY {lease_policy.order_by(orders_key)} LIMIT {CANDIDATES_PER_ROUND}{{skip_locked}}")
 
 
 class _Dialect:
@@ -520,7 +520,8 @@ def lease_in(tx: WorkerTx, project_id: int, credential_hash: str | None, now: da
 
     gold_rate = float((tx.dialect.read_json(config) or {}).get("gold_rate", 0) or 0)
     prefer_gold = gold_rate > 0 and (rng or random).random() < gold_rate
-    orders_key = "gold_first" if prefer_gold else "gold_last" if gold_rate > 0 else "plain"
+    orders_key = lease_policy.orders_key(tx.dialect.read_json(config),
+                                         "gold_first" if prefer_gold else "gold_last" if gold_rate > 0 else "plain")
     # On SQLite the whole lease runs alone (BEGIN IMMEDIATE): the candidate query is already exact. On
     # PostgreSQL the locked rows are counted again with a fresh snapshot.
     recount = tx.postgres
@@ -596,6 +597,7 @@ def lease_many(tx: WorkerTx, requests: list[LeaseRequest]) -> list[Lease | objec
         held = row[10]
         if (kind is None or held is not None or not _common(request.project_id, row, tx.dialect)
                 or float((tx.dialect.read_json(config) or {}).get("gold_rate", 0) or 0) > 0
+                or not lease_policy.is_default(tx.dialect.read_json(config))  # risk_first: `lease_in`'s order
                 or (request.project_id, worker_id) in seen_workers):  # the same worker twice: the second resumes
             continue
         seen_workers.add((request.project_id, worker_id))
