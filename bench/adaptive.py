@@ -124,12 +124,13 @@ def main(argv=None) -> int:
                         help="mean accuracy of the simulated predictor (calibrated scores around it)")
     parser.add_argument("--machine-min-votes", type=int, default=1, help="human votes a task takes at least")
     parser.add_argument("--policy", choices=("random", "risk_first"), default="random",
-                        help="the order of the votes in the machine replays")
+                        help="the order of the votes in the machine replays (and their baseline)")
+    parser.add_argument("--tasks", type=int, default=2000, help="tasks of each simulated crowd")
     args = parser.parse_args(argv)
     seeds = range(1 if args.tiny else args.seeds)
     risks = [0.02] if args.tiny else [float(r) for r in args.risks.split(",")]
     ks = [1, 3] if args.tiny else [int(k) for k in args.ks.split(",")]
-    n_sim = 300 if args.tiny else 2000
+    n_sim = 300 if args.tiny else args.tasks
     crowds = [("s4_dog (4 classes)", 4, False, lambda s: load_real("s4_dog"))]
     if not args.tiny:
         crowds.insert(0, ("d_sentiment (binary)", 2, False, lambda s: load_real("d_sentiment")))
@@ -140,7 +141,7 @@ def main(argv=None) -> int:
     ]
     print(f"machine: a SIMULATED predictor, planted accuracy {args.planted:g} (calibrated scores), and a random "
           f"one; machine rows: min_votes {args.machine_min_votes} human vote(s), policy {args.policy}")
-    print(f"{'crowd':<44}{'rule':<40}{'votes/task':>11}{'accuracy':>10}{'saving':>9}")
+    print(f"{'crowd':<44}{'rule':<48}{'votes/task':>11}{'accuracy':>10}{'saving':>9}")
     start = time.perf_counter()
     for name, n_classes, has_machine, loader in crowds:
         rows: dict[str, list[tuple[float, float]]] = {}
@@ -159,14 +160,16 @@ def main(argv=None) -> int:
             if not has_machine:
                 continue
             mv = args.machine_min_votes
-            r = replay(tasks, workers, labels, truth, min_risk=0.02, min_votes=mv, seed=seed)
-            rows.setdefault(f"online, min_risk 0.02, min_votes {mv}", []).append((r.mean_votes, r.online_accuracy))
+            for risk in risks:  # the baseline of the machine rows: the same min_votes, no machine
+                r = replay(tasks, workers, labels, truth, min_risk=risk, min_votes=mv, seed=seed, policy=args.policy)
+                rows.setdefault(f"online, {risk:g}, min_votes {mv}, {args.policy}", []).append(
+                    (r.mean_votes, r.online_accuracy))
             for label, planted in ((f"planted {args.planted:g}", args.planted), ("random", None)):
                 predictions = predictions_for(truth, n_classes, planted, seed=1000 + seed)
                 for risk in risks:
                     r = replay(tasks, workers, labels, truth, min_risk=risk, min_votes=mv, seed=seed,
                                predictions=predictions, policy=args.policy)
-                    rows.setdefault(f"online + machine ({label}), {risk:g}", []).append(
+                    rows.setdefault(f"online + machine ({label}), {risk:g}, {args.policy}", []).append(
                         (r.mean_votes, r.online_accuracy))
         fixed_ds = [np.mean(rows[f"fixed {k}, Dawid-Skene"], axis=0) for k in ks]
         for rule, values in rows.items():
@@ -175,7 +178,7 @@ def main(argv=None) -> int:
             if rule.startswith("online"):
                 reach = [v for v, a in fixed_ds if a >= acc]
                 saving = f"{min(reach) / votes:.2f}x" if reach else f">{max(v for v, _ in fixed_ds) / votes:.2f}x"
-            print(f"{name:<44}{rule:<40}{votes:>11.2f}{acc:>10.4f}{saving:>9}", flush=True)
+            print(f"{name:<44}{rule:<48}{votes:>11.2f}{acc:>10.4f}{saving:>9}", flush=True)
     print(f"({len(seeds)} seed(s), {time.perf_counter() - start:.1f} s)")
     return 0
 
