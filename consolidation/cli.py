@@ -122,6 +122,31 @@ def read_truth(path: Path, label_type_like: list[Any]) -> dict[str, Any]:
     return truth
 
 
+def read_predictions(path: Path, label_type_like: list[Any]) -> dict[str, tuple[Any, float | None]]:
+    """A predictor's answers, CSV `task,label[,score]`: task -> (label, score or None)."""
+    try:
+        with open(path, newline="", encoding="utf-8") as handle:
+            header = [h.strip().lstrip("\ufeff") for h in next(csv.reader(handle), [])]
+    except OSError as exc:
+        raise InputError(f"{path}: cannot open: {exc.strerror}") from None
+    with_score = "score" in header
+    rows = read_columns(path, ("task", "label", "score") if with_score else ("task", "label"))
+    values = [r[1] for r in rows]
+    labels = as_labels(values) if label_type_like and isinstance(label_type_like[0], int) else values
+    out: dict[str, tuple[Any, float | None]] = {}
+    for line, (row, label) in enumerate(zip(rows, labels), start=2):
+        score = None
+        if with_score and row[2].strip():
+            try:
+                score = float(row[2])
+            except ValueError:
+                raise InputError(f"{path}: score {row[2]!r} (data row {line - 1}) is not a number") from None
+            if not 0.0 <= score <= 1.0:
+                raise InputError(f"{path}: score {score} (data row {line - 1}) is not between 0 and 1")
+        out[row[0]] = (label, score)
+    return out
+
+
 def accuracy(tasks, labels, truth: dict) -> tuple[float, int]:
     hits = [truth[t] == y for t, y in zip(tasks, labels) if t in truth]
     return (float(np.mean(hits)) if hits else float("nan")), len(hits)
@@ -229,23 +254,32 @@ def cmd_replay(args: argparse.Namespace) -> int:
     try:
         tasks, workers, labels = read_answers(Path(args.answers))
         truth = read_truth(Path(args.truth), labels)
+        predictions = read_predictions(Path(args.predictions), labels) if args.predictions else None
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     result = replay(
         tasks, workers, labels, truth,
         min_risk=args.min_risk, min_votes=args.min_votes, max_votes=args.max_votes, seed=args.seed,
+        predictions=predictions, policy=args.policy,
     )
     used = result.votes_used
     print(f"replay of {len(tasks)} answers on {len(used)} tasks (seed {args.seed}, min_risk {args.min_risk}, "
-          f"min_votes {args.min_votes}, max_votes {args.max_votes})")
+          f"min_votes {args.min_votes}, max_votes {args.max_votes}, order {args.policy})")
+    if predictions is not None:
+        print(f"machine worker: {len(predictions)} predictions from {args.predictions}; its learned records "
+              "(votes, accuracy, information in nats):")
+        for worker, record in result.machine.items():
+            print(f"  {worker}: {record['n_votes']} votes, accuracy {record['accuracy']:.3f}, "
+                  f"information {record['information']:.3f}")
     print(f"votes used per task: mean {used.mean():.2f}, median {np.median(used):g}, max {used.max()}; "
           f"total {used.sum()} of {result.votes_available.sum()} available "
           f"({1 - used.sum() / result.votes_available.sum():.1%} saved)")
     hist = np.bincount(used)
     print("tasks by votes used: " + ", ".join(f"{k}: {c}" for k, c in enumerate(hist.tolist()) if c))
     print(f"{'method':<28}{'votes/task':>12}{'accuracy':>10}")
-    print(f"{'online (adaptive)':<28}{used.mean():>12.2f}{result.online_accuracy:>10.4f}")
+    online = "online + machine" if predictions is not None else "online (adaptive)"
+    print(f"{online:<28}{used.mean():>12.2f}{result.online_accuracy:>10.4f}")
     print(f"{'majority vote, same budget':<28}{used.mean():>12.2f}{result.mv_accuracy:>10.4f}")
     print(f"{'Dawid-Skene, same budget':<28}{used.mean():>12.2f}{result.ds_accuracy:>10.4f}")
     print(f"(accuracy on {result.n_gold} gold tasks)")
@@ -298,6 +332,10 @@ def add_commands(subparsers) -> None:
     rep.add_argument("--max-votes", type=_positive_int, default=None, help="never give a task more votes")
     rep.add_argument("--seed", type=int, default=0, help="seed of the random answer order")
     rep.add_argument("--per-task", help="also write task,votes_used,votes_available to this CSV")
+    rep.add_argument("--predictions", help="CSV task,label[,score] of a predictor: a machine worker whose record "
+                     "is learned from the crowd (min/max votes count people's votes only)")
+    rep.add_argument("--policy", choices=("random", "risk_first"), default="random",
+                     help="the order of the votes: the recorded answers at random, or the riskiest task first")
     rep.set_defaults(func=cmd_replay)
 
 

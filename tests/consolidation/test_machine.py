@@ -160,3 +160,33 @@ def test_no_task_starves_under_constant_risks(risks, fairness_wait):
         gaps[j] = max(gaps[j], step - last[j])
         last[j] = step
     assert gaps.max() <= fairness_wait + n
+
+
+def _write_csv(path, header, rows):
+    import csv
+
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(header)
+        writer.writerows(rows)
+    return str(path)
+
+
+def test_crowdset_replay_takes_a_predictions_file_and_prints_the_machine_records(tmp_path, capsys):
+    from consolidation.cli import main
+
+    t, w, y, truth, _ = make_crowd(n_tasks=200, n_workers=30, votes_per_task=8, n_classes=2, seed=4)
+    labels, score = simulated_predictions(truth, 2, 0.9, seed=5)
+    answers = _write_csv(tmp_path / "a.csv", ["task", "worker", "label"], zip(t, w, y))
+    gold = _write_csv(tmp_path / "t.csv", ["task", "true_label"], enumerate(truth))
+    preds = _write_csv(tmp_path / "p.csv", ["task", "label", "score"], zip(range(200), labels, score.round(3)))
+    assert main(["replay", "--answers", answers, "--truth", gold, "--predictions", preds, "--min-votes", "1",
+                 "--policy", "risk_first"]) == 0
+    out = capsys.readouterr().out
+    assert "order risk_first" in out and "online + machine" in out
+    accuracies = [float(line.split("accuracy ")[1].split(",")[0]) for line in out.splitlines()
+                  if line.strip().startswith("machine:model@")]
+    assert accuracies and max(accuracies) > 0.9
+    bad = _write_csv(tmp_path / "bad.csv", ["task", "label", "score"], [(0, 1, 1.7)])
+    assert main(["replay", "--answers", answers, "--truth", gold, "--predictions", bad]) == 2
+    assert "not between 0 and 1" in capsys.readouterr().err
