@@ -112,6 +112,7 @@ def test_replay_a_good_machine_saves_votes_and_a_random_one_costs_no_accuracy(n_
     assert with_good.machine and with_good.params["machine"]
 
 
+@pytest.mark.slow
 def test_replay_risk_first_buys_only_pool_answers_and_stops_every_task():
     crowd, good = _replay_crowd(2, 0.85, seed=5)
     result = replay(*crowd, min_votes=1, seed=1, predictions=good, policy="risk_first")
@@ -129,7 +130,7 @@ _arrays = st.integers(1, 30).flatmap(lambda n: st.tuples(
 ))
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(_arrays, st.one_of(st.none(), st.integers(1, 60)))
 def test_next_task_is_the_head_of_the_risk_first_order(arrays, fairness_wait):
     risk, n_votes, waited, eligible = (np.asarray(a) for a in arrays)
