@@ -27,6 +27,7 @@ from app.models import Answer, Assignment, Build, Consolidation, Export, GoldAns
 from app.services import consolidate, exporting, quality
 from app.services import projects as project_svc
 from app.services import results as results_store
+from app.services.predictions import machine_votes
 from app.templating import templates
 
 router = APIRouter(prefix="/admin", include_in_schema=False)
@@ -433,13 +434,15 @@ def task_page(project_id: int, task_id: int, request: Request, console: ConsoleD
         a["summary"] = summarize_answer(project.kind, a["answer"].answer, task.payload)
         a["seconds"] = _seconds(a["answer"])
     gold = session.get(GoldAnswer, task_id)
+    machine = [{"worker": f"machine:{name}", "summary": summarize_answer(project.kind, answer, task.payload),
+                "score": score} for _, name, answer, score in machine_votes(session, project_id, task_id)]
     scene = build_scene(project.kind, task.payload, [a["answer"].answer for a in answers if a["counted"]], result)
     base = {k: v for k, v in (result or {}).items() if k not in ("override", "override_note", "override_by")}
     return _page(request, console, "task.html", tab="results", project=project, task=task, run=run, result=result,
                  result_json=_json(base) if result else None,
                  override_json=_json(result["override"]) if result and "override" in result else "",
                  summary=summarize_result(project.kind, result, task.payload),
-                 confidence=quality.result_confidence(result), answers=answers, scene=scene,
+                 confidence=quality.result_confidence(result), answers=answers, scene=scene, machine=machine,
                  gold=gold, gold_summary=summarize_answer(project.kind, gold.answer, task.payload) if gold else None,
                  override_hint=OVERRIDE_HINTS.get(get_kind(project.kind).answer_type, '{"label": 1}'),
                  payload_json=_json(task.payload))
