@@ -50,20 +50,29 @@ def parse_predictions(data: str, fmt: str) -> list[dict[str, Any]]:
                 raise _error(["data", n], f"line {n} must be a JSON object")
             rows.append(_row(item, n))
     elif fmt == "csv":
-        reader = csv.DictReader(io.StringIO(data))
-        if not reader.fieldnames or "task" not in reader.fieldnames or "answer" not in reader.fieldnames:
-            raise _error(["data"], "the CSV needs a header with columns task, answer (and optionally score)")
-        for n, record in enumerate(reader, start=2):
-            try:
-                answer = json.loads(record["answer"] or "")
-            except json.JSONDecodeError:
-                raise _error(["data", n], f"row {n}: answer must be the answer as JSON, "
-                             'e.g. {"closer": 1}') from None
-            rows.append(_row({"task": record["task"], "answer": answer, "score": record.get("score") or None}, n))
+        try:
+            rows = _csv_rows(data)
+        except csv.Error as exc:
+            raise _error(["data"], f"the CSV cannot be read: {exc}") from None
     else:
         raise _error(["format"], f"format must be jsonl or csv, got {fmt!r}")
     if len(rows) > MAX_PREDICTIONS:
         raise _error(["data"], f"at most {MAX_PREDICTIONS} predictions per upload, got {len(rows)}")
+    return rows
+
+
+def _csv_rows(data: str) -> list[dict[str, Any]]:
+    rows = []
+    reader = csv.DictReader(io.StringIO(data, newline=""))
+    if not reader.fieldnames or "task" not in reader.fieldnames or "answer" not in reader.fieldnames:
+        raise _error(["data"], "the CSV needs a header with columns task, answer (and optionally score)")
+    for n, record in enumerate(reader, start=2):
+        try:
+            answer = json.loads(record["answer"] or "")
+        except json.JSONDecodeError:
+            raise _error(["data", n], f"row {n}: answer must be the answer as JSON, "
+                         'e.g. {"closer": 1}') from None
+        rows.append(_row({"task": record["task"], "answer": answer, "score": record.get("score") or None}, n))
     return rows
 
 
