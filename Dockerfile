@@ -5,14 +5,14 @@
 FROM python:3.11-slim
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PORT=8000 WEB_CONCURRENCY=1 \
     CROWDSET_DATABASE_URL=sqlite:////data/crowdset.db \
-    CROWDSET_MEDIA_ROOT=/data/media CROWDSET_EXPORTS_ROOT=/data/exports CROWDSET_SOURCES_ROOT=/data/sources
+    CROWDSET_LOG_FORMAT=json CROWDSET_MEDIA_ROOT=/data/media CROWDSET_EXPORTS_ROOT=/data/exports CROWDSET_SOURCES_ROOT=/data/sources
 # pg_dump for `crowdset backup` on PostgreSQL.
 RUN apt-get update && apt-get install -y --no-install-recommends postgresql-client \
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /app
 COPY requirements.lock pyproject.toml README.md ./
 # torch serves the training hooks, and the test tools the suite: the service image leaves them out.
-RUN grep -v -E '^(torch|playwright|schemathesis|pytest|pytest-timeout|hypothesis|ruff|mypy|pandas|datasets)==' requirements.lock \
+RUN grep -v -E '^(torch|playwright|schemathesis|pytest|pytest-timeout|pytest-xdist|execnet|hypothesis|ruff|mypy|pandas|datasets|mlcroissant|absl-py|etils|jsonpath-rw|pandas-stubs|ply|rdflib|six|zipp|decorator)==' requirements.lock \
     > /tmp/req.txt && pip install --no-cache-dir -r /tmp/req.txt
 COPY . .
 RUN pip install --no-cache-dir --no-deps . && useradd --create-home crowdset && mkdir -p /data && chown crowdset /data

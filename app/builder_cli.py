@@ -5,6 +5,8 @@ import json
 import sys
 from pathlib import Path
 
+from app.cli import describe_error
+
 
 def add_commands(subparsers) -> None:
     from app.services.builds import RECIPES
@@ -23,6 +25,8 @@ def add_commands(subparsers) -> None:
     target.add_argument("--project", type=int)
     target.add_argument("--build", type=int)
     p.add_argument("--format", help="default: the kind's release format (cocoa, lsp_relative, co_lsp, cmdp, votes)")
+    p.add_argument("--raw-worker-ids", action="store_true",
+                   help="name workers by their platform ids, not pseudonyms (recorded in the manifest)")
     p.add_argument("--database-url")
     p.add_argument("--exports-root")
     p.set_defaults(func=cmd_export)
@@ -70,7 +74,7 @@ def cmd_build(args) -> int:
                                         images=Path(args.images).resolve() if args.images else None, params=params,
                                         media_root=Path(settings.media_root), now=utcnow())
         except ServiceError as exc:
-            return _fail(json.dumps(exc.detail) if not isinstance(exc.detail, str) else exc.detail)
+            return _fail(describe_error(exc))
         described = builds.describe(session, build, utcnow())
     print(json.dumps(described, indent=2, default=str))
     return 0
@@ -93,9 +97,10 @@ def cmd_export(args) -> int:
             else:
                 project_id = args.project
             project = project_svc.get_project(session, project_id)
-            export = exporting.start(session, project, args.format, None, utcnow())
+            export = exporting.start(session, project, args.format, None, utcnow(),
+                                     raw_worker_ids=args.raw_worker_ids)
         except ServiceError as exc:
-            return _fail(json.dumps(exc.detail) if not isinstance(exc.detail, str) else exc.detail)
+            return _fail(describe_error(exc))
         export_id = export.id
     from app.jobs import JobRunner, job_for
 

@@ -17,13 +17,15 @@ from sqlalchemy.exc import DataError, OperationalError, SQLAlchemyError
 from app import http_errors
 from app.clock import Clock
 from app.db import make_engine, make_sessionmaker
-from app.dispatch import WorkerDispatcher
-from app.middleware import BodyLimitMiddleware, SecurityHeadersMiddleware
+from app.middleware import BodyLimitMiddleware, SecurityHeadersMiddleware, WorkerFastPath
 from app.migrate import check_schema_at_head
+from app.observability import RequestContextMiddleware, configure_logging
 from app.ratelimit import RateLimiter
+from app.services import worker_hooks
 from app.services.errors import ServiceError
 from app.settings import Settings
 from app.templating import STATIC_DIR
+from app.worker_core.group_commit import WorkerDispatcher
 
 API_DESCRIPTION = """Crowdsourcing annotation service and dataset builder.
 
@@ -73,6 +75,8 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
 
     # FastAPI's native OpenTelemetry looks up the global providers on every request; off unless asked for.
     telemetry = None if settings.telemetry else {"tracing": False, "metrics": False, "logs": False}
+    if settings.configure_logging:
+        configure_logging(settings.log_format)
     app = FastAPI(title="crowdset", version="1", description=API_DESCRIPTION, lifespan=lifespan, telemetry=telemetry)
     app.state.settings = settings
     app.state.engine = engine
@@ -84,10 +88,12 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
                                          address_per_minute=settings.address_rate_limit_per_minute,
                                          sessions_per_minute=settings.address_sessions_per_minute)
     app.state.signing_key = signing_key(settings, engine)
-    # The worker routes' database work: many leases and answers per transaction.
+    # The worker routes' database work: many leases and answers per transaction, with the services'
+    # after-answer work registered (here and in the database process).
+    worker_hooks.install()
     app.state.dispatcher = WorkerDispatcher(engine, max_batch=settings.dispatch_batch,
                                             threads=settings.dispatch_threads or None,
-                                            process=settings.dispatch_process)
+                                            process=settings.dispatch_process, child_setup=worker_hooks.install)
     app.state.job_runner = None
     if settings.job_worker:
         from app.jobs import JobRunner
@@ -134,9 +140,12 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
     for module in (assignments, health, projects, predictions, consolidations, builds, jobs, media, annotate,
                    console):
         app.include_router(module.router)
+    app.include_router(console.front_door)  # `/` and `/console` lead to `/admin`
     app.mount("/static", StaticFiles(directory=str(STATIC_DIR)), name="static")
 
-    app.add_middleware(assignments.WorkerFastPath)  # inside the body limit and the security headers
+    # inside the body limit and the security headers
+    app.add_middleware(WorkerFastPath, routes=assignments.FAST_ROUTES)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes, max_depth=settings.max_json_depth)
     app.add_middleware(SecurityHeadersMiddleware)
+    app.add_middleware(RequestContextMiddleware)  # outermost: every response has its X-Request-ID
     return app

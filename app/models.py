@@ -91,7 +91,7 @@ class Task(Base):
     is_gold: Mapped[bool] = mapped_column(Boolean, default=False)
     created_at: Mapped[datetime]
     # The online model's last risk of this task, machine votes included (adaptive projects; NULL: not
-    # scored yet). Read by the "risk_first" lease order (app/services/lease_policy.py).
+    # scored yet). Read by the "risk_first" lease order (app/worker_core/lease_order.py).
     risk: Mapped[float | None] = mapped_column(Float)
 
 
@@ -131,6 +131,8 @@ class Worker(Base):
     # Last consolidation's estimate per project: {"<project_id>": {...}}.
     skill: Mapped[dict[str, Any]] = mapped_column(default=dict)
     created_at: Mapped[datetime]
+    # What exports call it (app/services/pseudonyms.py): made at its first export, then kept.
+    pseudonym: Mapped[str | None] = mapped_column(String(24))
 
 
 class WorkerSession(Base):
@@ -252,6 +254,8 @@ class Export(Base):
     # The zip a download serves, checked against these before it is sent (migration 0007).
     archive_bytes: Mapped[int | None] = mapped_column(BigInteger)
     archive_sha256: Mapped[str | None] = mapped_column(String(64))
+    # Workers by their platform ids instead of pseudonyms: only when the admin asked (migration 0009).
+    raw_worker_ids: Mapped[bool] = mapped_column(Boolean, default=False)
 
 
 class Job(Base):
@@ -284,3 +288,19 @@ class DatabaseIdentity(Base):
 
     __tablename__ = "database_identity"
     id: Mapped[str] = mapped_column(String(36), primary_key=True)
+
+
+class TaskProblem(Base):
+    """A worker's report that a task cannot be answered (its image did not load, ...); the report gave the
+    assignment back, so the task went to someone else (migration 0008_i30_task_problems)."""
+
+    __tablename__ = "task_problems"
+    __table_args__ = (Index("ix_task_problems_project", "project_id", "id"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    project_id: Mapped[int] = mapped_column(ForeignKey("projects.id"))
+    task_id: Mapped[int] = mapped_column(ForeignKey("tasks.id"))
+    worker_id: Mapped[int] = mapped_column(ForeignKey("workers.id"))
+    assignment_id: Mapped[str] = mapped_column(String(32))
+    problem: Mapped[str] = mapped_column(String(40))
+    detail: Mapped[str | None] = mapped_column(Text)
+    created_at: Mapped[datetime]

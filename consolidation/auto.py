@@ -15,6 +15,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from consolidation._encoding import encode_votes, lookup_codes
+from consolidation._fitted import FitPredictProba
 from consolidation.dawid_skene import BayesianDawidSkene, DawidSkene, OneCoinDawidSkene, _ConfusionEM
 from consolidation.glad import GLAD
 from consolidation.mace import MACE
@@ -81,13 +82,38 @@ def _accuracy(model, gold: Mapping) -> tuple[int, int]:
     return int(sum(hits)), len(hits)
 
 
-class AutoLabelModel:
+class AutoLabelModel(FitPredictProba):
     """Fits every candidate, keeps the best by the module's rule; the chosen model's fitted
     attributes are copied onto this one (`labels_`, `proba_`, `skills_`, ...).
 
     `chosen_` (its name), `criterion_`, `scores_` ({name: score}), `reason_` (a sentence) and
     `model_` (the fitted model) record the choice. `holdout`: the share of tasks with two or more
     answers that lend one answer to the held-out set; `n_folds`: gold folds.
+
+    Parameters
+    ----------
+    candidates : tuple of str
+        Names of the models to choose from (``CANDIDATES``).
+    n_folds : int, default=5
+        Cross-validation folds over the gold tasks.
+    holdout : float, default=0.2
+        Share of the tasks with two or more answers that lend one to the held-out set.
+    random_state : int, default=0
+        Seed of the folds and the held-out answers.
+
+    Attributes
+    ----------
+    chosen_ : str
+        The chosen model's name.
+    criterion_ : str
+        What chose it.
+    scores_ : dict
+        {name: score} of every candidate.
+    reason_ : str
+        The choice, as a sentence.
+    model_ : object
+        The chosen model, fitted; its fitted attributes (``labels_``, ``proba_``, ``skills_``,
+        ``converged_``, ...) are copied onto this one.
     """
 
     labels_: np.ndarray  # set by fit
@@ -127,9 +153,6 @@ class AutoLabelModel:
             if name.endswith("_") and not name.startswith("_"):
                 setattr(self, name, value)
         return self
-
-    def fit_predict(self, tasks, workers, labels, gold=None) -> np.ndarray:
-        return self.fit(tasks, workers, labels, gold).labels_
 
     def _gold_scores(self, tasks, workers, labels, gold: dict, rng) -> dict[str, float]:
         keys = list(gold)

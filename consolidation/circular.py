@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from consolidation._encoding import encode_ids
+from consolidation._fitted import FitPredict
 
 
 def circular_mean(angles_deg, weights=None) -> float:
@@ -30,7 +31,7 @@ def _kappa(resultant: np.ndarray) -> np.ndarray:
     )
 
 
-class CircularMean:
+class CircularMean(FitPredict):
     r"""Consensus angle per task: the circular mean, with the circular std as its spread.
 
     .. math::
@@ -49,6 +50,48 @@ class CircularMean:
     ``estimate_spread`` weights workers by a von Mises concentration ``kappa_w`` fitted to their
     residuals. ``skills_`` is each worker's mean cosine of residuals (1 = always on the consensus,
     about 0 = random); ``bias_`` and ``spread_`` are in degrees.
+
+    Parameters
+    ----------
+    estimate_bias : bool, default=False
+        Learn a per-worker offset ``b_w``.
+    estimate_spread : bool, default=False
+        Weight workers by a fitted concentration ``kappa_w``.
+    prior_strength : float, default=2.0
+        Pseudo-votes shrinking ``b_w`` toward 0 and ``kappa_w`` toward the crowd's.
+    n_iter : int, default=20
+        Most iterations (none without a worker model).
+    tol : float, default=1e-6
+        Stop once no task's mean moves by more (radians).
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    labels_ : ndarray (n_tasks,)
+        Each task's mean angle, degrees in [0, 360).
+    std_ : ndarray (n_tasks,)
+        Circular standard deviation, degrees.
+    resultant_length_ : ndarray (n_tasks,)
+        ``R_j`` in [0, 1].
+    n_votes_ : ndarray (n_tasks,)
+        Answers per task.
+    bias_ : ndarray (n_workers,)
+        ``b_w`` in degrees (0 without ``estimate_bias``).
+    concentration_ : ndarray (n_workers,)
+        ``kappa_w`` (1 without ``estimate_spread``).
+    skills_ : ndarray (n_workers,)
+        Each worker's mean cosine of residuals.
+    skill_sum_, skill_count_ : ndarray (n_workers,)
+        The sums and counts behind ``skills_``: fits on disjoint sets of tasks combine by adding them.
+    spread_ : ndarray (n_workers,)
+        Each worker's circular deviation, degrees.
+    n_iter_ : int
+        Iterations run (0 without a worker model).
+    converged_ : bool
+        Whether the means settled within ``tol`` before ``n_iter`` iterations ran out.
     """
 
     def __init__(
@@ -82,7 +125,10 @@ class CircularMean:
         bias = np.zeros(n_workers)
         kappa = np.ones(n_workers)
         mean = self._task_mean(t, theta, np.ones_like(theta), n_tasks)
-        for _ in range(self.n_iter if (self.estimate_bias or self.estimate_spread) else 0):
+        # Without a worker model to learn the mean is final at once: no iteration, converged.
+        n_iter, converged = 0, not (self.estimate_bias or self.estimate_spread)
+        for _ in range(0 if converged else self.n_iter):
+            n_iter += 1
             resid = theta - mean[t]
             if self.estimate_bias:
                 s = np.bincount(w, np.sin(resid), n_workers)
@@ -99,6 +145,7 @@ class CircularMean:
             change = np.abs(np.angle(np.exp(1j * (new_mean - mean)))).max()
             mean = new_mean
             if change < self.tol:
+                converged = True
                 break
         corrected = theta - bias[w]
         counts = np.bincount(t, minlength=n_tasks)
@@ -113,6 +160,7 @@ class CircularMean:
         self.resultant_length_ = resultant
         self.std_ = np.rad2deg(np.sqrt(-2.0 * np.log(np.clip(resultant, 1e-300, 1.0))))
         self.n_votes_ = counts
+        self.n_iter_, self.converged_ = n_iter, converged
         self.bias_ = np.rad2deg(bias)
         # The sums and counts behind `skills_`: without bias or spread estimation each task's mean is its
         # own, so fits on disjoint sets of tasks combine by adding them.

@@ -5,10 +5,11 @@ import numpy as np
 from scipy.special import expit, log_expit
 
 from consolidation._encoding import encode_votes
-from consolidation._fitted import set_label_results, softmax_rows, weighted_counts
+from consolidation._fitted import FitPredictProba, set_label_results
+from consolidation._kernels import softmax_rows, weighted_counts
 
 
-class GLAD:
+class GLAD(FitPredictProba):
     r"""Generative model of Labels, Abilities and Difficulties (Whitehill et al. 2009, NeurIPS).
 
     .. math::
@@ -33,6 +34,52 @@ class GLAD:
     the expected log-likelihood per vote gains less than ``tol``. (crowd-kit's M step is conjugate
     gradients over all parameters, up to 25 steps; the diagonal Newton steps reach the same optimum
     with no line search, since each parameter's terms touch only its own votes.)
+
+    Parameters
+    ----------
+    n_iter : int, default=100
+        Most EM iterations.
+    tol : float, default=1e-5
+        Stop once the expected log-likelihood per vote gains less.
+    m_step_max_iter : int, default=25
+        Most Newton sweeps per M step.
+    m_step_tol : float, default=1e-2
+        An M step stops once its largest gradient is smaller.
+    alphas_prior_mean : float, default=1.0
+        ``\mu_\alpha``, the abilities' prior mean.
+    betas_prior_mean : float, default=1.0
+        ``\mu_\beta``, the log inverse difficulties' prior mean.
+    labels_priors : mapping or None, default=None
+        {label: prior weight}; None: uniform.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    classes_ : ndarray (K,)
+        The labels (sorted where comparable): the columns of ``proba_``.
+    proba_ : ndarray (n_tasks, K)
+        Each task's posterior over ``classes_``.
+    label_index_ : ndarray (n_tasks,)
+        Index into ``classes_`` of each task's label.
+    labels_ : ndarray (n_tasks,)
+        Each task's label (ties to the first class).
+    alphas_ : ndarray (n_workers,)
+        Worker abilities (negative: adversarial).
+    betas_ : ndarray (n_tasks,)
+        Log inverse difficulties ``\beta_j``.
+    skills_ : ndarray (n_workers,)
+        ``alphas_``.
+    priors_ : ndarray (K,)
+        The fitted class prior.
+    loss_history_ : list of float
+        The expected log-likelihood per vote after each iteration.
+    n_iter_ : int
+        Iterations run.
+    converged_ : bool
+        Whether the gain fell below ``tol`` before ``n_iter`` iterations ran out.
     """
 
     labels_: np.ndarray  # set by fit
@@ -113,21 +160,22 @@ class GLAD:
 
         proba = e_step(alpha, beta)
         history: list[float] = []
+        converged = False
         for _ in range(max(self.n_iter, 1)):
             p_vote = proba[t, y]
             alpha, beta = m_step(alpha, beta, p_vote)
             proba = e_step(alpha, beta)
             history.append(q_value(alpha, beta, proba[t, y]) / len(t))
             if len(history) > 1 and history[-1] - history[-2] < self.tol:
+                converged = True
                 break
         params = np.concatenate([alpha, beta])
         self.alphas_, self.betas_ = params[:n_w], params[n_w:]
         self.priors_ = np.exp(log_prior)
         self.loss_history_ = history
         self.n_iter_ = len(history)
+        self.converged_ = converged
         self.skills_ = self.alphas_
         set_label_results(self, votes, proba)
         return self
 
-    def fit_predict(self, tasks, workers, labels) -> np.ndarray:
-        return self.fit(tasks, workers, labels).labels_

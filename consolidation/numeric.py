@@ -6,11 +6,10 @@ cannot give one: a single answer to a robust estimator) and `n_votes_`.
 """
 from __future__ import annotations
 
-from typing import Any, Callable
-
 import numpy as np
 
 from consolidation._encoding import encode_ids
+from consolidation._fitted import FitPredict
 
 _MAD_TO_SD = 1.4826  # median absolute deviation of a normal sample -> its standard deviation
 
@@ -42,8 +41,7 @@ def _task_medians(t: np.ndarray, x: np.ndarray, n_tasks: int) -> np.ndarray:
     return 0.5 * (xs[lo] + xs[hi])
 
 
-class _NumericModel:
-    fit: Callable[..., Any]  # each subclass's own: (tasks, workers, values) -> self
+class _NumericModel(FitPredict):
 
     def _finish(self, task_ids, worker_ids, estimates, std_errors, counts) -> None:
         self.tasks_ = task_ids
@@ -52,12 +50,24 @@ class _NumericModel:
         self.std_errors_ = std_errors
         self.n_votes_ = counts
 
-    def fit_predict(self, tasks, workers, values) -> np.ndarray:
-        return self.fit(tasks, workers, values).labels_
 
 
 class NumericMean(_NumericModel):
-    r"""The mean of each task's answers; standard error ``s / \sqrt n`` (sample deviation; NaN for one answer)."""
+    r"""The mean of each task's answers; standard error ``s / \sqrt n`` (sample deviation; NaN for one answer).
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    estimates_, labels_ : ndarray (n_tasks,)
+        Each task's estimate (the same array).
+    std_errors_ : ndarray (n_tasks,)
+        Its standard error; NaN where the data cannot give one.
+    n_votes_ : ndarray (n_tasks,)
+        Answers per task.
+    """
 
     def fit(self, tasks, workers, values) -> "NumericMean":
         task_ids, worker_ids, t, w, x = _encode(tasks, workers, values)
@@ -74,7 +84,21 @@ class NumericMedian(_NumericModel):
     r"""The median of each task's answers, robust to a minority of wild ones.
 
     Standard error ``1.2533 \cdot 1.4826\,\mathrm{MAD} / \sqrt n`` (the median's asymptotic error under
-    normal noise, the spread from the median absolute deviation); NaN for a single answer."""
+    normal noise, the spread from the median absolute deviation); NaN for a single answer.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    estimates_, labels_ : ndarray (n_tasks,)
+        Each task's estimate (the same array).
+    std_errors_ : ndarray (n_tasks,)
+        Its standard error; NaN where the data cannot give one.
+    n_votes_ : ndarray (n_tasks,)
+        Answers per task.
+    """
 
     def fit(self, tasks, workers, values) -> "NumericMedian":
         task_ids, worker_ids, t, w, x = _encode(tasks, workers, values)
@@ -96,6 +120,34 @@ class NumericRobustMean(_NumericModel):
     ``\sigma_j`` is the task's MAD-based spread, or the crowd's median spread where the task has
     fewer than 3 answers or a zero MAD; solved by iteratively reweighted means from the median.
     Standard error ``\sigma_j / \sqrt{\sum_w u_w}`` (``u`` the final weights); NaN for one answer.
+
+    Parameters
+    ----------
+    c : float, default=1.345
+        Huber's threshold, in robust deviations.
+    n_iter : int, default=50
+        Most reweighting iterations.
+    tol : float, default=1e-9
+        Stop once no estimate moves by more than this, relative to the largest.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    estimates_, labels_ : ndarray (n_tasks,)
+        Each task's estimate (the same array).
+    std_errors_ : ndarray (n_tasks,)
+        Its standard error; NaN where the data cannot give one.
+    n_votes_ : ndarray (n_tasks,)
+        Answers per task.
+    weights_ : ndarray (n_votes,)
+        Each answer's final Huber weight ``u``, in input order.
+    n_iter_ : int
+        Iterations run.
+    converged_ : bool
+        Whether the estimates settled within ``tol`` before ``n_iter`` iterations ran out.
     """
 
     def __init__(self, c: float = 1.345, n_iter: int = 50, tol: float = 1e-9):
@@ -113,17 +165,21 @@ class NumericRobustMean(_NumericModel):
         crowd = float(np.median(scale[usable])) if usable.any() else float(np.std(x - mu[t]))
         crowd = crowd or float(np.std(x)) or 1.0  # no spread within any task: the values' own
         scale = np.where(usable, scale, crowd)
+        n_iter, converged = 0, False
         for _ in range(self.n_iter):
+            n_iter += 1
             r = np.abs(x - mu[t]) / scale[t]
             u = np.minimum(1.0, self.c / np.maximum(r, 1e-12))
             new = np.bincount(t, u * x, n_tasks) / np.bincount(t, u, n_tasks)
             done = np.max(np.abs(new - mu)) <= self.tol * (1 + np.max(np.abs(mu)))
             mu = new
             if done:
+                converged = True
                 break
         u_sum = np.bincount(t, u, n_tasks)
         se = np.where(n > 1, scale / np.sqrt(u_sum), np.nan)
         self.weights_ = u
+        self.n_iter_, self.converged_ = n_iter, converged
         self._finish(task_ids, worker_ids, mu, se, n)
         return self
 
@@ -152,6 +208,42 @@ class WorkerBiasNoise(_NumericModel):
     The biases are re-centred to mean 0 over the answers each step (only differences between workers
     are identified). ``estimates_`` = ``m``, ``std_errors_`` = ``\sqrt{v}`` (the posterior standard
     deviation of each task's value given the fitted workers), ``biases_``, ``noise_sd_`` per worker.
+
+    Parameters
+    ----------
+    n_iter : int, default=100
+        Most EM iterations.
+    tol : float, default=1e-8
+        Stop once no task's estimate moves by more than this, relative to the largest.
+    bias_prior_sd : float or None, default=None
+        ``\tau``, the biases' prior deviation; None: the crowd's pooled deviation.
+    noise_prior_strength : float, default=2.0
+        ``\kappa``, pseudo-answers at the pooled variance.
+    robust_df : float or None, default=4.0
+        Student-t degrees of freedom; None: normal noise.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    estimates_, labels_ : ndarray (n_tasks,)
+        Each task's estimate (the same array).
+    std_errors_ : ndarray (n_tasks,)
+        Its standard error; NaN where the data cannot give one.
+    n_votes_ : ndarray (n_tasks,)
+        Answers per task.
+    biases_ : ndarray (n_workers,)
+        ``b_w``, re-centred to mean 0 over the answers.
+    noise_sd_ : ndarray (n_workers,)
+        ``\sigma_w``.
+    skills_ : ndarray (n_workers,)
+        ``1 / noise_sd_``.
+    n_iter_ : int
+        Iterations run.
+    converged_ : bool
+        Whether the estimates settled within ``tol`` before ``n_iter`` iterations ran out.
     """
 
     def __init__(self, n_iter: int = 100, tol: float = 1e-8, bias_prior_sd: float | None = None,
@@ -174,7 +266,7 @@ class WorkerBiasNoise(_NumericModel):
         kappa = float(self.noise_prior_strength)
         bias, var = np.zeros(n_w), np.full(n_w, pooled)
         u = np.ones(len(x))
-        prev = None
+        prev, converged = None, False
         for i in range(max(self.n_iter, 1)):  # noqa: B007 (read after the loop: the iterations run)
             # E step: each task's posterior given the workers.
             prec = u / var[w]
@@ -191,9 +283,10 @@ class WorkerBiasNoise(_NumericModel):
             var = (np.bincount(w, u * (r * r + v[t]), n_w) + kappa * pooled) / (n_per_worker + kappa)
             var = np.maximum(var, 1e-12 * pooled)
             if prev is not None and np.max(np.abs(m - prev)) <= self.tol * (1 + np.max(np.abs(m))):
+                converged = True
                 break
             prev = m
-        self.n_iter_ = i + 1
+        self.n_iter_, self.converged_ = i + 1, converged
         self.biases_ = bias
         self.noise_sd_ = np.sqrt(var)
         self.skills_ = 1.0 / self.noise_sd_

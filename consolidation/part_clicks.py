@@ -34,19 +34,94 @@ from typing import Any, Sequence
 import numpy as np
 
 from consolidation._encoding import encode_ids
+from consolidation._fitted import FitPredict
 
 N_VIS = 3
 
 
-class PartClicks:
-    """EM over part clicks; ``fit(tasks, workers, clicks)`` with ``clicks`` of shape (n, K, 3).
+class PartClicks(FitPredict):
+    r"""EM over part clicks; ``fit(tasks, workers, clicks)`` with ``clicks`` of shape (n, K, 3).
 
     ``tasks`` (a person) and ``workers`` are ids, one per answer; ``clicks[a, k] = [x, y, v]``.
     Optional per-answer ``image_sizes`` (n, 2: width, height) set the area of the uniform mistake
     (default: four times the span of its clicks), ``scales`` (n,) a person's size in pixels, e.g.
     the square root of its box area (default: the same of the box around its median clicks), so
     that the spread prior and ``radius`` are relative to the person.
+
+    Parameters
+    ----------
+    radius : float, default=0.05
+        A location is right within ``radius * scale`` of the truth.
+    min_risk : float, default=0.05
+        A person is finished once every part's risk is at most this.
+    min_votes : int, default=2
+        Fewest answers before a person can finish.
+    max_votes : int or None, default=6
+        A person with this many answers is finished; None: no cap.
+    prior_spread : float, default=0.03
+        Prior click spread, relative to the person's scale.
+    spread_strength : float, default=2.0
+        Its weight in pseudo-clicks.
+    prior_mistake : float, default=0.1
+        Prior mistake rate ``\epsilon``.
+    mistake_strength : float, default=10.0
+        Its weight in pseudo-clicks.
+    visibility_strength : float, default=4.0
+        Weight in votes of the pooled visibility confusion prior.
+    prior_vis_accuracy : float, default=0.8
+        The diagonal of the visibility base belief.
+    strict_visibility : bool, default=True
+        A part's risk counts a wrong visibility as wrong.
+    n_iter : int, default=30
+        Most EM iterations (of the clicks and of the visibilities).
+    tol : float, default=1e-6
+        Stop once the change is below this (relative log-likelihood; visibility posteriors).
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    keypoints_ : ndarray (n_tasks, K, 3)
+        ``[x, y, v]`` per part: what ``fit_predict`` returns.
+    location_ : ndarray (n_tasks, K, 2)
+        Estimated part locations.
+    location_sd_ : ndarray (n_tasks, K)
+        Posterior deviation of each location.
+    visibility_ : ndarray (n_tasks, K)
+        Most probable visibility (0, 1, 2).
+    visibility_proba_ : ndarray (n_tasks, K, 3)
+        Visibility posteriors.
+    visibility_confusion_ : ndarray (n_workers, 3, 3)
+        Each worker's visibility confusion matrix.
+    visibility_prior_ : ndarray (3,)
+        Visibility class prior.
+    risk_ : ndarray (n_tasks, K)
+        The chance each part's answer is wrong.
+    scales_ : ndarray (n_tasks,)
+        Each person's scale in pixels.
+    person_spread_ : ndarray (n_tasks,)
+        ``\sigma_i``.
+    worker_spread_ : ndarray (n_workers,)
+        ``\tau_w``.
+    worker_mistake_ : ndarray (n_workers,)
+        ``\epsilon_w``.
+    click_inlier_proba_ : ndarray
+        Each given click's posterior of being no mistake.
+    n_votes_ : ndarray (n_tasks,)
+        Answers per task.
+    n_iter_ : int
+        Iterations of the clicks' EM.
+    visibility_n_iter_ : int
+        Iterations of the visibilities' EM.
+    visibility_converged_ : bool
+        Whether the visibilities' EM settled within ``tol``.
+    converged_ : bool
+        Whether both EMs settled within ``tol`` before ``n_iter`` iterations ran out.
     """
+
+    _prediction = "keypoints_"  # what `fit_predict` returns
 
     def __init__(self, radius: float = 0.05, min_risk: float = 0.05, min_votes: int = 2,
                  max_votes: int | None = 6, prior_spread: float = 0.03, spread_strength: float = 2.0,
@@ -141,8 +216,9 @@ class PartClicks:
         eps_w = np.full(n_w, self.prior_mistake)
         mu_c = mu[g_idx] if len(g_idx) else np.zeros((0, 2))
         resp = np.ones(len(g_idx))
-        prev = np.inf
+        prev, n_iter, converged = np.inf, 0, False
         for _ in range(self.n_iter):
+            n_iter += 1
             var = (sigma_t[c_task] * tau_w[c_worker]) ** 2
             d2 = ((xy - mu_c) ** 2).sum(axis=1)
             inlier = (1 - eps_w[c_worker]) * np.exp(-d2 / (2 * var)) / (2 * np.pi * var)
@@ -173,11 +249,13 @@ class PartClicks:
                 np.bincount(c_worker, minlength=n_w) + b)
             eps_w = np.clip(eps_w, 1e-4, 0.9)
             if abs(loglik - prev) <= self.tol * max(1.0, abs(loglik)):
+                converged = True
                 break
             prev = loglik
 
         # -- visibility: per-worker confusion with a pooled Dirichlet prior (Dawid-Skene, MAP)
         post = self._visibility(t_code, w_code, vis, n_t, n_w, k)
+        self.n_iter_, self.converged_ = n_iter, converged and self.visibility_converged_
 
         # -- risk
         var = (sigma_t[c_task] * tau_w[c_worker]) ** 2
@@ -272,7 +350,9 @@ class PartClicks:
         post = (counts + 0.5) / (counts + 0.5).sum(axis=1, keepdims=True)   # majority start
         prior = np.full(N_VIS, 1.0 / N_VIS)
         beta = self.visibility_strength
+        n_iter, self.visibility_converged_ = 0, False
         for _ in range(self.n_iter):
+            n_iter += 1
             soft = post[g_rep]                                           # (m, 3) P(true class)
             conf_w = np.zeros((n_w, N_VIS, N_VIS))
             for v in range(N_VIS):
@@ -291,7 +371,9 @@ class PartClicks:
             done = np.abs(new - post).max() < self.tol
             post = new
             if done:
+                self.visibility_converged_ = True
                 break
+        self.visibility_n_iter_ = n_iter
         self.visibility_confusion_ = conf
         self.visibility_prior_ = prior
         return post.reshape(n_t, k, N_VIS)

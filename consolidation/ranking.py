@@ -7,6 +7,7 @@ import numpy as np
 from scipy import stats
 
 from consolidation._encoding import encode_ids
+from consolidation._fitted import FitPredict
 
 
 def _sorted_items(orders: Sequence[Sequence[Any]]) -> list:
@@ -116,7 +117,7 @@ def kendall_tau(order: Sequence[Any], truth: Sequence[Any]) -> float:
     return float(stats.kendalltau(np.arange(len(order)), [rank[x] for x in order]).statistic)
 
 
-class _ConsensusRanking:
+class _ConsensusRanking(FitPredict):
     _order: Callable[[list, list], Sequence[int]]  # each subclass's own: the consensus as indices into items
 
     def fit(self, tasks, workers, orders: Sequence[Sequence[Any]]):
@@ -170,6 +171,28 @@ class KemenyRanking(_ConsensusRanking):
     ``labels_`` (consensus, first = nearest), ``position_agreement_`` (fraction of workers with
     the consensus item at each position); ``skills_`` is each worker's mean Kendall tau with
     the consensus.
+
+    Parameters
+    ----------
+    max_exact : int, default=8
+        Most items solved exactly; longer lists: Borda then adjacent swaps.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    labels_ : list of tuple
+        Each task's consensus order (first = nearest).
+    position_agreement_ : list of ndarray
+        The fraction of workers with the consensus item at each position.
+    n_workers_ : ndarray (n_tasks,)
+        Orders per task.
+    skills_ : ndarray (n_workers,)
+        Each worker's mean Kendall tau with the consensus (NaN: none comparable).
+    skill_sum_, skill_count_ : ndarray (n_workers,)
+        The sums and counts behind ``skills_``: fits on disjoint sets of tasks combine by adding them.
     """
 
     def __init__(self, max_exact: int = 8):
@@ -190,6 +213,23 @@ class BordaRanking(_ConsensusRanking):
     (Borda 1781; de Borda's method as in Dwork et al. 2001). Linear time, the fallback of
     :class:`KemenyRanking` for long lists. Ties go to the smaller item id. Same attributes as
     :class:`KemenyRanking`.
+
+    Attributes
+    ----------
+    tasks_ : ndarray (n_tasks,)
+        The task ids (sorted where comparable): the order of every per-task array.
+    workers_ : ndarray (n_workers,)
+        The worker ids (sorted where comparable): the order of every per-worker array.
+    labels_ : list of tuple
+        Each task's consensus order (first = nearest).
+    position_agreement_ : list of ndarray
+        The fraction of workers with the consensus item at each position.
+    n_workers_ : ndarray (n_tasks,)
+        Orders per task.
+    skills_ : ndarray (n_workers,)
+        Each worker's mean Kendall tau with the consensus (NaN: none comparable).
+    skill_sum_, skill_count_ : ndarray (n_workers,)
+        The sums and counts behind ``skills_``: fits on disjoint sets of tasks combine by adding them.
     """
 
     def _order(self, orders, items):
@@ -209,7 +249,7 @@ def _adjacent_swaps(order: list[int], pref: np.ndarray) -> list[int]:
     return order
 
 
-class BradleyTerry:
+class BradleyTerry(FitPredict):
     r"""Strengths from pairwise comparisons: ``P(i beats j) = p_i / (p_i + p_j)``.
 
     (Bradley & Terry 1952; fitted by the MM algorithm of Hunter 2004, "MM algorithms for
@@ -218,6 +258,30 @@ class BradleyTerry:
     wins (or a disconnected comparison graph) still has a finite strength. ``scores_`` are log
     strengths (0 = as strong as the reference), ``labels_`` the items from strongest to weakest.
 
+    Parameters
+    ----------
+    prior : float, default=0.1
+        Virtual wins and losses of every item against a reference of strength 1.
+    n_iter : int, default=1000
+        Most MM iterations.
+    tol : float, default=1e-9
+        Stop once no log strength moves by more.
+
+    Attributes
+    ----------
+    items_ : ndarray (n_items,)
+        The item ids, sorted.
+    scores_ : ndarray (n_items,)
+        Log strengths (0: the reference).
+    labels_ : ndarray (n_items,)
+        The items, strongest first.
+    n_iter_ : int
+        Iterations run.
+    converged_ : bool
+        Whether the strengths settled within ``tol`` before ``n_iter`` iterations ran out.
+
+    Examples
+    --------
     >>> bt = BradleyTerry().fit(winners=["a", "a", "b"], losers=["b", "c", "c"])
     >>> bt.labels_.tolist()
     ['a', 'b', 'c']
@@ -241,16 +305,20 @@ class BradleyTerry:
         m = len(items)
         wins = np.bincount(win, minlength=m) + self.prior
         strength = np.ones(m)
+        n_iter, converged = 0, False
         for _ in range(self.n_iter):
+            n_iter += 1
             inv = 1.0 / (strength[win] + strength[lose])
             denom = np.bincount(win, inv, m) + np.bincount(lose, inv, m) + 2 * self.prior / (strength + 1.0)
             new = wins / denom
             done = np.abs(np.log(new) - np.log(strength)).max() < self.tol
             strength = new
             if done:
+                converged = True
                 break
         self.items_ = items
         self.scores_ = np.log(strength)
+        self.n_iter_, self.converged_ = n_iter, converged
         self.labels_ = items[np.lexsort((np.arange(m), -self.scores_))]
         return self
 

@@ -27,6 +27,7 @@ from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.exc import DataError, DBAPIError, IntegrityError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
+from app import observability
 from app.clock import utcnow
 from app.models import Job
 
@@ -72,7 +73,7 @@ def enqueue(session: Session, kind: str, key: str, payload: dict[str, Any], *, m
 
 
 # The hand-over from an answer's transaction: raw SQL on its cursor (no ORM, so a SQLite batch stays on
-# the event loop), `{json:...}` and `:name` as app/services/scheduling.py's dialect writes them.
+# the event loop), `{json:...}` and `:name` as app/worker_core/worker_sql.py writes them.
 _STAGE_OPEN_SQL = "SELECT 1 FROM tasks WHERE project_id = :pid AND status <> 'complete' LIMIT 1"
 _ENQUEUE_SQL = (
     "INSERT INTO jobs (kind, dedup_key, payload, status, attempts, max_attempts, run_after, progress, created_at) "
@@ -87,8 +88,8 @@ def advance_key(project_id: int) -> str:
 
 
 def enqueue_advance_in(tx, project_id: int, max_attempts: int = 3) -> None:
-    """In a worker transaction (`scheduling.WorkerTx`): queue the build's stage transition if the stage
-    `project_id` has no open task left. The job commits with the answer, or neither does."""
+    """In a worker transaction (`app.worker_core.worker_sql.WorkerTx`): queue the build's stage transition if
+    the stage `project_id` has no open task left. The job commits with the answer, or neither does."""
     tx.cursor.execute(tx.dialect.sql(_STAGE_OPEN_SQL), {"pid": project_id})
     if tx.cursor.fetchone() is not None:
         return
@@ -274,6 +275,9 @@ class JobRunner:
                                 name=f"crowdset-job-{job.id}-heartbeat")
         beat.start()
         outcome: BaseException | None = None
+        started = time.perf_counter()
+        log.info("job %s (%s) started, attempt %s", job.id, job.kind, job.attempts,
+                 extra={"job_id": job.id, "job_kind": job.kind})
         try:
             handler_ = HANDLERS.get(job.kind)
             if handler_ is None:
@@ -287,6 +291,11 @@ class JobRunner:
             raise
         finally:
             beat_stop.set()
+        seconds = time.perf_counter() - started
+        observability.job_finished(job.kind, "failed" if outcome is not None else "done", seconds)
+        log.info("job %s (%s) %s in %.2f s", job.id, job.kind, "failed" if outcome is not None else "done", seconds,
+                 extra={"job_id": job.id, "job_kind": job.kind, "outcome": "failed" if outcome else "done",
+                        "duration_s": round(seconds, 3)})
         self._finish(job, outcome)
 
     def _finish(self, job: Job, outcome: BaseException | None) -> None:

@@ -27,8 +27,8 @@ from app.services import answer_rows
 from app.services import projects as svc
 from app.services.errors import Invalid
 from app.services.gold import kofn_against_gold
-from app.services.lease_policy import check_config
 from app.services.predictions import machine_votes_jsonl
+from app.worker_core.lease_order import check_config
 
 router = APIRouter(prefix="/api/v1", tags=["admin: projects"])
 

@@ -23,9 +23,11 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 import consolidation as cons
+from annotation_tasks import get_kind
 from app.models import Answer, Assignment, Project, Task, Worker
-from app.services.consolidate import LABEL_OF, counted_votes
+from app.services.consolidate import counted_votes, label_column
 from app.services.predictions import machine_votes
+from app.statuses import TaskStatus, counts_as_vote
 from consolidation.machine import MACHINE_PREFIX, MachineWorker
 
 # project id -> (votes seen, last answer id seen, fitted model, worker code of each worker name)
@@ -48,9 +50,9 @@ def _model(session: Session, project: Project) -> tuple[cons.OnlineBinary, dict[
             return model, code_of
     policy = project.adaptive or {}
     last_id = session.scalar(select(func.max(Answer.id)).where(Answer.project_id == project.id)) or 0
-    votes = counted_votes(session, project.id, {"label": LABEL_OF[project.kind]})
+    extract = label_column(project.kind)
+    votes = counted_votes(session, project.id, {"label": extract})
     code_of: dict[str, int] = {name: code for code, name in enumerate(votes.worker_names)}
-    extract = LABEL_OF[project.kind]
     voted = set(np.asarray(votes.task_ids).tolist()) if len(votes) else set()
     mt, mw, ml = [], [], []
     for task_id, predictor, answer, score in machine_votes(session, project.id):
@@ -86,7 +88,7 @@ def forget(project_id: int) -> None:
 def task_risk(session: Session, project: Project, task: Task) -> tuple[float, float, int]:
     """(P(label = 1), risk, votes) of one task under the project's current crowd model."""
     rows = _counted_task_answers(session, task)
-    extract = LABEL_OF[project.kind]
+    extract = label_column(project.kind)
     model, code_of = _model(session, project)
     machine = [(machine_name(p, score), a) for _, p, a, score in machine_votes(session, project.id, task.id)]
     # A worker the fit has not seen keeps their name: no code, so the model's pooled prior (a machine
@@ -99,11 +101,11 @@ def task_risk(session: Session, project: Project, task: Task) -> tuple[float, fl
 def refresh_risks(session: Session, project: Project) -> int:
     """Write `tasks.risk` of every open task of a binary project (after an upload of machine votes);
     returns how many were scored. Refits the model first."""
-    if project.kind not in LABEL_OF:
+    if not get_kind(project.kind).single_label:
         return 0
     forget(project.id)
     n = 0
-    for task in session.scalars(select(Task).where(Task.project_id == project.id, Task.status == "open")):
+    for task in session.scalars(select(Task).where(Task.project_id == project.id, Task.status == TaskStatus.OPEN)):
         task.risk = task_risk(session, project, task)[1]
         n += 1
     session.flush()
@@ -116,8 +118,7 @@ def _counted_task_answers(session: Session, task: Task) -> list[tuple[str, dict]
         select(Worker.source, Worker.external_id, Answer.answer)
         .join(Worker, Worker.id == Answer.worker_id)
         .join(Assignment, Assignment.id == Answer.assignment_id)
-        .where(Answer.task_id == task.id, Assignment.status.in_(("submitted", "approved")),
-               Worker.blocked.is_(False))
+        .where(Answer.task_id == task.id, counts_as_vote(Assignment.status, Worker.blocked))
         .order_by(Answer.id)
     ).all()
     return [(f"{s}:{e}", a) for s, e, a in rows]
@@ -147,7 +148,7 @@ def needs_more_votes(session: Session, project: Project, task: Task) -> bool:
         if n >= int(policy.get("max_votes", 5)):
             return False
         return not (n >= int(policy.get("min_votes", 2)) and max(risk) <= float(policy.get("min_risk", 0.02)))
-    if project.kind not in LABEL_OF:
+    if not get_kind(project.kind).single_label:
         return False
     _, risk, n = task_risk(session, project, task)
     task.risk = risk  # for the "risk_first" lease order

@@ -20,7 +20,7 @@ from sqlalchemy.orm import Session
 
 from app.models import MachineVote, Project, Task, Worker
 from app.services.errors import Invalid, ServiceError
-from app.services.scheduling import validate_answer
+from app.worker_core.answering import validate_answer
 
 MACHINE_SOURCE = "machine"
 PREDICTOR_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,99}$")

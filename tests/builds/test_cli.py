@@ -14,12 +14,15 @@ def test_cli_build_and_export(tmp_path, sqlite_url, capsys):
                  "--database-url", sqlite_url, "--media-root", str(media), "--params", '{"votes": 1}']) == 0
     build = json.loads(capsys.readouterr().out)
     assert build["recipe"] == "lsp-orientation" and build["stages"][0]["progress"]["tasks_total"] == 2
-    # Under a content-addressed folder (app/services/builds.py, _copy_media), never a build id.
-    assert len(list(media.glob("sets/*/images/im0001.jpg"))) == 1
+    # Under a content-addressed folder (app/services/builds.py, _copy_media), never a build id, and under
+    # names that are the bytes' digest, never the source's file names.
+    stored = [p for p in media.glob("sets/*/*") if p.is_file()]
+    assert len(stored) == 2 and not list(media.glob("sets/**/im0001.jpg"))
+    assert {p.read_bytes() for p in stored} == {p.read_bytes() for p in (tmp_path / "poses" / "images").iterdir()}
 
     from app.clock import utcnow
     from app.db import make_engine, make_sessionmaker
-    from app.services import scheduling
+    from app.worker_core import answering, leasing
 
     make_session = make_sessionmaker(make_engine(sqlite_url))
     pid = build["stages"][0]["project_id"]
@@ -29,8 +32,8 @@ def test_cli_build_and_export(tmp_path, sqlite_url, capsys):
         credential = open_worker_session(session, pid, "w", utcnow())
     for _ in range(2):
         with make_session() as session:
-            lease = scheduling.lease_next(session, pid, credential, utcnow())
-            scheduling.submit_answer(session, lease.assignment_id, lease.submit_token, {"angle_deg": 45.0}, None,
+            lease = leasing.lease_next(session, pid, credential, utcnow())
+            answering.submit_answer(session, lease.assignment_id, lease.submit_token, {"angle_deg": 45.0}, None,
                                      None, utcnow(), 0.0, credential)
     assert main(["export", "--build", str(build["id"]), "--database-url", sqlite_url,
                  "--exports-root", str(tmp_path / "exports")]) == 0

@@ -1,7 +1,7 @@
 """machine votes and each task's risk
 
-Revision ID: 0008_i34_machine_worker
-Revises: 0007_i27_jobs
+Revision ID: 0010_i34_machine_worker
+Revises: 0009_i31_pseudonyms
 
 `machine_votes` holds a predictor's answers (uploaded by the admin), each a vote of a worker whose
 source is "machine"; `tasks.risk` the online model's last risk of a task, for the "risk_first" lease order.
@@ -13,8 +13,8 @@ from alembic import op
 
 from app.db_types import JSONType, UTCDateTime  # noqa: E402
 
-revision = "0008_i34_machine_worker"
-down_revision = "0007_i27_jobs"
+revision = "0010_i34_machine_worker"
+down_revision = "0009_i31_pseudonyms"
 branch_labels = None
 depends_on = None
 

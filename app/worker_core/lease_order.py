@@ -8,8 +8,9 @@
   counted answers goes before any other, so that no task waits for ever behind riskier ones. A task
   not scored yet (no risk) counts as the riskiest. Ties: fewer answers, then the older task.
 
-The lease query of app/services/scheduling.py takes its ORDER BY from `order_by`; nothing else there
-depends on the policy. The SQL is built from validated integers only.
+The lease query (worker_sql.candidates_sql) takes its ORDER BY from `order_by`; a project with an order
+of its own is a `LeaseObstacle.OWN_ORDER` (leased by `lease_in`, never by the batched `lease_many`). The
+SQL is built from validated integers only. Pure: no database, no service.
 """
 from __future__ import annotations
 
