@@ -10,6 +10,7 @@ One module per concept (docs/architecture.md maps them):
 - `review`: an admin approves or rejects an answer;
 - `hooks`: what the layer above registers to run around an answer (gold, adaptive redundancy, a build's
   next stage as a job: app/services/worker_hooks.py);
+- `lease_order`: a project's lease order (the old one, or `risk_first`), as the lease query's ORDER BY;
 - `worker_sql`: the fixed SQL, its small template language, and `WorkerTx`;
 - `group_commit`: many requests to a transaction (`WorkerDispatcher`), `calls` its queued calls, and
   `db_process` the child process that runs PostgreSQL's batches.

@@ -77,7 +77,7 @@ class LeaseObstacle(StrEnum):
     HOLDS_LEASE = "the worker holds a live lease of the project: it is resumed under a new token"
     CAPPED = "a per-worker task cap or a per-address lease cap applies: counted first"
     MIXES_GOLD = "the project mixes in gold tasks: gold first or last, by chance"
-    OWN_ORDER = "the project has a lease order of its own (config.lease_order, app/services/lease_order.py)"
+    OWN_ORDER = "the project has a lease order of its own (config.lease_order, worker_core/lease_order.py)"
 
 
 def lease_obstacles(project_id: int, ctx: LeaseContext) -> frozenset[LeaseObstacle]:
