@@ -23,6 +23,7 @@ from sqlalchemy.orm import Session
 from app.security import hash_token, new_assignment_id, new_submit_token
 from app.services.errors import Conflict, Forbidden, NotFound, ServiceError, TooMany, Unauthorized
 from app.statuses import ProjectStatus
+from app.worker_core import lease_order
 from app.worker_core.requests import Lease, LeaseRequest
 from app.worker_core.sessions import CREDENTIAL_REQUIRED
 from app.worker_core.worker_sql import (
@@ -76,6 +77,7 @@ class LeaseObstacle(StrEnum):
     HOLDS_LEASE = "the worker holds a live lease of the project: it is resumed under a new token"
     CAPPED = "a per-worker task cap or a per-address lease cap applies: counted first"
     MIXES_GOLD = "the project mixes in gold tasks: gold first or last, by chance"
+    OWN_ORDER = "the project has a lease order of its own (config.lease_order, worker_core/lease_order.py)"
 
 
 def lease_obstacles(project_id: int, ctx: LeaseContext) -> frozenset[LeaseObstacle]:
@@ -100,6 +102,8 @@ def lease_obstacles(project_id: int, ctx: LeaseContext) -> frozenset[LeaseObstac
         obstacles.add(LeaseObstacle.CAPPED)
     if ctx.gold_rate > 0:
         obstacles.add(LeaseObstacle.MIXES_GOLD)
+    if not lease_order.is_default(ctx.config):
+        obstacles.add(LeaseObstacle.OWN_ORDER)
     return frozenset(obstacles)
 
 
@@ -168,7 +172,8 @@ def lease_in(tx: WorkerTx, request: LeaseRequest) -> Lease | None:
 
     gold_rate = ctx.gold_rate
     prefer_gold = gold_rate > 0 and (request.rng or random).random() < gold_rate
-    orders_key = "gold_first" if prefer_gold else "gold_last" if gold_rate > 0 else "plain"
+    orders_key = lease_order.orders_key(ctx.config,
+                                         "gold_first" if prefer_gold else "gold_last" if gold_rate > 0 else "plain")
     # On SQLite the whole lease runs alone (BEGIN IMMEDIATE): the candidate query is already exact. On
     # PostgreSQL the locked rows are counted again with a fresh snapshot.
     recount = tx.postgres

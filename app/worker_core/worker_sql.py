@@ -27,6 +27,7 @@ from sqlalchemy.orm import Session
 from app.services.errors import Conflict, ServiceError
 from app.statuses import AssignmentStatus as A
 from app.statuses import TaskStatus as T
+from app.worker_core import lease_order
 
 # One candidate a round: on PostgreSQL every row the query returns stays locked until the batch commits,
 # and seven spare locked tasks per lease made other batches' answers wait for them.
@@ -203,14 +204,13 @@ PLANNED_EACH_TIME = frozenset({"many_answer_contexts", "record_answers", "many_p
 
 @functools.lru_cache(maxsize=None)  # the text of a lease's query, built once per ordering and skip count
 def candidates_sql(orders_key: str, n_skip: int) -> str:
-    orders = {"gold_first": "t.is_gold DESC, ", "gold_last": "t.is_gold ASC, ", "plain": ""}[orders_key]
     skip = (" AND t.id NOT IN (" + ", ".join(f":s{i}" for i in range(n_skip)) + ")") if n_skip else ""
     return (
         "SELECT t.id, t.required_answers, CAST(t.payload AS TEXT), t.external_id FROM tasks t "
         f"WHERE t.project_id = :pid AND t.status = '{T.OPEN}' "
         "AND NOT EXISTS (SELECT 1 FROM assignments m WHERE m.task_id = t.id AND m.worker_id = :wid) "
         f"AND t.answers_count + {ACTIVE_LEASES} < t.required_answers"
-        f"{skip} ORDER BY {orders}t.answers_count DESC, t.id LIMIT {CANDIDATES_PER_ROUND}{{skip_locked}}")
+        f"{skip} ORDER BY {lease_order.order_by(orders_key)} LIMIT {CANDIDATES_PER_ROUND}{{skip_locked}}")
 
 
 class Dialect:

@@ -7,6 +7,7 @@ from typing import Annotated
 from fastapi import Form, HTTPException, Query, Request
 from fastapi.responses import HTMLResponse, Response
 
+from annotation_tasks import get_kind
 from app.deps import SessionDep
 from app.models import Task
 from app.routers.console.common import PAGE_SIZE, ConsoleDep, PostDep, back, page, router, to_json
@@ -14,6 +15,7 @@ from app.services import console_views as views
 from app.services import projects as project_svc
 from app.services import quality
 from app.services import results as results_store
+from app.services.predictions import machine_votes
 
 
 @router.get("/projects/{project_id}/results", response_class=HTMLResponse)
@@ -38,7 +40,10 @@ def task_page(project_id: int, task_id: int, request: Request, console: ConsoleD
         raise HTTPException(404, f"task {task_id} not found in project {project_id}")
     review = views.task_review(session, project, task)
     result = review["result"]
-    return page(request, console, "task.html", tab="results", project=project, task=task, **review,
+    kind = get_kind(project.kind)
+    machine = [{"worker": f"machine:{name}", "summary": kind.answer_summary(answer, task.payload), "score": score}
+               for _, name, answer, score in machine_votes(session, project_id, task_id)]
+    return page(request, console, "task.html", tab="results", project=project, task=task, **review, machine=machine,
                 result_json=to_json(results_store.without_override(result)) if result else None,
                 override_json=to_json(result["override"]) if result and "override" in result else "",
                 payload_json=to_json(task.payload))
