@@ -30,10 +30,11 @@ from sqlalchemy.orm import Session, sessionmaker
 from app import observability
 from app.clock import utcnow
 from app.models import Job
+from app.statuses import JobStatus
 
 log = logging.getLogger("crowdset.jobs")
 
-QUEUED, RUNNING, DONE, FAILED = "queued", "running", "done", "failed"
+QUEUED, RUNNING, DONE, FAILED = JobStatus.QUEUED, JobStatus.RUNNING, JobStatus.DONE, JobStatus.FAILED
 
 # Waiting for the next poll is the only delay of a job enqueued where no one wakes the runner.
 _WAKE = threading.Event()

@@ -25,6 +25,7 @@ from app.models import Build, Project, Task
 from app.services import consolidate, projects
 from app.services import results as results_store
 from app.services.errors import Invalid, NotFound
+from app.statuses import BuildStatus, TaskStatus
 from exports.errors import read_json
 
 
@@ -314,7 +315,7 @@ def create_build(session: Session, *, recipe_name: str, source: Path, images: Pa
         raise _invalid("params", f"unknown parameters {sorted(unknown)}; known: {sorted(PARAMS)}")
     if not source.exists():
         raise _invalid("source", f"source {source} does not exist")
-    build = Build(recipe=recipe.name, source=str(source), params=params, status="running", state={},
+    build = Build(recipe=recipe.name, source=str(source), params=params, status=BuildStatus.RUNNING, state={},
                   created_at=now)
     session.add(build)
     session.flush()
@@ -379,7 +380,8 @@ def _lock_build(session: Session, build_id: int) -> Build:
 
 def stage_complete(session: Session, project_id: int) -> bool:
     total, done = session.execute(
-        select(func.count(), func.count().filter(Task.status == "complete")).where(Task.project_id == project_id)
+        select(func.count(), func.count().filter(Task.status == TaskStatus.COMPLETE))
+        .where(Task.project_id == project_id)
     ).one()
     return total > 0 and total == done
 
@@ -387,7 +389,7 @@ def stage_complete(session: Session, project_id: int) -> bool:
 def advance(session: Session, build_id: int, now: datetime) -> Build:
     """Consolidate the current stage if it is complete and start the next one (or finish)."""
     build = _lock_build(session, build_id)
-    if build.status != "running":
+    if build.status != BuildStatus.RUNNING:
         session.commit()
         return build
     recipe = RECIPES[build.recipe]
@@ -417,7 +419,7 @@ def advance(session: Session, build_id: int, now: datetime) -> Build:
             return advance(session, build_id, now)
     else:
         state.update(stages=stages, consolidated_at=now.isoformat())
-        build.status = "consolidated"
+        build.status = BuildStatus.CONSOLIDATED
     state.pop("advance_error", None)
     build.state = state
     faults.point("advance.before_commit")
@@ -450,7 +452,7 @@ def complete_current_stages(session: Session) -> list[int]:
     from app import jobs
 
     out = []
-    for build in session.scalars(select(Build).where(Build.status == "running")):
+    for build in session.scalars(select(Build).where(Build.status == BuildStatus.RUNNING)):
         project_id = current_stage_project(build)
         if project_id is None or not stage_complete(session, project_id):
             continue
@@ -465,7 +467,7 @@ def request_advance(session: Session, build: Build, delay: float = 0.0) -> int |
     from app import jobs
 
     project_id = current_stage_project(build)
-    if build.status != "running" or project_id is None or not stage_complete(session, project_id):
+    if build.status != BuildStatus.RUNNING or project_id is None or not stage_complete(session, project_id):
         session.commit()
         return None
     job_id = jobs.enqueue(session, "advance", jobs.advance_key(project_id), {"project_id": project_id},

@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session
 
 from app.models import Assignment, Project, Worker, WorkerSession
 from app.services.errors import Invalid, NotFound
+from app.statuses import AssignmentStatus
 from app.worker_core.review import review_assignment
 
 # Column names as the platforms export them, lower-cased; the first one present is used.
@@ -60,7 +61,8 @@ def import_submissions(session: Session, project_id: int, text: str) -> dict:
             continue
         done = session.scalars(select(Assignment.id).where(
             Assignment.project_id == project_id, Assignment.worker_id == match.worker_id,
-            Assignment.status.in_(("submitted", "approved", "rejected")))).all()
+            Assignment.status.in_((AssignmentStatus.SUBMITTED, AssignmentStatus.APPROVED,
+                                   AssignmentStatus.REJECTED)))).all()
         for assignment_id in done:
             review_assignment(session, assignment_id, decision)
             counts["approved" if decision == "approve" else "rejected"] += 1
