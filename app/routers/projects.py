@@ -28,6 +28,7 @@ from app.services import projects as svc
 from app.services.errors import Invalid
 from app.services.gold import kofn_against_gold
 from app.services.predictions import machine_votes_jsonl
+from app.statuses import TaskStatus
 from app.worker_core.lease_order import check_config
 
 router = APIRouter(prefix="/api/v1", tags=["admin: projects"])
@@ -95,7 +96,7 @@ def create_tasks(project_id: int, body: TasksCreate, request: Request, session: 
 
 @router.get("/projects/{project_id}/tasks", response_model=TaskPage)
 def list_tasks(project_id: int, session: ReadSessionDep, _: AdminDep,
-               status: Literal["open", "complete", "retired"] | None = None,
+               status: TaskStatus | None = None,
                limit: int = Query(100, ge=1, le=1000), cursor: int | None = Query(None, ge=0)) -> TaskPage:
     project = svc.get_project(session, project_id)
     tasks, next_cursor = svc.list_tasks(session, project, status, limit, cursor)
