@@ -117,6 +117,26 @@ def client_address(scope, trusted_proxies) -> str | None:
     return peer
 
 
+def came_over_https(scope, trusted_proxies) -> bool:
+    """The request reached us over HTTPS: its own scheme, or, from a trusted proxy, the scheme that proxy
+    says in `X-Forwarded-Proto` (the last value: the one our nearest proxy set)."""
+    if scope.get("scheme") == "https":
+        return True
+    client = scope.get("client")
+    peer = client[0] if client else None
+    if not trusted_proxies or peer is None or not _trusted(peer, _networks(tuple(trusted_proxies))):
+        return False
+    proto = _headers(scope).get(b"x-forwarded-proto", b"").decode("latin-1")
+    return proto.rsplit(",", 1)[-1].strip().lower() == "https"
+
+
+def secure_cookies(scope, settings) -> bool:
+    """Whether cookies go out `Secure`: the setting when given, else whether this request came over HTTPS."""
+    if settings.secure_cookies is not None:
+        return bool(settings.secure_cookies)
+    return came_over_https(scope, settings.trusted_proxies)
+
+
 def user_agent(scope) -> str | None:
     value = _headers(scope).get(b"user-agent")
     return value.decode("latin-1")[:300] if value else None

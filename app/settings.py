@@ -98,9 +98,10 @@ class Settings(BaseSettings):
     job_kick_grace: float = Field(5.0, ge=0, description=(
         "A job made by a request is run by that request's process; other workers may take it after this many "
         "seconds."))
-    secure_cookies: bool = Field(True, description=(
-        "Mark the console's session cookie `Secure`: browsers then send it over HTTPS only. Behind a TLS "
-        "proxy keep it on; for a console reached over plain HTTP from another host, turn it off."))
+    secure_cookies: bool | None = Field(None, description=(
+        "Mark the console's and the annotator pages' cookies `Secure` (browsers then send them over HTTPS "
+        "only). Unset: `Secure` when the request came over HTTPS, directly or as a trusted proxy's "
+        "`X-Forwarded-Proto: https` says (`trusted_proxies`); `true`/`false` forces it."))
     check_schema: bool = Field(True, description=(
         "Refuse to start on a database whose schema is not at this version's head (`crowdset migrate`)."))
 

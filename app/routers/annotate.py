@@ -357,10 +357,10 @@ def page_session(project_id: int, body: SessionIn, request: Request, session: Se
     response = JSONResponse({**SessionOut(worker_id=opened.external_id, project_id=project_id).model_dump(),
                              "submitted": 0, "max_tasks": _cap((project.config if project else None) or {})},
                             status_code=201, headers=PAGE_HEADERS)
-    framed = project is not None and project.identity == "mturk" and state.settings.secure_cookies
+    secure = identity.secure_cookies(request.scope, state.settings)
+    framed = project is not None and project.identity == "mturk" and secure  # SameSite=None needs Secure
     response.set_cookie(identity.cookie_name(project_id), opened.worker_token, max_age=14 * 24 * 3600, path="/",
-                        httponly=True, secure=state.settings.secure_cookies or framed,
-                        samesite="none" if framed else "strict")
+                        httponly=True, secure=secure, samesite="none" if framed else "strict")
     return response
 
 

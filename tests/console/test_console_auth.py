@@ -216,3 +216,36 @@ def test_overview_shows_each_build_with_its_stages_and_their_progress(console, h
     progress = svc.admin.get(f"/api/v1/projects/{pid}/progress").json()
     block = html[html.index(f'id="project-{pid}-progress"'):]
     assert f'data-figure="answers_submitted">{progress["answers_submitted"]}<' in block
+
+
+@pytest.mark.parametrize("base, secure", [("https://testserver", True), ("http://testserver", False)])
+def test_unset_secure_cookies_follow_the_requests_scheme(sqlite_url, tmp_path, helpers, base, secure):
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+    from tests.conftest import create_admin_token, make_settings
+
+    settings = make_settings(sqlite_url, tmp_path)
+    settings.secure_cookies = None
+    app = create_app(settings)
+    token = create_admin_token(app)
+    with TestClient(app, base_url=base) as client:
+        res = helpers.login(client, token)
+        assert res.status_code == 303
+        assert ("; secure" in session_cookie_header(res).lower()) is secure
+    app.state.engine.dispose()
+
+
+def test_only_a_trusted_proxy_says_the_request_was_https():
+    from app.identity import came_over_https
+
+    def scope(peer, proto, scheme="http"):
+        return {"scheme": scheme, "client": (peer, 1234), "headers": [(b"x-forwarded-proto", proto.encode())]}
+
+    proxies = ["10.0.0.0/8"]
+    assert came_over_https(scope("10.1.2.3", "https"), proxies)
+    assert came_over_https(scope("10.1.2.3", "http, https"), proxies)  # the nearest proxy's word counts
+    assert not came_over_https(scope("10.1.2.3", "https, http"), proxies)
+    assert not came_over_https(scope("203.0.113.9", "https"), proxies)  # anyone else's header is ignored
+    assert not came_over_https(scope("10.1.2.3", "https"), [])
+    assert came_over_https(scope("203.0.113.9", "", scheme="https"), [])

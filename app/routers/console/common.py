@@ -8,6 +8,7 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.responses import HTMLResponse, RedirectResponse
 
 from app import console_auth as auth
+from app import identity
 from app.templating import templates
 
 PAGE_SIZE = 50
@@ -36,7 +37,7 @@ PostDep = Annotated[auth.ConsoleSession, Depends(_checked_post)]
 
 
 def secure(request: Request) -> bool:
-    return bool(request.app.state.settings.secure_cookies)
+    return identity.secure_cookies(request.scope, request.app.state.settings)
 
 
 def page(request: Request, console: auth.ConsoleSession | None, name: str, status_code: int = 200,
