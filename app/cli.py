@@ -62,8 +62,7 @@ def cmd_serve(args) -> int:
     # uvicorn's proxy headers off: it would believe X-Forwarded-For and -Proto from any local peer; the app
     # believes them from `trusted_proxies` only (app/identity.py).
     uvicorn.run("app.main:create_app", factory=True, host=args.host, port=args.port, workers=args.workers,
-                log_level=args.log_level, access_log=False, log_config=None, proxy_headers=False,
-                root_path=args.root_path)
+                log_level=args.log_level, access_log=False, log_config=None, proxy_headers=False)
     return 0
 
 
@@ -215,9 +214,6 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="server processes")
     p.add_argument("--log-level", default="info")
     p.add_argument("--no-access-log", action="store_true")
-    p.add_argument("--root-path", default=os.environ.get("CROWDSET_ROOT_PATH", ""),
-                   help="the path prefix a reverse proxy serves the app under, e.g. /crowdset "
-                        "(default $CROWDSET_ROOT_PATH or none; docs/operations.md)")
     p.add_argument("--no-job-worker", action="store_true",
                    help="run no jobs in the server (then run `crowdset worker` beside it)")
     p.set_defaults(func=cmd_serve)
