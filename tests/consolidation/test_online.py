@@ -111,6 +111,7 @@ def test_real_crowds_beat_majority_vote(load_crowd, accuracy_on):
         assert accuracy_on(model.fit(t, w, y), truth) > accuracy_on(MajorityVote().fit(t, w, y), truth)
 
 
+@pytest.mark.slow  # replays whole crowds: ~1.6 s of CPU
 def test_replay_saves_votes_without_losing_accuracy(load_crowd):
     t, w, y, truth = load_crowd("d_sentiment")
     result = replay(t, w, y, truth, min_risk=0.02, seed=0)

@@ -174,6 +174,7 @@ def test_scenes_are_deterministic_and_consistent(vvn_path):
     assert n_interactions > 5
 
 
+@pytest.mark.slow  # generates many scenes: ~2 s of CPU
 def test_person_pairs_that_talk_face_each_other(vvn_path):
     vvn = load_vvn(vvn_path)
     found = 0

@@ -15,6 +15,7 @@ def test_add_commands_registers_every_hook():
         assert args.hook == hook and args.seed == 7 and callable(args.func)
 
 
+@pytest.mark.slow  # trains a model: ~2 s of CPU
 # runpy warns that this file imported the module already: the `__main__` run is a fresh execution all the same.
 @pytest.mark.filterwarnings("ignore:'training.cli' found in sys.modules")
 def test_module_entry_point_runs(tmp_path, monkeypatch, capsys):
