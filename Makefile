@@ -23,8 +23,8 @@ test: $(STAMP)
 	./scripts/ensure-chromium.sh
 	./scripts/with-postgres.sh $(BIN)/python -m pytest -q tests
 
-# The quick loop while changing code (~245 s of CPU: about 2 minutes on 2 idle cores): no browser, no slow tests, few property
-# examples (tests/conftest.py's `fast` profile), two pytest-xdist workers.
+# The quick loop while changing code (~245 s of CPU: about 2 minutes on 2 idle cores): no browser, no slow
+# tests, few property examples (tests/conftest.py's `fast` profile), two pytest-xdist workers.
 test-fast: $(STAMP)
 	HYPOTHESIS_PROFILE=fast ./scripts/with-postgres.sh $(BIN)/python -m pytest -q -n 2 -m "not browser and not slow" tests
 
