@@ -407,7 +407,7 @@ def _label_model(factory) -> Method:
 
 
 METHODS: dict[str, dict[str, Method]] = {
-    # EM in float32 (`dawid_skene._EM_DTYPE`) for Dawid–Skene, float64 for the online model.
+    # EM in float32 (`_vote_matrix._EM_DTYPE`) for Dawid–Skene, float64 for the online model.
     "binary": {"online": Method(_binary_online, spilled=True),
                "mv": Method(_binary_mv, per_task=_mv_per_task),
                "ds": _spilled(_bayesian_ds, np.float32, _skill),
