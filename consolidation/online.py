@@ -335,8 +335,10 @@ class OnlineMulticlass(FitPredictProba):
         pooled /= pooled.sum(axis=1, keepdims=True)
         per_worker = soft + self.prior_strength * pooled
         if machine is not None and machine.any():
-            # A machine starts from knowing nothing (uniform rows), not from the crowd's prior.
-            per_worker[machine] = soft[machine] + self.prior_strength / k
+            # A machine starts from knowing nothing (uniform rows), not from the crowd's prior. With more
+            # than two classes its record is one coin fitted on few votes a score bin: twice the uniform
+            # pseudo-votes there (bench/adaptive.py: then a random predictor costs no accuracy).
+            per_worker[machine] = soft[machine] + self.prior_strength / k * (2.0 if k > 2 else 1.0)
         if machine is not None and k > 2 and machine.any():
             # One coin: right with probability `right`, each wrong label alike.
             counts = per_worker[machine]
