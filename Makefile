@@ -14,8 +14,10 @@ $(STAMP): requirements.lock pyproject.toml
 
 venv: $(STAMP)
 
+PORT ?= 8000
+
 demo: $(STAMP)
-	$(BIN)/crowdset demo --host 127.0.0.1 --port 8000
+	$(BIN)/crowdset demo --host 127.0.0.1 --port $(PORT)
 
 test: $(STAMP)
 	$(BIN)/ruff check .

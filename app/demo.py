@@ -104,8 +104,10 @@ def run_demo(args) -> int:
             print(f"crowdset demo: build {recipe} refused: {r.text}", file=sys.stderr)
             return 1
         builds.append(r.json())
-    print(f"\nserving on {base}  (API docs: {base}/docs)")
-    print(f"admin token: {token}")
+    print(f"\nserving on {base}  (API docs: {base}/docs; console: {base}/admin, log in with the token)")
+    print(f"admin token: {token}  (valid on the demo's database only)")
+    print(f"reopen this database later: crowdset serve --database-url {url} --media-root {demo / 'media'} "
+          f"--exports-root {exports_root}")
     print("annotate alongside the simulated crowd:")
     for b in builds:
         print(f"  {b['recipe']:16s} {base}/annotate/{b['stages'][0]['project_id']}?worker_id=you")

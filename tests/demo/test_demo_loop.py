@@ -20,6 +20,8 @@ def test_demo_writes_four_exports_that_the_training_hooks_read(tmp_path, capsys)
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "crowdset demo summary" in out and out.count("done: ") == 4
+    assert "/admin, log in with the token" in out  # the console is named, and how to come back to the data
+    assert f"reopen this database later: crowdset serve --database-url sqlite:///{var / 'demo' / 'crowdset.db'}" in out
     exports = {p.name.split("-v")[0]: p for p in (var / "demo" / "exports").glob("project-*/*-v1")}
     assert set(exports) == {"cocoa", "lsp_relative", "co_lsp", "cmdp"}
     for fmt, directory in exports.items():
