@@ -282,8 +282,9 @@ def describe_error(exc: BaseException, limit: int = 500) -> str:
         reason = str(exc.orig if exc.orig is not None else exc).strip().splitlines() or [type(exc).__name__]
         text = f"cannot use the database: {reason[0]}"
     else:
-        first = str(exc).strip().splitlines()
-        text = f"{type(exc).__name__}: {first[0]}" if first else type(exc).__name__
+        from app.jobs import describe_error as first_line  # how a failed job's error is recorded
+
+        text = first_line(exc)
     return text if len(text) <= limit else text[:limit - 1] + "…"
 
 

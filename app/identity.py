@@ -99,16 +99,23 @@ def _trusted(address: str, networks) -> bool:
     return any(ip in n for n in networks)
 
 
+def _trusted_peer(scope, trusted_proxies) -> tuple[str | None, tuple | None]:
+    """The peer's address, and the trusted networks when the peer is in one of them (else None): only
+    then are its X-Forwarded-* headers believed."""
+    client = scope.get("client")
+    peer = client[0] if client else None
+    if not trusted_proxies or peer is None:
+        return peer, None
+    networks = _networks(tuple(trusted_proxies))
+    return peer, networks if _trusted(peer, networks) else None
+
+
 def client_address(scope, trusted_proxies) -> str | None:
     """The client's address: the peer's, or, when the peer is one of `trusted_proxies`, the nearest
     address in X-Forwarded-For that is not a trusted proxy (a client can prepend anything; it cannot
     remove what our proxies appended)."""
-    client = scope.get("client")
-    peer = client[0] if client else None
-    if not trusted_proxies or peer is None:
-        return peer
-    networks = _networks(tuple(trusted_proxies))
-    if not _trusted(peer, networks):
+    peer, networks = _trusted_peer(scope, trusted_proxies)
+    if networks is None:
         return peer
     forwarded = _headers(scope).get(b"x-forwarded-for", b"").decode("latin-1")
     for hop in reversed([h.strip() for h in forwarded.split(",") if h.strip()]):
@@ -122,9 +129,7 @@ def came_over_https(scope, trusted_proxies) -> bool:
     says in `X-Forwarded-Proto` (the last value: the one our nearest proxy set)."""
     if scope.get("scheme") == "https":
         return True
-    client = scope.get("client")
-    peer = client[0] if client else None
-    if not trusted_proxies or peer is None or not _trusted(peer, _networks(tuple(trusted_proxies))):
+    if _trusted_peer(scope, trusted_proxies)[1] is None:
         return False
     proto = _headers(scope).get(b"x-forwarded-proto", b"").decode("latin-1")
     return proto.rsplit(",", 1)[-1].strip().lower() == "https"

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from exports._io import sha256_file
+from exports.votes import VOTE_FIELDS
 
 README = "README.md"
 CITATION = "CITATION.cff"
@@ -85,10 +86,10 @@ CROISSANT_CONTEXT: dict[str, Any] = {
     "subField": "cr:subField", "transform": "cr:transform",
 }
 _CROISSANT_TYPES = {"int": "sc:Integer", "float": "sc:Float", "bool": "sc:Boolean", "str": "sc:Text"}
-#: votes.csv's columns and their Croissant types (the answer stays JSON text).
-VOTE_CSV_TYPES = {"project_id": "int", "task_id": "int", "task_external_id": "str", "worker_id": "str",
-                  "worker_source": "str", "answer": "str", "started_at": "str", "submitted_at": "str",
-                  "active_ms": "int", "assignment_id": "str", "status": "str"}
+_INTEGER_VOTE_FIELDS = frozenset({"project_id", "task_id", "active_ms"})
+#: votes.csv's vote columns (exports/votes.py) and their Croissant types; the rest, the answer's JSON
+#: included, are text.
+VOTE_CSV_TYPES = {name: "int" if name in _INTEGER_VOTE_FIELDS else "str" for name in VOTE_FIELDS}
 _ENCODING = {".json": "application/json", ".jsonl": "application/jsonlines", ".csv": "text/csv",
              ".parquet": "application/x-parquet", ".mat": "application/x-matlab-data", ".md": "text/markdown"}
 

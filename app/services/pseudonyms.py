@@ -45,12 +45,15 @@ def pseudonym(key: bytes, source: str, external_id: str) -> str:
     return PREFIX + digest[:HEX_DIGITS]
 
 
+def _answered(project_ids: Iterable[int]):
+    return select(Answer.worker_id).where(Answer.project_id.in_(list(project_ids))).distinct()
+
+
 def assign(session: Session, project_ids: Iterable[int]) -> int:
     """Give a pseudonym to every worker who answered in these projects and has none yet; how many got one."""
     key = deployment_key(session)
-    answered = select(Answer.worker_id).where(Answer.project_id.in_(list(project_ids))).distinct()
     missing = session.execute(select(Worker.id, Worker.source, Worker.external_id)
-                              .where(Worker.pseudonym.is_(None), Worker.id.in_(answered))).all()
+                              .where(Worker.pseudonym.is_(None), Worker.id.in_(_answered(project_ids)))).all()
     if missing:
         session.execute(update(Worker), [{"id": wid, "pseudonym": pseudonym(key, source, ext)}
                                          for wid, source, ext in missing])
@@ -59,7 +62,6 @@ def assign(session: Session, project_ids: Iterable[int]) -> int:
 
 def by_worker(session: Session, project_ids: Iterable[int]) -> dict[tuple[str, str], str]:
     """(source, platform id) → pseudonym of the projects' workers (after `assign`)."""
-    answered = select(Answer.worker_id).where(Answer.project_id.in_(list(project_ids))).distinct()
     rows = session.execute(select(Worker.source, Worker.external_id, Worker.pseudonym)
-                           .where(Worker.id.in_(answered))).all()
+                           .where(Worker.id.in_(_answered(project_ids)))).all()
     return {(source, ext): name for source, ext, name in rows}
