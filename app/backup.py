@@ -174,14 +174,18 @@ def cmd_restore(args) -> int:
 
 
 def add_commands(subparsers) -> None:
+    from app.cli import example
+
     help_url = "SQLAlchemy URL (default: $CROWDSET_DATABASE_URL or sqlite:///var/crowdset.db)"
     help_bin = "directory of pg_dump/pg_restore (default: $CROWDSET_PG_BIN, PATH, /usr/lib/postgresql/*/bin)"
-    p = subparsers.add_parser("backup", help="write a consistent backup of the database (safe while serving)")
+    p = subparsers.add_parser("backup", help="write a consistent backup of the database (safe while serving)",
+                              epilog=example("crowdset backup --out var/backups/crowdset-$(date +%F).db"))
     p.add_argument("--database-url", help=help_url)
     p.add_argument("--out", required=True, help="backup file to write (SQLite file or pg_dump archive)")
     p.add_argument("--pg-bin", help=help_bin)
     p.set_defaults(func=cmd_backup)
-    p = subparsers.add_parser("restore", help="restore a backup written by `crowdset backup`")
+    p = subparsers.add_parser("restore", help="restore a backup written by `crowdset backup`",
+                              epilog=example("crowdset restore var/backups/crowdset-2026-12-01.db --force"))
     p.add_argument("file", help="backup file")
     p.add_argument("--database-url", help=help_url)
     p.add_argument("--force", action="store_true", help="replace the contents of a database that is not empty")

@@ -5,13 +5,18 @@ import json
 import sys
 from pathlib import Path
 
-from app.cli import describe_error
+from app.cli import describe_error, example
 
 
 def add_commands(subparsers) -> None:
     from app.services.builds import RECIPES
 
-    p = subparsers.add_parser("build", help="start a dataset build from a source dataset")
+    p = subparsers.add_parser("build", help="start a dataset build from a source dataset",
+                              epilog=_recipe_params_help() + "\n\n" + example(
+                                  "crowdset build coco-a --source coco/instances.json --images coco/images "
+                                  "--params '{\"k\": 3}'",
+                                  "crowdset build lsp-relative --source lsp/joints.mat "
+                                  "--params '{\"pairs_per_pose\": 3}'"))
     p.add_argument("recipe", choices=sorted(RECIPES))
     p.add_argument("--source", required=True, help="COCO JSON, pose JSON/CSV/joints.mat, or a CMDP folder")
     p.add_argument("--images", help="image folder (default: next to the source)")
@@ -20,7 +25,8 @@ def add_commands(subparsers) -> None:
     p.add_argument("--media-root")
     p.set_defaults(func=cmd_build)
 
-    p = subparsers.add_parser("export", help="write an export of a project (or the last stage of a build)")
+    p = subparsers.add_parser("export", help="write an export of a project (or the last stage of a build)",
+                              epilog=example("crowdset export --build 1", "crowdset export --project 3 --format votes"))
     target = p.add_mutually_exclusive_group(required=True)
     target.add_argument("--project", type=int)
     target.add_argument("--build", type=int)
@@ -30,6 +36,20 @@ def add_commands(subparsers) -> None:
     p.add_argument("--database-url")
     p.add_argument("--exports-root")
     p.set_defaults(func=cmd_export)
+
+
+def _recipe_params_help() -> str:
+    """Each recipe's --params, with defaults, from the recipes themselves (app/services/builds.py)."""
+    from app.services.builds import COMMON_PARAMS, RECIPES
+
+    def line(p) -> str:
+        default = "" if p.default is None else f" (default {json.dumps(p.default)})"
+        return f"    {p.name}: {p.help}{default}"
+
+    blocks = [f"  {r.name}: {r.description}\n" + "\n".join(line(p) for p in r.params) if r.params else
+              f"  {r.name}: {r.description}" for r in RECIPES.values()]
+    return ("--params of each recipe:\n" + "\n".join(blocks) + "\n  every recipe:\n"
+            + "\n".join(line(p) for p in COMMON_PARAMS))
 
 
 def _settings(args):
@@ -66,18 +86,62 @@ def cmd_build(args) -> int:
         return _fail(f"--params is not JSON: {exc}")
     if not isinstance(params, dict):
         return _fail("--params must be a JSON object")
+    from app.progress import progress
+
     settings = _settings(args)
     make_session = _session(settings)
+    bar = None
+
+    def copied(done: int, total: int) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = progress(desc="copying images", total=total, unit="image")
+        bar.update(done - bar.n)
+
     with make_session() as session:
         try:
             build = builds.create_build(session, recipe_name=args.recipe, source=Path(args.source).resolve(),
                                         images=Path(args.images).resolve() if args.images else None, params=params,
-                                        media_root=Path(settings.media_root), now=utcnow())
+                                        media_root=Path(settings.media_root), now=utcnow(), on_copied=copied)
         except ServiceError as exc:
             return _fail(describe_error(exc))
+        finally:
+            if bar is not None:
+                bar.close()
         described = builds.describe(session, build, utcnow())
     print(json.dumps(described, indent=2, default=str))
     return 0
+
+
+PROGRESS_POLL_S = 0.5
+
+
+def _run_showing_progress(run, make_session, export_id: int) -> None:
+    """Run the export job in a thread while a bar follows the export row's progress (what the API shows)."""
+    import threading
+
+    from app.models import Export
+    from app.progress import progress
+
+    failure: list[BaseException] = []
+
+    def target() -> None:
+        try:
+            run()
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the calling thread
+            failure.append(exc)
+
+    worker = threading.Thread(target=target, name=f"export-{export_id}")
+    worker.start()
+    with progress(desc=f"export {export_id}", total=100, unit="%") as bar:
+        while worker.is_alive():
+            worker.join(PROGRESS_POLL_S)
+            with make_session() as session:
+                export = session.get(Export, export_id)
+                value = round(100 * float(export.progress or 0)) if export is not None else 0
+            bar.update(max(0, value - bar.n))
+    if failure:
+        raise failure[0]
 
 
 def cmd_export(args) -> int:
@@ -106,7 +170,8 @@ def cmd_export(args) -> int:
 
     with make_session() as session:
         job_id = job_for(session, exporting.job_key(export_id)).id
-    JobRunner(make_session, settings).run_one(job_id)  # here, as a job: retried, and failed with a reason
+    _run_showing_progress(lambda: JobRunner(make_session, settings).run_one(job_id),  # as a job: retried, and
+                          make_session, export_id)                                   # failed with a reason
     with make_session() as session:
         export = session.get(Export, export_id)
         if export.status != "done":

@@ -174,6 +174,19 @@ def cmd_invite(args) -> int:
     return 0
 
 
+class CommandParser(argparse.ArgumentParser):
+    """Every (sub)command's parser: its epilog keeps its line breaks, so each example is a line to copy."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
+def example(*commands: str) -> str:
+    """A subcommand's epilog: the commands to copy, one a line."""
+    return ("example:\n" if len(commands) == 1 else "examples:\n") + "\n".join(f"  {c}" for c in commands)
+
+
 CORE_COMMANDS = ("migrate", "serve", "token", "invite", "worker")
 
 # Commands contributed by the domain packages: each module exposes add_commands(subparsers). Only the
@@ -192,7 +205,7 @@ COMMAND_MODULES = {
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     from app.services.provenance import crowdset_version
 
-    parser = argparse.ArgumentParser(prog="crowdset", description=__doc__)
+    parser = CommandParser(prog="crowdset", description=__doc__)
     parser.add_argument("--version", action="version", version=f"crowdset {crowdset_version()}")
     parser.add_argument("--debug", action="store_true", help="show a failing command's traceback")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -201,11 +214,13 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         p.add_argument("--database-url", help="SQLAlchemy URL (default: $CROWDSET_DATABASE_URL or "
                                               "sqlite:///var/crowdset.db)")
 
-    p = sub.add_parser("migrate", help="upgrade the database schema to the latest revision")
+    p = sub.add_parser("migrate", help="upgrade the database schema to the latest revision",
+                       epilog=example("crowdset migrate --database-url postgresql+psycopg://crowdset@db/crowdset"))
     db_option(p)
     p.set_defaults(func=cmd_migrate)
 
-    p = sub.add_parser("serve", help="serve the HTTP API and the annotator pages")
+    p = sub.add_parser("serve", help="serve the HTTP API and the annotator pages",
+                       epilog=example("crowdset serve --host 0.0.0.0 --port 8000 --workers 2"))
     db_option(p)
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
@@ -218,7 +233,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                    help="run no jobs in the server (then run `crowdset worker` beside it)")
     p.set_defaults(func=cmd_serve)
 
-    p = sub.add_parser("worker", help="run background jobs (consolidations, exports, stage transitions)")
+    p = sub.add_parser("worker", help="run background jobs (consolidations, exports, stage transitions)",
+                       epilog=example("crowdset worker --database-url postgresql+psycopg://crowdset@db/crowdset"))
     db_option(p)
     p.add_argument("--media-root", help="media directory (default var/media)")
     p.add_argument("--exports-root", help="directory for exports (default var/exports)")
@@ -228,17 +244,21 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--log-level", default="warning")
     p.set_defaults(func=cmd_worker)
 
-    token = sub.add_parser("token", help="admin tokens").add_subparsers(dest="token_command", required=True)
-    p = token.add_parser("create", help="create an admin token; prints it as the last line")
+    token = sub.add_parser("token", help="admin tokens", epilog=example("crowdset token create --name alice")
+                           ).add_subparsers(dest="token_command", required=True)
+    p = token.add_parser("create", help="create an admin token; prints it as the last line",
+                         epilog=example("TOKEN=$(crowdset token create --name alice | tail -1)"))
     db_option(p)
     p.add_argument("--name")
     p.set_defaults(func=cmd_token_create)
-    p = token.add_parser("revoke", help="revoke an admin token by name")
+    p = token.add_parser("revoke", help="revoke an admin token by name", epilog=example("crowdset token revoke alice"))
     db_option(p)
     p.add_argument("name")
     p.set_defaults(func=cmd_token_revoke)
 
-    p = sub.add_parser("invite", help="signed, expiring, single-person invitation links of an `invite` project")
+    p = sub.add_parser("invite", help="signed, expiring, single-person invitation links of an `invite` project",
+                       epilog=example("crowdset invite --project 1 --count 50 --base-url https://crowd.example.org "
+                                      "--out links.csv"))
     db_option(p)
     p.add_argument("--project", type=int, required=True)
     p.add_argument("--count", type=int, default=1)

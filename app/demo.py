@@ -25,7 +25,10 @@ DEMO_LEASE_SECONDS = 4
 
 
 def add_commands(subparsers) -> None:
-    p = subparsers.add_parser("demo", help="run the whole loop on synthetic data (what `make demo` does)")
+    from app.cli import example
+
+    p = subparsers.add_parser("demo", help="run the whole loop on synthetic data (what `make demo` does)",
+                              epilog=example("crowdset demo --port 8080 --linger 0"))
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--var", default="var", help="working folder (default ./var)")
@@ -52,7 +55,6 @@ def _generate_sources(root: Path, args) -> None:
 def run_demo(args) -> int:
     import httpx
     import uvicorn
-    from tqdm import tqdm
 
     from app.main import create_app
     from app.migrate import upgrade_to_head
@@ -115,7 +117,9 @@ def run_demo(args) -> int:
     truth = TruthIndex.from_sources(sources / "poses", sources / "scenes", sources / "portraits")
     vocabulary = load_vvn()
     total = sum(sum(s["progress"]["tasks_total"] for s in b["stages"]) for b in builds)
-    bar = tqdm(desc="simulated crowd", unit="answer", file=sys.stdout)
+    from app.progress import progress
+
+    bar = progress(desc="simulated crowd", unit="answer", file=sys.stdout)
     lock = threading.Lock()
 
     def tick(_):

@@ -467,16 +467,21 @@ def profile(args) -> None:
                 pid = project.id
             counter = iter(range(10**9))
 
-            async def pair() -> None:
+            async def pair(credential: list) -> None:
+                """One lease → answer as `annotator` does it over HTTP: the first lease of a client opens its
+                worker's session, the later ones carry that session's token."""
                 status, body = await _asgi_post(app, f"/api/v1/projects/{pid}/assignments",
-                                                dumps({"worker_id": f"p{next(counter)}"}))
+                                                dumps({"worker_id": f"p{next(counter)}"}) if not credential else b"{}",
+                                                credential)
                 assert status == 201, (status, body[:300])
                 lease = json.loads(body)
+                if not credential:
+                    credential.append((b"authorization", b"Bearer " + lease["worker_token"].encode()))
                 status, body = await _asgi_post(app, f"/api/v1/assignments/{lease['assignment_id']}/answer",
                                                 dumps({"submit_token": lease["submit_token"], "answer": {"closer": 1},
                                                        "client_submission_id": lease["assignment_id"],
                                                        "active_ms": 2500}),
-                                                [(b"authorization", b"Bearer " + lease["worker_token"].encode())])
+                                                credential)
                 assert status == 200, (status, body[:300])
 
             def pairs_run(pairs: int) -> int:
@@ -486,8 +491,9 @@ def profile(args) -> None:
                 per_client = pairs_run(pairs) // args.clients
 
                 async def client():
+                    credential: list = []
                     for _ in range(per_client):
-                        await pair()
+                        await pair(credential)
 
                 w0, c0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
                 await asyncio.gather(*(client() for _ in range(args.clients)))

@@ -309,7 +309,10 @@ def _probability(text: str) -> float:
 def add_commands(subparsers) -> None:
     """Add `aggregate` and `replay` to an argparse sub-parsers object."""
     agg = subparsers.add_parser("aggregate",
-                                help="consolidate crowd answers (task,worker,label) into one label per task")
+                                help="consolidate crowd answers (task,worker,label) into one label per task",
+                                epilog="examples:\n"
+                                       "  crowdset aggregate --answers answers.csv --method ds --out labels.csv\n"
+                                       "  crowdset aggregate --answers angles.csv --method bias_noise --out values.csv")
     agg.add_argument("--answers", required=True, help="CSV with columns task,worker,label")
     agg.add_argument("--method", choices=sorted(METHODS) + sorted(NUMERIC_METHODS), default="ds",
                      help="mv: majority vote, ds: Bayesian Dawid-Skene (the default), bds: with its prior pooled "
@@ -324,7 +327,9 @@ def add_commands(subparsers) -> None:
     agg.add_argument("--seed", type=int, default=None, help="mv only: break ties at random with this seed")
     agg.set_defaults(func=cmd_aggregate)
 
-    rep = subparsers.add_parser("replay", help="replay answers through the online model with adaptive redundancy")
+    rep = subparsers.add_parser("replay", help="replay answers through the online model with adaptive redundancy",
+                                epilog="example:\n  crowdset replay --answers answers.csv --truth truth.csv "
+                                       "--min-risk 0.02 --predictions model.csv")
     rep.add_argument("--answers", required=True, help="CSV with columns task,worker,label")
     rep.add_argument("--truth", required=True, help="CSV with columns task,true_label")
     rep.add_argument("--min-risk", type=_probability, default=0.02, help="stop a task when its risk is at most this")

@@ -43,9 +43,13 @@ def cmd_evaluate_keypoints(args) -> int:
 
 
 def add_commands(subparsers) -> None:
-    evaluate = subparsers.add_parser("evaluate", help="evaluate predictions against ground truth")
+    evaluate = subparsers.add_parser("evaluate", help="evaluate predictions against ground truth",
+                                     epilog="example:\n"
+                                            "  crowdset evaluate keypoints --gt gt.json --dt dt.json --out report")
     sub = evaluate.add_subparsers(dest="evaluate_command", required=True)
-    p = sub.add_parser("keypoints", help="COCO keypoint AP/AR and pose-estimation error diagnosis")
+    p = sub.add_parser("keypoints", help="COCO keypoint AP/AR and pose-estimation error diagnosis",
+                       epilog="example:\n  crowdset evaluate keypoints --gt gt.json --dt dt.json --out report "
+                              "--compat coco-analyze")
     p.add_argument("--gt", required=True, help="COCO person_keypoints ground truth JSON")
     p.add_argument("--dt", required=True, help="COCO keypoint results JSON (a list)")
     p.add_argument("--out", required=True, help="directory for report.json and the PNG plots")

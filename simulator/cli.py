@@ -16,7 +16,6 @@ import time
 from collections import defaultdict
 
 import httpx
-from tqdm import tqdm
 
 from simulator import report
 from simulator.crowd import API, Crowd, CrowdConfig, CrowdRun
@@ -27,7 +26,9 @@ from simulator.workers import DEFAULT_MIX, parse_mix
 def add_commands(subparsers) -> None:
     p = subparsers.add_parser("simulate", help="answer a project or a build with a simulated crowd",
                               description="Simulated workers answer through the HTTP API; prints how close "
-                                          "the merged answers came to the truth.")
+                                          "the merged answers came to the truth.",
+                              epilog="example:\n  crowdset simulate --build 1 --source var/demo/sources/scenes "
+                                     "--token \"$TOKEN\" --consolidate ds")
     target = p.add_mutually_exclusive_group(required=True)
     target.add_argument("--project", help="project id")
     target.add_argument("--build", help="build id (its stage projects are answered as they appear)")
@@ -51,7 +52,8 @@ def add_commands(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=simulate_command)
 
-    g = subparsers.add_parser("synth", help="write a synthetic source dataset with ground truth")
+    g = subparsers.add_parser("synth", help="write a synthetic source dataset with ground truth",
+                              epilog="example:\n  crowdset synth poses var/sources/poses --n 200 --seed 1")
     g.add_argument("what", choices=["poses", "scenes", "portraits"])
     g.add_argument("out")
     g.add_argument("--n", type=int, default=20, help="images, scenes or subjects")
@@ -135,7 +137,9 @@ def simulate_command(args) -> int:
     config = CrowdConfig(n_workers=args.workers, mix=mix, seed=args.seed, think_time_s=args.think_ms / 1000,
                          abandon_rate=args.abandon_rate, retry_rate=args.retry_rate,
                          max_seconds=args.max_seconds, max_answers=args.max_answers)
-    bar = tqdm(total=args.max_answers, unit="answer", desc="simulating", file=sys.stderr)
+    from app.progress import progress
+
+    bar = progress(total=args.max_answers, unit="answer", desc="simulating", file=sys.stderr)
     crowd = Crowd(args.url, truth, config, token=args.token, vocabulary=vocabulary, on_submit=lambda s: bar.update())
     try:
         runs = crowd.run_build(args.build) if args.build else {args.project: crowd.run_project(args.project)}

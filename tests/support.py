@@ -1,8 +1,11 @@
 """Helpers shared by test modules (importable because tests/ is on the pytest pythonpath)."""
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 import re as _re
+from dataclasses import dataclass
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -310,3 +313,20 @@ def assert_close_in_content(a, b, path="$", *, same_types=False):
         assert math.isclose(a, b, rel_tol=0, abs_tol=1e-9), path
     else:
         assert a == b and (not same_types or type(a) is type(b)), path
+
+
+@dataclass
+class CliResult:
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+def run_cli(*args, cwd):
+    """`crowdset ARGS` in this process (the subprocess smoke test is tests/consolidation/test_cli.py)."""
+    from app import cli as crowdset_cli
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.chdir(cwd), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = crowdset_cli.main(list(args))
+    return CliResult(code, out.getvalue(), err.getvalue())

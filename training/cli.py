@@ -38,10 +38,14 @@ def _run_hook(module):
 def add_commands(subparsers) -> None:
     train = subparsers.add_parser("train", help="run a training hook on an export directory",
                                   description="Train and evaluate a model on an export; writes metrics.json "
-                                              "and PNG plots to --out.")
+                                              "and PNG plots to --out.",
+                                  epilog="example:\n  crowdset train relative-depth "
+                                         "--export var/demo/exports/project-2/lsp_relative-v1 --out var/train")
     hooks = train.add_subparsers(dest="hook", metavar="HOOK", required=True)
     for module in _hooks():
-        p = hooks.add_parser(module.NAME, help=module.HELP, description=(module.__doc__ or "").strip())
+        p = hooks.add_parser(module.NAME, help=module.HELP, description=(module.__doc__ or "").strip(),
+                             epilog=f"example:\n  crowdset train {module.NAME} --export {module.EXAMPLE_EXPORT} "
+                                    f"--out var/train/{module.NAME}")
         p.add_argument("--export", required=True, help="export directory, zip, or dataset file")
         p.add_argument("--out", required=True, help="folder for metrics.json and plots")
         p.add_argument("--seed", type=int, default=0, help="random seed (splits, initialisation)")

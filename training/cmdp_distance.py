@@ -25,6 +25,7 @@ from training.readers import ExportFormatError, load_cmdp
 
 NAME = "cmdp-distance"
 HELP = "camera distance from CMDP face landmarks (ridge on Procrustes-normalised shapes)"
+EXAMPLE_EXPORT = "var/exports/project-1/cmdp-v1"  # the folder `crowdset export` prints
 
 
 # ------------------------------------------------------------------------------------------ shapes

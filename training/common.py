@@ -11,7 +11,6 @@ import matplotlib
 matplotlib.use("Agg")  # hooks run headless (CI, servers); never open a window
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from tqdm.auto import tqdm  # noqa: E402
 
 __all__ = ["plt", "progress", "save_figure", "to_jsonable", "write_metrics"]
 
@@ -49,5 +48,7 @@ def save_figure(fig, out_dir: Path, name: str) -> str:
     return name
 
 
-def progress(iterable: Iterable, *, enabled: bool = True, **kwargs):
-    return tqdm(iterable, disable=not enabled, leave=False, **kwargs)
+def progress(iterable: Iterable, *, enabled: bool = True, desc: str = "", **kwargs):
+    from app.progress import progress as command_progress  # a bar on a terminal, plain lines elsewhere
+
+    return command_progress(iterable, desc=desc, enabled=enabled, leave=False, **kwargs)

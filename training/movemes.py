@@ -26,6 +26,7 @@ from training.readers import CoLspDataset, ExportFormatError, load_co_lsp
 
 NAME = "movemes"
 HELP = "LFA-3D movemes from a co_lsp export (rotation-invariant sparse 3D bases), activity classification"
+EXAMPLE_EXPORT = "var/exports/project-1/co_lsp-v1"  # the folder `crowdset export` prints
 LSP_SPORTS = ["athletics", "badminton", "baseball", "soccer", "tennis", "volleyball"]
 
 

@@ -37,6 +37,7 @@ from training.readers import (
 
 NAME = "relative-depth"
 HELP = "lift 2D keypoints to 3D from crowd relative-depth pairs (Martinez network, ranking loss)"
+EXAMPLE_EXPORT = "var/exports/project-1/lsp_relative-v1"  # the folder `crowdset export` prints
 
 # Reference limb lengths in metres (only their ratios matter), by joint names.
 REFERENCE_LIMBS: dict[tuple[str, str], float] = {

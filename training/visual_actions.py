@@ -24,6 +24,7 @@ from training.readers import CocoaDataset, ExportFormatError, load_coco_object_c
 
 NAME = "visual-actions"
 HELP = "COCO-a statistics: counts, heavy-tail fit of action frequencies, rare-combination queries"
+EXAMPLE_EXPORT = "var/exports/project-1/cocoa-v1"  # the folder `crowdset export` prints
 ADVERB_FACETS = ("emotion", "location", "distance")
 
 

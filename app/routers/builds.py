@@ -66,4 +66,6 @@ def list_builds(session: SessionDep, clock: ClockDep, _: AdminDep) -> list[dict]
 def list_recipes(_: AdminDep) -> list[dict]:
     return [{"name": r.name, "description": r.description, "export_format": r.export_format,
              "stages": [{"name": s.name, "kind": s.kind, "redundancy": s.redundancy, "method": s.method,
-                         "adaptive": s.adaptive} for s in r.stages]} for r in builds.RECIPES.values()]
+                         "adaptive": s.adaptive} for s in r.stages],
+             "params": [{"name": p.name, "default": p.default, "help": p.help} for p in r.all_params]}
+            for r in builds.RECIPES.values()]

@@ -11,7 +11,7 @@ import shutil
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
@@ -25,6 +25,7 @@ from app.models import Build, Project, Task
 from app.services import consolidate, projects
 from app.services import results as results_store
 from app.services.errors import Invalid, NotFound
+from app.services.gold import DEFAULT_MIN_GOLD_ANSWERS
 from app.statuses import BuildStatus, TaskStatus
 from exports.errors import read_json
 
@@ -40,32 +41,75 @@ class StageSpec:
 
 
 @dataclass(frozen=True)
+class RecipeParam:
+    """A build parameter a recipe takes: its default (None: unset, or each stage's own) and what it changes;
+    `crowdset build --help` and `GET /recipes` list them from here."""
+    name: str
+    default: Any
+    help: str
+
+
+# Every recipe takes these.
+COMMON_PARAMS = (
+    RecipeParam("name", None, "project name prefix (default: the recipe's name)"),
+    RecipeParam("votes", None, "votes per task in every stage (default: each stage's redundancy)"),
+    RecipeParam("lease_seconds", 900, "seconds a worker holds a task before it goes back"),
+    RecipeParam("gold", None, "JSON file beside the source, {task external id: answer}: stage 1's gold tasks"),
+    RecipeParam("gold_rate", None, "share of a worker's leases that are gold tasks"),
+    RecipeParam("gold_min_accuracy", None, "block a worker whose gold accuracy falls below this"),
+    RecipeParam("gold_min_answers", None, "gold answers a worker gives before their accuracy is judged "
+                                          f"(default {DEFAULT_MIN_GOLD_ANSWERS})"),
+)
+_SEED = RecipeParam("seed", 0, "seed of what the build draws at random: pairs, shown orders, a source without "
+                              "a split's train/test split")
+_ADAPTIVE = (
+    RecipeParam("min_risk", 0.02, "stop asking for votes on a task when its risk of a wrong label is at most this"),
+    RecipeParam("min_votes", 2, "never stop a task before this many votes"),
+    RecipeParam("max_votes", 5, "never give a task more votes"),
+)
+
+
+@dataclass(frozen=True)
 class Recipe:
     name: str
     stages: tuple[StageSpec, ...]
     export_format: str
     description: str
+    params: tuple[RecipeParam, ...] = ()
+
+    @property
+    def all_params(self) -> tuple[RecipeParam, ...]:
+        return self.params + COMMON_PARAMS
+
+    def param(self, params: dict, name: str) -> Any:
+        """A build's value of a parameter, else the recipe's default for it."""
+        default = next(p.default for p in self.all_params if p.name == name)
+        return params.get(name, default)
 
 
 RECIPES: dict[str, Recipe] = {
     "coco-a": Recipe("coco-a", (
         StageSpec("interactions", "coco_a_interactions", 5, "kofn", {"k": 3}),
         StageSpec("actions", "coco_a_actions", 3, "agreement_levels"),
-    ), "cocoa", "COCO-a: who interacts with whom (5 votes, 3 of 5), then visual actions (3 votes, levels 1-3)"),
+    ), "cocoa", "COCO-a: who interacts with whom (5 votes, 3 of 5), then visual actions (3 votes, levels 1-3)", (
+        RecipeParam("min_area", 1600, "persons of at most this many pixels are not subjects"),
+        RecipeParam("k", 3, "votes an interaction needs to be kept (k of the stage's votes)"),
+    )),
     "lsp-relative": Recipe("lsp-relative", (
         StageSpec("depth", "pairwise_depth", 5, "online", {},
-                  adaptive={"min_risk": 0.02, "min_votes": 2, "max_votes": 5}),
-    ), "lsp_relative", "LSP relative depth: keypoint pairs, adaptive 2-5 votes merged by the online model"),
+                  adaptive={p.name: p.default for p in _ADAPTIVE}),
+    ), "lsp_relative", "LSP relative depth: keypoint pairs, adaptive 2-5 votes merged by the online model", (
+        RecipeParam("pairs_per_pose", 5, "keypoint pairs asked of each pose"),
+        RecipeParam("require_visible", True, "pair only keypoints that the source marks visible"),
+        _SEED, *_ADAPTIVE,
+    )),
     "lsp-orientation": Recipe("lsp-orientation", (
         StageSpec("orientation", "orientation", 3, "circular"),
-    ), "co_lsp", "LSP orientation: torso pan angle, 3 votes, circular mean and spread"),
+    ), "co_lsp", "LSP orientation: torso pan angle, 3 votes, circular mean and spread", (_SEED,)),
     "cmdp-reorder": Recipe("cmdp-reorder", (
         StageSpec("reorder", "portrait_reorder", 5, "kemeny"),
-    ), "cmdp", "CMDP: reorder 7 portraits by distance, 5 votes, Kemeny consensus"),
+    ), "cmdp", "CMDP: reorder 7 portraits by distance, 5 votes, Kemeny consensus", (_SEED,)),
 }
-
-PARAMS = {"min_area", "votes", "k", "pairs_per_pose", "seed", "min_risk", "min_votes", "max_votes", "gold_rate",
-          "gold_min_accuracy", "gold_min_answers", "lease_seconds", "name", "gold"}
 
 
 def _invalid(field_name: str, message: str) -> Invalid:
@@ -119,7 +163,8 @@ def _pose_meta(index: int, pose: dict, seed: int) -> dict:
 MEDIA_PLACEHOLDER = "__crowdset_media_set__"  # the media folder of payloads made before it is known
 
 
-def _copy_media(files: list[str], src_root: Path, media_root: Path) -> tuple[str, dict[str, str]]:
+def _copy_media(files: list[str], src_root: Path, media_root: Path,
+                on_copied: Callable[[int, int], None] | None = None) -> tuple[str, dict[str, str]]:
     """Copy the images a build shows into the media root (tasks must not depend on the source staying
     put); the name of their folder there, `sets/<digest>`, and each source path's opaque name in it.
 
@@ -143,8 +188,9 @@ def _copy_media(files: list[str], src_root: Path, media_root: Path) -> tuple[str
     tmp.mkdir()
     by_name: dict[str, list[Path]] | None = None
     opaque: dict[str, str] = {}
+    wanted = sorted(set(files))
     try:
-        for rel in sorted(set(files)):
+        for copied, rel in enumerate(wanted, 1):
             src = (src_root / rel).resolve()
             if not src.is_relative_to(src_root):
                 raise _invalid("source", f"image path {rel!r} escapes the source folder")
@@ -170,6 +216,8 @@ def _copy_media(files: list[str], src_root: Path, media_root: Path) -> tuple[str
             stored = media_names.stored_name(file_digest.hexdigest(), rel)
             part.replace(tmp / stored)  # the same bytes twice: one file
             opaque[rel] = stored
+            if on_copied is not None:
+                on_copied(copied, len(wanted))
         digest = hashlib.sha256("".join(f"{n}\n" for n in sorted(set(opaque.values()))).encode())
         name = f"sets/{digest.hexdigest()[:40]}"
         final = media_root.resolve() / name
@@ -202,38 +250,40 @@ def _in_media_set(payloads: list[dict], name: str, opaque: dict[str, str]) -> li
     return rewrite(payloads)
 
 
-def _stage_payloads(recipe: Recipe, source: Path, images: Path | None, params: dict,
-                    media_root: Path) -> tuple[list[dict], dict]:
+def _stage_payloads(recipe: Recipe, source: Path, images: Path | None, params: dict, media_root: Path,
+                    on_copied: Callable[[int, int], None] | None = None) -> tuple[list[dict], dict]:
     """Stage-1 payloads and what the export needs of the source (kept in the build's state)."""
     payloads, meta, (name, opaque) = _payloads_and_media(recipe, source, images, params, MEDIA_PLACEHOLDER,
-                                                         media_root)
+                                                         media_root, on_copied)
     return _in_media_set(payloads, name, opaque), meta
 
 
 def _payloads_and_media(recipe: Recipe, source: Path, images: Path | None, params: dict, media_prefix: str,
-                        media_root: Path) -> tuple[list[dict], dict, tuple[str, dict[str, str]]]:
+                        media_root: Path, on_copied: Callable[[int, int], None] | None = None
+                        ) -> tuple[list[dict], dict, tuple[str, dict[str, str]]]:
     url = f"/media/{media_prefix}/" + "{file_name}"
-    seed = int(params.get("seed", 0))
+    seed = int(params.get("seed", _SEED.default))
     if recipe.name == "coco-a":
         coco = exports.load_coco(source)
         root = images or source.parent
         kind = get_kind("coco_a_interactions")
-        payloads = kind.generate_tasks(coco, image_url=url, min_area=float(params.get("min_area", 1600)))
+        payloads = kind.generate_tasks(coco, image_url=url, min_area=float(recipe.param(params, "min_area")))
         used = {p["image"]["url"].split(f"/media/{media_prefix}/", 1)[1] for p in payloads}
-        return payloads, {"licenses": list(coco.get("licenses") or [])}, _copy_media(sorted(used), root, media_root)
+        media = _copy_media(sorted(used), root, media_root, on_copied)
+        return payloads, {"licenses": list(coco.get("licenses") or [])}, media
     if recipe.name in ("lsp-relative", "lsp-orientation"):
         poses, joint_names, co_lsp_header = _load_poses(source, images)
         if not poses:
             raise _invalid("source", f"{source}: no poses found")
         root = images or source.parent
-        name = _copy_media([p["image"]["file_name"] for p in poses], root, media_root)
+        name = _copy_media([p["image"]["file_name"] for p in poses], root, media_root, on_copied)
         meta = {"joint_names": joint_names, "poses": [_pose_meta(i, p, seed) for i, p in enumerate(poses)]}
         if co_lsp_header is not None:
             meta["co_lsp_header"] = co_lsp_header
         if recipe.name == "lsp-relative":
             payloads = get_kind("pairwise_depth").generate_tasks(
-                poses, pairs_per_pose=int(params.get("pairs_per_pose", 5)), seed=seed, image_url=url,
-                require_visible=bool(params.get("require_visible", True)))
+                poses, pairs_per_pose=int(recipe.param(params, "pairs_per_pose")), seed=seed, image_url=url,
+                require_visible=bool(recipe.param(params, "require_visible")))
         else:
             payloads = get_kind("orientation").generate_tasks(poses, image_url=url)
             for i, payload in enumerate(payloads):
@@ -245,7 +295,7 @@ def _payloads_and_media(recipe: Recipe, source: Path, images: Path | None, param
             root = images or next((d for d in (source.parent.parent / "CMDP", source.parent) if d.is_dir()))
         else:
             series, root = exports.load_cmdp_series(source), source
-        name = _copy_media([p["image"] for s in series for p in s["portraits"]], root, media_root)
+        name = _copy_media([p["image"] for s in series for p in s["portraits"]], root, media_root, on_copied)
         series = _with_shown_ids(series)
         shown = [{**s, "portraits": [{**p, "portrait_id": p["shown_id"]} for p in s["portraits"]]} for s in series]
         payloads = get_kind("portrait_reorder").generate_tasks(shown, seed=seed,
@@ -284,12 +334,13 @@ def _create_stage(session: Session, build: Build, stage: StageSpec, payloads: li
     votes = int(params.get("votes", stage.redundancy))
     adaptive = None
     if stage.adaptive is not None:
-        adaptive = {**stage.adaptive, **{k: params[k] for k in ("min_risk", "min_votes", "max_votes") if k in params}}
+        adaptive = {**stage.adaptive, **{p.name: params[p.name] for p in _ADAPTIVE if p.name in params}}
     config = {key: float(params[key]) for key in ("gold_rate", "gold_min_accuracy", "gold_min_answers")
               if params.get(key) is not None}
+    lease_seconds = int(get_recipe(build.recipe).param(params, "lease_seconds"))
     project = projects.create_project(
         session, name=f"{params.get('name') or build.recipe} #{build.id}: {stage.name}", kind=stage.kind,
-        redundancy=votes, lease_seconds=int(params.get("lease_seconds", 900)), adaptive=adaptive,
+        redundancy=votes, lease_seconds=lease_seconds, adaptive=adaptive,
         instructions=None, config=config, now=now, build_id=build.id, stage=stage.name, commit=False)
     gold = gold or {}
     items, seen = [], set()
@@ -308,11 +359,14 @@ def _create_stage(session: Session, build: Build, stage: StageSpec, payloads: li
 
 
 def create_build(session: Session, *, recipe_name: str, source: Path, images: Path | None, params: dict,
-                 media_root: Path, now: datetime) -> Build:
+                 media_root: Path, now: datetime, on_copied: Callable[[int, int], None] | None = None) -> Build:
+    """A build and its first stage's project; `on_copied(done, total)` follows the copy of its images."""
     recipe = get_recipe(recipe_name)
-    unknown = set(params) - PARAMS - {"require_visible"}
+    known = {p.name for p in recipe.all_params}
+    unknown = set(params) - known
     if unknown:
-        raise _invalid("params", f"unknown parameters {sorted(unknown)}; known: {sorted(PARAMS)}")
+        raise _invalid("params", f"unknown parameters {sorted(unknown)} for recipe {recipe.name}; "
+                                 f"it takes: {', '.join(sorted(known))}")
     if not source.exists():
         raise _invalid("source", f"source {source} does not exist")
     build = Build(recipe=recipe.name, source=str(source), params=params, status=BuildStatus.RUNNING, state={},
@@ -320,7 +374,7 @@ def create_build(session: Session, *, recipe_name: str, source: Path, images: Pa
     session.add(build)
     session.flush()
     try:
-        payloads, meta = _stage_payloads(recipe, source, images, params, media_root)
+        payloads, meta = _stage_payloads(recipe, source, images, params, media_root, on_copied)
     except exports.SourceError as exc:
         session.rollback()
         raise _invalid("source", str(exc)) from None

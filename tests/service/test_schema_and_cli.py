@@ -1,11 +1,8 @@
 """The app refuses an old schema; the CLI migrates and manages tokens."""
 from __future__ import annotations
 
-import contextlib
-import io
-from dataclasses import dataclass
-
 import pytest
+from support import run_cli
 
 from app import cli
 from app.main import create_app
@@ -16,21 +13,6 @@ from app.settings import Settings
 def test_app_refuses_database_not_at_head(tmp_path):
     with pytest.raises(SchemaNotAtHead, match="crowdset migrate"):
         create_app(Settings(database_url=f"sqlite:///{tmp_path / 'empty.db'}"))
-
-
-@dataclass
-class CliResult:
-    returncode: int
-    stdout: str
-    stderr: str
-
-
-def run_cli(*args, cwd):
-    """`crowdset ARGS` in this process (the subprocess smoke test is tests/consolidation/test_cli.py)."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.chdir(cwd), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = cli.main(list(args))
-    return CliResult(code, out.getvalue(), err.getvalue())
 
 
 def test_cli_migrate_token_create_and_revoke(tmp_path, database_url):
