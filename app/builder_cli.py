@@ -1,4 +1,5 @@
-"""`crowdset build` and `crowdset export`: the dataset builder from the command line (no server needed)."""
+"""`crowdset build`, `crowdset export` and `crowdset consolidate`: the dataset builder from the command line
+(no server needed)."""
 from __future__ import annotations
 
 import json
@@ -30,6 +31,17 @@ def add_commands(subparsers) -> None:
     p.add_argument("--database-url")
     p.add_argument("--exports-root")
     p.set_defaults(func=cmd_export)
+
+    p = subparsers.add_parser("consolidate", help="run a consolidation of a project and print its summary")
+    p.add_argument("--project", type=int, required=True)
+    p.add_argument("--method", help="default: the kind's own merge")
+    p.add_argument("--params", default="{}", help="the method's parameters, a JSON object")
+    p.add_argument("--exclude-suspicious", nargs="?", const="default", metavar="SIGNALS",
+                   help="leave out the workers the sybil and collusion signals flag: shared_address and "
+                        "fast_agreeing_pairs, or the comma-separated signals given (also shared_user_agent)")
+    p.add_argument("--exclude-workers", metavar="IDS", help="comma-separated worker ids to leave out")
+    p.add_argument("--database-url")
+    p.set_defaults(func=cmd_consolidate)
 
 
 def _settings(args):
@@ -112,4 +124,49 @@ def cmd_export(args) -> int:
         if export.status != "done":
             return _fail(f"export {export_id} failed: {export.error}")
         print(json.dumps({"id": export.id, "path": export.path, "manifest": export.manifest}, indent=2, default=str))
+    return 0
+
+
+def cmd_consolidate(args) -> int:
+    """The run as a job, here (retried, failed with a reason), as the API's would be."""
+    from app.clock import utcnow
+    from app.jobs import JobRunner, job_for
+    from app.models import Consolidation
+    from app.services import consolidate
+    from app.services import projects as project_svc
+    from app.services.errors import ServiceError
+    from app.statuses import RunStatus
+
+    try:
+        params = json.loads(args.params)
+    except json.JSONDecodeError as exc:
+        return _fail(f"--params is not JSON: {exc}")
+    if not isinstance(params, dict):
+        return _fail("--params must be a JSON object")
+    if args.exclude_suspicious is not None:
+        params["exclude_suspicious"] = (True if args.exclude_suspicious == "default"
+                                        else [s.strip() for s in args.exclude_suspicious.split(",") if s.strip()])
+    if args.exclude_workers:
+        try:
+            params["exclude_workers"] = [int(w) for w in args.exclude_workers.split(",") if w.strip()]
+        except ValueError:
+            return _fail("--exclude-workers takes worker ids (integers), comma-separated")
+    settings = _settings(args)
+    make_session = _session(settings)
+    with make_session() as session:
+        try:
+            run = consolidate.start(session, project_svc.get_project(session, args.project), args.method, params,
+                                    utcnow())
+        except ServiceError as exc:
+            return _fail(describe_error(exc))
+        run_id = run.id
+        job_id = job_for(session, consolidate.job_key(run_id)).id
+    JobRunner(make_session, settings).run_one(job_id)
+    with make_session() as session:
+        run = session.get(Consolidation, run_id)
+        if run.status != RunStatus.DONE:
+            return _fail(f"consolidation {run_id} failed: {run.error}")
+        excluded = run.params.get("excluded") or {}
+        print(json.dumps({"id": run.id, "method": run.method, "params": run.params,
+                          "excluded_workers": excluded.get("count", 0)}, indent=2, default=str))
     return 0

@@ -182,7 +182,7 @@ COMMAND_MODULES = {
     "aggregate": "consolidation.cli", "replay": "consolidation.cli",
     "train": "training.cli",
     "simulate": "simulator.cli", "synth": "simulator.cli",
-    "build": "app.builder_cli", "export": "app.builder_cli",
+    "build": "app.builder_cli", "export": "app.builder_cli", "consolidate": "app.builder_cli",
     "demo": "app.demo",
     "backup": "app.backup", "restore": "app.backup",
     "evaluate": "evaluation.cli",

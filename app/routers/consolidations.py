@@ -36,6 +36,8 @@ class ConsolidationOut(BaseModel):
     job_id: int | None = None
     results: dict[str, Any] | None = None
     worker_skills: dict[str, Any] | None = None
+    excluded_workers: int | None = Field(None, description="workers whose votes the run left out "
+                                         "(params.exclude_suspicious / exclude_workers; who and why: params.excluded)")
 
 
 def consolidation_out(session: Session, run: Consolidation, full: bool) -> ConsolidationOut:
@@ -43,7 +45,8 @@ def consolidation_out(session: Session, run: Consolidation, full: bool) -> Conso
     return ConsolidationOut(id=run.id, project_id=run.project_id, method=run.method, params=run.params,
                             status=run.status, error=run.error, job_id=_job_id(session, consolidate.job_key(run.id)),
                             results=results_store.as_dict(session, run.id) if full else None,
-                            worker_skills=run.worker_skills if full else None)
+                            worker_skills=run.worker_skills if full else None,
+                            excluded_workers=(run.params.get("excluded") or {}).get("count"))
 
 
 @router.post("/projects/{project_id}/consolidations", status_code=201, response_model=ConsolidationOut,

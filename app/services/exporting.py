@@ -27,6 +27,7 @@ from app.db import keyset_batches, read_only_bind
 from app.models import Answer, Build, Consolidation, Export, Project, Task
 from app.services import answer_rows, consolidate, projects, provenance, pseudonyms
 from app.services import results as results_store
+from app.services.consolidate import exclusion
 from app.services.errors import Conflict, Invalid, NotFound, ServiceError
 from app.statuses import RunStatus
 from consolidation import kendall_tau, position_accuracy
@@ -699,7 +700,8 @@ def _write(session: Session, reader: Session, project: Project, export: Export, 
     corrections = results_store.overrides(reader, run.id)
     if corrections:
         counts["author_corrections"] = len(corrections)
-    params = {**run.params, "consolidation_id": run.id}
+    params = {**exclusion.for_manifest(session, run.params, raw_worker_ids=export.raw_worker_ids),
+              "consolidation_id": run.id}
     if corrections:
         params["author_corrections"] = corrections
     runs = {project.id: run}

@@ -15,6 +15,7 @@ from sqlalchemy import distinct, func, select
 from sqlalchemy.orm import Session
 
 from app.models import Answer, Assignment, Build, Consolidation, Project, Task, Worker
+from app.services.consolidate import exclusion
 
 #: The distributions whose versions can change an export's bytes or a consolidation's numbers.
 LIBRARIES = ("numpy", "scipy", "pandas", "pyarrow", "orjson", "pydantic", "sqlalchemy", "alembic", "fastapi",
@@ -83,7 +84,9 @@ def collection(session: Session, project_ids: list[int], runs: dict[int, Consoli
             "instructions": project.instructions,
             "gold_policy": {k: config[k] for k in GOLD_POLICY_KEYS if k in config},
             "pay": config.get("pay"),
-            "consolidation": None if run is None else {"id": run.id, "method": run.method, "params": run.params,
+            "consolidation": None if run is None else {"id": run.id, "method": run.method,
+                                                       "params": exclusion.for_manifest(
+                                                           session, run.params, raw_worker_ids=raw_worker_ids),
                                                        "finished_at": _iso(run.finished_at)},
         })
     in_projects = Answer.project_id.in_(project_ids)

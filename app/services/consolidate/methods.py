@@ -16,6 +16,7 @@ from sqlalchemy.orm import Session
 import consolidation as cons
 from annotation_tasks import get_kind
 from app.models import Project
+from app.services.consolidate import exclusion
 from app.services.consolidate.votes import ListValued, Votes, _task_ranges, counted_votes, label_column
 from app.services.errors import Invalid
 from consolidation.dawid_skene import SpilledTaskVoteMatrix
@@ -36,6 +37,7 @@ class Results:
     record: Callable[[int], dict]
     skills: dict = field(default_factory=dict)  # per-worker skills by worker name
     chosen: dict | None = None  # method auto: the model it chose and why (stored in the run's params)
+    excluded: dict | None = None  # the workers left out and why (`exclusion.Exclusion.record`)
     reads_database: ClassVar[bool] = False  # made from the fitted model alone
 
     def __len__(self) -> int:
@@ -62,6 +64,7 @@ class RangeResults:
 
     reads_database = True  # each range is read as its records are made
     chosen = None
+    excluded: dict | None = None
 
     def __init__(self, fitted: Iterator[tuple[Results, dict]]):
         self._fitted = fitted
@@ -97,6 +100,7 @@ class SpilledResults:
 
     reads_database = False
     chosen = None
+    excluded: dict | None = None
 
     def __init__(self, model, matrix: SpilledTaskVoteMatrix, skills: dict, n_votes: bool):
         self._model, self._matrix, self.skills, self._n_votes = model, matrix, skills, n_votes
@@ -170,7 +174,8 @@ def _spilled_label_model(factory, dtype, skills_of: Callable[[Any, int], Any], n
     by the first range they vote in (by name within it), and the skills (`skills_of(model, code)`)
     are listed by name."""
 
-    def run(session: Session, project: Project, method: str, params: dict) -> SpilledResults | Results:
+    def run(session: Session, project: Project, method: str, params: dict,
+            excluded: frozenset[int] = frozenset()) -> SpilledResults | Results:
         try:
             model = factory(**params)
         except TypeError as exc:
@@ -180,7 +185,7 @@ def _spilled_label_model(factory, dtype, skills_of: Callable[[Any, int], Any], n
         code_of: dict[str, int] = {}
         try:
             for first, last in _task_ranges(session, project.id):
-                votes = counted_votes(session, project.id, columns, tasks=(first, last))
+                votes = counted_votes(session, project.id, columns, tasks=(first, last), excluded=excluded)
                 if not len(votes):
                     continue
                 codes = np.array([code_of.setdefault(name, len(code_of)) for name in votes.worker_names], np.int32)
@@ -365,7 +370,8 @@ class Method:
     true for the fit's parameters, the record of a task depends on that task's votes alone and the skills
     are means of a score per answer: `fit` then returns the per-worker `(sum, count)` of the scores instead
     of the skills, and is called one range of tasks at a time. A `spilled` method's `fit(session, project,
-    method, params)` reads the votes itself and returns results that carry their `skills`."""
+    method, params, excluded)` reads the votes itself (without the workers `excluded`) and returns
+    results that carry their `skills`."""
 
     fit: Callable[..., Any]
     reads: Callable[[str], dict[str, Callable[[dict], Any]]] = _label
@@ -442,22 +448,37 @@ def fit_results(session: Session, project: Project, method: str | None,
     """(method, per-task results made one at a time, with the per-worker `skills`): from the model
     fitted on all the counted votes; for a per-task fit (`Method.per_task`) from one fit a range of
     tasks, made as they are read (the first range is fitted here, so a bad parameter fails here); for
-    the yes/no EM models (`Method.spilled`) from a fit on votes spilled a range of tasks at a time."""
+    the yes/no EM models (`Method.spilled`) from a fit on votes spilled a range of tasks at a time.
+
+    The exclusion options (`exclude_suspicious`, `exclude_workers`: app/services/consolidate/exclusion.py)
+    are resolved here, once, and never reach the method; what they left out is the results' `excluded`."""
     available = methods_for(project.kind)
     method = method or get_kind(project.kind).default_method
     if method not in available:
         raise Invalid([{"loc": ["body", "method"], "msg": f"method {method!r} does not apply to kind "
                         f"{project.kind!r}; choose one of {sorted(available)}", "type": "value_error"}])
     chosen = available[method]
-    params = dict(params or {})
+    params, options = exclusion.split(params)
+    left_out = exclusion.resolve(session, project.id, options)
+    method, results = _fit(session, project, method, chosen, params, left_out.worker_ids)
+    if left_out.record is None:
+        return method, results
+    if isinstance(results, Results):
+        return method, replace(results, excluded=left_out.record)
+    results.excluded = left_out.record
+    return method, results
+
+
+def _fit(session: Session, project: Project, method: str, chosen: Method, params: dict,
+         excluded: frozenset[int]) -> tuple[str, Results | RangeResults | SpilledResults]:
     if chosen.spilled:
-        return method, chosen.fit(session, project, method, params)
+        return method, chosen.fit(session, project, method, params, excluded)
     if chosen.per_task(params):
-        fitted = _fit_ranges(session, project, method, chosen, params)
+        fitted = _fit_ranges(session, project, method, chosen, params, excluded)
         first = next(fitted, None)
         return method, NO_RESULTS if first is None else RangeResults(itertools.chain([first], fitted))
     try:  # the method's fields of each answer are read here: a TypeError in them is the method's, as before
-        votes = counted_votes(session, project.id, chosen.reads(project.kind))
+        votes = counted_votes(session, project.id, chosen.reads(project.kind), excluded=excluded)
     except TypeError as exc:
         raise _bad_params(method, exc) from None
     if not len(votes):
@@ -474,12 +495,12 @@ def fit_results(session: Session, project: Project, method: str | None,
 
 
 def _fit_ranges(session: Session, project: Project, method: str, chosen: Method,
-                params: dict) -> Iterator[tuple[Results, dict]]:
+                params: dict, excluded: frozenset[int]) -> Iterator[tuple[Results, dict]]:
     """`(results, skill totals)` of a per-task method, one fit per range of tasks that has votes."""
     columns = chosen.reads(project.kind)
     for first, last in _task_ranges(session, project.id):
         try:
-            votes = counted_votes(session, project.id, columns, tasks=(first, last))
+            votes = counted_votes(session, project.id, columns, tasks=(first, last), excluded=excluded)
         except TypeError as exc:
             raise _bad_params(method, exc) from None
         if not len(votes):

@@ -18,6 +18,7 @@ from annotation_tasks import get_kind
 from app.db import read_only_bind
 from app.models import Answer, Consolidation, ConsolidationResult, Project, Task, Worker
 from app.services import results as results_store
+from app.services.consolidate import exclusion
 from app.services.consolidate.methods import RangeResults, Results, SpilledResults, compute, fit_results, methods_for
 from app.services.errors import NotFound
 from app.statuses import RunStatus
@@ -70,6 +71,7 @@ def start(session: Session, project: Project, method: str | None, params: dict |
     method = method or get_kind(project.kind).default_method
     if method not in methods_for(project.kind):
         compute(session, project, method, params)  # raises the 422 with the choices
+    exclusion.check(session, params)
     run = Consolidation(project_id=project.id, method=method, params=dict(params or {}), status=RunStatus.PENDING,
                         worker_skills={}, created_at=now)
     session.add(run)
@@ -116,10 +118,14 @@ def execute(make_session, consolidation_id: int, now: Callable[[], datetime]) ->
 
 
 def _with_choice(params: dict | None, results: Results | RangeResults | SpilledResults) -> dict:
-    """The run's params, with what method auto chose and why under "auto" (the export manifest
-    copies the params)."""
-    chosen = results.chosen
-    return {**dict(params or {}), "auto": chosen} if chosen else dict(params or {})
+    """The run's params, with what method auto chose and why under "auto", and the workers the
+    exclusion options left out under "excluded" (the export manifest copies the params)."""
+    recorded = {k: v for k, v in dict(params or {}).items() if k != exclusion.RECORD}
+    if results.chosen:
+        recorded["auto"] = results.chosen
+    if results.excluded is not None:
+        recorded[exclusion.RECORD] = results.excluded
+    return recorded
 
 
 def mark_failed(session: Session, consolidation_id: int, reason: str) -> None:

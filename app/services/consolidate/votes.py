@@ -127,15 +127,18 @@ class _RaggedColumn:
         return self.items if self.items is not None else self.builder.finish()
 
 
-def _answer_batches(session: Session, project_id: int, batch: int, tasks: tuple[int, int] | None) -> Iterator[list]:
+def _answer_batches(session: Session, project_id: int, batch: int, tasks: tuple[int, int] | None,
+                    excluded: frozenset[int] = frozenset()) -> Iterator[list]:
     """Rows `(answer id, task id, worker id, source, external id, answer)` of the counted votes, `batch`
     at a time: all of them in keyset batches by answer id, or those of the tasks with ids in the
     closed range `tasks` in (task id, answer id) order, one statement streamed in batches (the
-    task-id index gives that order without a sort)."""
+    task-id index gives that order without a sort). The workers `excluded` (row ids) are left out."""
     query = (select(Answer.id, Answer.task_id, Answer.worker_id, Worker.source, Worker.external_id, Answer.answer)
              .join(Worker, Worker.id == Answer.worker_id)
              .join(Assignment, Assignment.id == Answer.assignment_id)
              .where(Answer.project_id == project_id, counts_as_vote(Assignment.status, Worker.blocked)))
+    if excluded:
+        query = query.where(Answer.worker_id.not_in(sorted(excluded)))
     if tasks is not None:
         ranged = query.where(Answer.task_id.between(*tasks)).order_by(Answer.task_id, Answer.id)
         yield from session.execute(ranged.execution_options(yield_per=batch)).partitions()
@@ -144,10 +147,12 @@ def _answer_batches(session: Session, project_id: int, batch: int, tasks: tuple[
 
 
 def counted_votes(session: Session, project_id: int, columns: Mapping[str, Callable[[dict], Any]] | None = None,
-                  *, batch: int = VOTE_BATCH, tasks: tuple[int, int] | None = None) -> Votes:
+                  *, batch: int = VOTE_BATCH, tasks: tuple[int, int] | None = None,
+                  excluded: frozenset[int] = frozenset()) -> Votes:
     """The project's counted votes, read in keyset batches of `batch` answers (by answer id); with
     `tasks = (first, last)`, only the votes on the tasks with ids in that range, in (task id, answer
-    id) order (a task's votes in answer-id order, as in the whole read).
+    id) order (a task's votes in answer-id order, as in the whole read). `excluded`: worker row ids
+    whose votes are left out (a consolidation's `exclude_suspicious` / `exclude_workers`).
 
     `columns` says what to keep of each answer: `{name: answer -> value}`; the answer dicts
     themselves are dropped batch by batch, so memory is the columns (a few bytes a vote for scalar
@@ -169,7 +174,7 @@ def counted_votes(session: Session, project_id: int, columns: Mapping[str, Calla
     worker_chunks: list[np.ndarray] = []
     code_of_id: dict[int, int] = {}  # worker row id -> code (first seen)
     code_of_name: dict[str, int] = {}  # "source:external_id" -> code (first seen)
-    for rows in _answer_batches(session, project_id, batch, tasks):
+    for rows in _answer_batches(session, project_id, batch, tasks, excluded):
         codes = []
         for row in rows:
             code = code_of_id.get(row[2])
