@@ -133,6 +133,9 @@ class Worker(Base):
     created_at: Mapped[datetime]
     # What exports call it (app/services/pseudonyms.py): made at its first export, then kept.
     pseudonym: Mapped[str | None] = mapped_column(String(24))
+    # The person this identity is linked to by an admin (app/services/persons.py, migration 0011_i26): the
+    # id of the lowest-numbered identity of the group, on every identity of it; NULL for an identity alone.
+    person_id: Mapped[int | None] = mapped_column(Integer, index=True)
 
 
 class WorkerSession(Base):

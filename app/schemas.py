@@ -189,6 +189,18 @@ class WorkerOut(BaseModel):
     source: str
     blocked: bool
     flagged: bool
+    person_id: int | None = Field(None, description="the person this identity is linked to (the id of its "
+                                  "lowest-numbered identity); null when linked to nobody")
+
+
+class LinkIn(Body):
+    worker_ids: list[int] = Field(min_length=1, max_length=1000,
+                                  description="the other identities of the same person (worker ids)")
+
+
+class PersonOut(BaseModel):
+    person_id: int | None
+    workers: list[WorkerOut]
 
 
 class BlockIn(Body):

@@ -22,6 +22,8 @@ from app.schemas import (
     InvitesOut,
     LeaseOut,
     LeaseRequest,
+    LinkIn,
+    PersonOut,
     ReturnIn,
     SessionIn,
     SessionOut,
@@ -29,8 +31,8 @@ from app.schemas import (
     WorkerOut,
 )
 from app.security import receipt_for
+from app.services import persons, reconcile
 from app.services import projects as project_svc
-from app.services import reconcile
 from app.services import suspicious as suspicious_svc
 from app.services.errors import Forbidden, Invalid, Unauthorized
 from app.services.invites import issue_invites
@@ -223,7 +225,35 @@ def reject(assignment_id: str, session: SessionDep, _: AdminDep) -> StatusOut:
 
 
 def _worker_out(w) -> WorkerOut:
-    return WorkerOut(id=w.id, worker_id=w.external_id, source=w.source, blocked=w.blocked, flagged=w.flagged)
+    return WorkerOut(id=w.id, worker_id=w.external_id, source=w.source, blocked=w.blocked, flagged=w.flagged,
+                     person_id=w.person_id)
+
+
+def _person_out(workers) -> PersonOut:
+    return PersonOut(person_id=workers[0].person_id if workers else None, workers=[_worker_out(w) for w in workers])
+
+
+@router.post("/workers/{worker_id}/link", response_model=PersonOut, tags=["admin: review"],
+             responses={404: {"description": "no such worker"},
+                        422: {"description": "nothing to link, or a predictor"}})
+def link_workers(worker_id: int, body: LinkIn, session: SessionDep, _: AdminDep) -> PersonOut:
+    """Link identities of one person: a block, `max_tasks_per_worker` and one vote per task then follow the
+    person (a blocked identity blocks them all)."""
+    return _person_out(persons.link(session, worker_id, body.worker_ids))
+
+
+@router.post("/workers/{worker_id}/unlink", response_model=PersonOut, tags=["admin: review"],
+             responses={404: {"description": "no such worker"}})
+def unlink_worker(worker_id: int, session: SessionDep, _: AdminDep) -> PersonOut:
+    """Take an identity out of its person; the identities left of that person come back. Blocks stay."""
+    return _person_out(persons.unlink(session, worker_id))
+
+
+@router.get("/workers/{worker_id}/person", response_model=PersonOut, tags=["admin: review"],
+            responses={404: {"description": "no such worker"}})
+def worker_person(worker_id: int, session: ReadSessionDep, _: AdminDep) -> PersonOut:
+    """Every identity of the worker's person (the worker alone when it is linked to nobody)."""
+    return _person_out(persons.identities(session, persons.get_worker(session, worker_id)))
 
 
 @router.post("/workers/{worker_id}/block", response_model=WorkerOut, tags=["admin: review"])

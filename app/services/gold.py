@@ -32,9 +32,10 @@ def enforce_gold_threshold(session: Session, project: Project, worker: Worker) -
     total, correct = worker_gold_record(session, project, worker.id)
     if total < minimum or correct / total >= float(threshold):
         return False
-    worker.blocked = True
-    worker.blocked_reason = (f"gold accuracy {correct}/{total} = {correct / total:.0%} in project {project.id} "
-                             f"is below {float(threshold):.0%}")
+    from app.services.persons import block_person  # every identity of the person
+
+    block_person(session, worker, f"gold accuracy {correct}/{total} = {correct / total:.0%} in project {project.id} "
+                                  f"is below {float(threshold):.0%}")
     return True
 
 

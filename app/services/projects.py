@@ -206,6 +206,7 @@ def worker_stats(session: Session, project: Project) -> list[dict[str, Any]]:
             "worker_id": worker.external_id, "source": worker.source, "id": worker.id,
             "answers": 0, "rejected": 0, "gold_answers": 0, "gold_correct": 0,
             "blocked": worker.blocked, "flagged": worker.flagged, "flag_reason": worker.flag_reason,
+            "person_id": worker.person_id,
             "skill": (worker.skill or {}).get(str(project.id)),
         })
         s["answers"] += 1
@@ -224,10 +225,7 @@ def worker_stats(session: Session, project: Project) -> list[dict[str, Any]]:
 
 
 def set_worker_blocked(session: Session, worker_id: int, blocked: bool, reason: str | None = None) -> Worker:
-    worker = session.get(Worker, worker_id)
-    if worker is None:
-        raise NotFound(f"worker {worker_id} not found")
-    worker.blocked = blocked
-    worker.blocked_reason = reason if blocked else None
-    session.commit()
-    return worker
+    """Block or unblock a worker and every identity linked to it (app/services/persons.py)."""
+    from app.services import persons
+
+    return persons.set_blocked(session, worker_id, blocked, reason)

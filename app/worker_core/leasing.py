@@ -28,6 +28,7 @@ from app.worker_core.requests import Lease, LeaseRequest
 from app.worker_core.sessions import CREDENTIAL_REQUIRED
 from app.worker_core.worker_sql import (
     CANDIDATES_PER_ROUND,
+    LEASE_CONTEXT_WIDTH,
     MIN_BATCH,
     Dialect,
     RetryLater,
@@ -59,12 +60,14 @@ class LeaseContext:
     address_cap: int | None
     client_ip: str | None
     holds_lease: bool
+    person_id: int | None = None  # the person an admin linked this identity to (app/services/persons.py)
 
     @classmethod
     def of(cls, row, dialect: Dialect, holds_lease: bool) -> LeaseContext:
-        kind, lease_seconds, status, config, worker_id, blocked, session_id, session_project, cap, ip = row[:10]
+        (kind, lease_seconds, status, config, worker_id, blocked, session_id, session_project, cap, ip,
+         person_id) = row[:LEASE_CONTEXT_WIDTH]
         return cls(kind, lease_seconds, status, dialect.read_json(config) or {}, worker_id, blocked, session_id,
-                   session_project, cap, ip, holds_lease)
+                   session_project, cap, ip, holds_lease, person_id)
 
     @property
     def gold_rate(self) -> float:
@@ -78,6 +81,8 @@ class LeaseObstacle(StrEnum):
     CAPPED = "a per-worker task cap or a per-address lease cap applies: counted first"
     MIXES_GOLD = "the project mixes in gold tasks: gold first or last, by chance"
     OWN_ORDER = "the project has a lease order of its own (config.lease_order, worker_core/lease_order.py)"
+    LINKED = ("the identity is linked to others of one person: their tasks are left out and counted against "
+              "max_tasks_per_worker too")
 
 
 def lease_obstacles(project_id: int, ctx: LeaseContext) -> frozenset[LeaseObstacle]:
@@ -104,6 +109,8 @@ def lease_obstacles(project_id: int, ctx: LeaseContext) -> frozenset[LeaseObstac
         obstacles.add(LeaseObstacle.MIXES_GOLD)
     if not lease_order.is_default(ctx.config):
         obstacles.add(LeaseObstacle.OWN_ORDER)
+    if ctx.person_id is not None:
+        obstacles.add(LeaseObstacle.LINKED)
     return frozenset(obstacles)
 
 
@@ -121,8 +128,11 @@ def _within_caps(tx: WorkerTx, project_id: int, ctx: LeaseContext, now_db) -> bo
     """`lease_in`'s counts for CAPPED: False when the worker reached the project's task cap (nothing more
     for them); raises TooMany when the address holds its cap of active leases."""
     cap = ctx.config.get("max_tasks_per_worker")
-    if cap and tx.first("worker_tasks", {"wid": ctx.worker_id, "pid": project_id, "now": now_db})[0] >= int(cap):
-        return False
+    if cap:
+        done = (tx.first("worker_tasks", {"wid": ctx.worker_id, "pid": project_id, "now": now_db}) if ctx.person_id
+                is None else tx.first("person_tasks", {"person": ctx.person_id, "pid": project_id, "now": now_db}))
+        if done[0] >= int(cap):
+            return False
     if ctx.address_cap is not None and tx.first("address_leases", {"pid": project_id, "ip": ctx.client_ip,
                                                                     "now": now_db})[0] >= ctx.address_cap:
         raise TooMany(f"this address holds {ctx.address_cap} active leases of this project already: answer or "
@@ -145,7 +155,7 @@ def lease_in(tx: WorkerTx, request: LeaseRequest) -> Lease | None:
     # A worker who reloads the page resumes the lease they hold instead of taking a second slot (PostgreSQL
     # reads it with the context, in one round trip: SQLite has no LATERAL).
     if tx.postgres:
-        held = found[10:] if found[10] is not None else None
+        held = found[LEASE_CONTEXT_WIDTH:] if found[LEASE_CONTEXT_WIDTH] is not None else None
     elif found[4] is not None:
         held = tx.first("held_lease", {"pid": project_id, "wid": found[4], "now": now_db})
     else:
@@ -177,22 +187,32 @@ def lease_in(tx: WorkerTx, request: LeaseRequest) -> Lease | None:
     # On SQLite the whole lease runs alone (BEGIN IMMEDIATE): the candidate query is already exact. On
     # PostgreSQL the locked rows are counted again with a fresh snapshot.
     recount = tx.postgres
+    # One vote per task per person: a linked identity leaves out the tasks of all the person's identities
+    # (on PostgreSQL read again after the lock, in the insert).
+    person = ctx.person_id if LeaseObstacle.LINKED in obstacles else None
+    insert = ("insert_assignment" if not recount else "insert_assignment_if_room" if person is None
+              else "insert_assignment_if_room_person")
     expires_at = now + timedelta(seconds=ctx.lease_seconds)
     skip: list[int] = []
     while True:
         params = {"pid": project_id, "wid": worker_id, "now": now_db, **{f"s{i}": s for i, s in enumerate(skip)}}
-        template = candidates_sql(orders_key, len(skip))
+        if person is not None:
+            params["person"] = person
+        template = candidates_sql(orders_key, len(skip), person is not None)
         tx.cursor.execute(tx.dialect.sql(template), params)
         rows = tx.cursor.fetchall()
         for task_id, required, payload_json, task_external_id in rows:
             token = new_submit_token()
             assignment_id = new_assignment_id(now)
-            tx.run("insert_assignment_if_room" if recount else "insert_assignment",
-                   {"aid": assignment_id, "pid": project_id, "tid": task_id, "wid": worker_id, "sid": session_id,
-                    "token_hash": hash_token(token), "now": now_db, "expires": when(expires_at), "required": required})
+            values = {"aid": assignment_id, "pid": project_id, "tid": task_id, "wid": worker_id, "sid": session_id,
+                      "token_hash": hash_token(token), "now": now_db, "expires": when(expires_at), "required": required}
+            if insert == "insert_assignment_if_room_person":
+                values["person"] = person
+            tx.run(insert, values)
             if tx.cursor.rowcount == 0:
-                if recount and used_slots(tx, task_id, now) >= required:
-                    skip.append(task_id)  # its last slot went to a transaction that committed meanwhile
+                if recount and (used_slots(tx, task_id, now) >= required or (
+                        person is not None and tx.first("person_had_task", {"tid": task_id, "person": person}))):
+                    skip.append(task_id)  # its last slot, or the person's vote, went to a transaction meanwhile
                     continue
                 # The same worker leased this task from another process at the same moment (PostgreSQL
                 # waited for that transaction): start over, which finds and resumes that lease.
@@ -231,7 +251,7 @@ def lease_many(tx: WorkerTx, requests: list[LeaseRequest]) -> list[Lease | objec
     sessions: dict[int, int] = {}  # request index -> its session
     seen_workers: set[tuple[int, int]] = set()
     for i, (request, row) in enumerate(zip(requests, rows)):
-        ctx = LeaseContext.of(row, tx.dialect, holds_lease=row[10] is not None)
+        ctx = LeaseContext.of(row, tx.dialect, holds_lease=row[LEASE_CONTEXT_WIDTH] is not None)
         if request.rng is not None or not _common(request.project_id, ctx):
             continue
         if (request.project_id, ctx.worker_id) in seen_workers:

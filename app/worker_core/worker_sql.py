@@ -67,7 +67,8 @@ _ANSWER_CONTEXT = (
 
 # What a lease needs to know of its project and of the session presented (`LEASE_CONTEXT` columns).
 LEASE_CONTEXT_COLUMNS = ("p.kind, p.lease_seconds, p.status, p.config, s.worker_id, w.blocked, s.id, s.project_id, "
-                  "s.address_lease_cap, s.client_ip")
+                  "s.address_lease_cap, s.client_ip, w.person_id")
+LEASE_CONTEXT_WIDTH = LEASE_CONTEXT_COLUMNS.count(",") + 1  # where the columns after them start in a row
 _SESSION_OF = "LEFT JOIN worker_sessions s ON s.token_hash = {th} LEFT JOIN workers w ON w.id = s.worker_id"
 
 SQL = {
@@ -84,6 +85,11 @@ SQL = {
     "worker_tasks": (
         "SELECT count(*) FROM assignments WHERE worker_id = :wid AND project_id = :pid AND (status IN "
         f"('{A.SUBMITTED}', '{A.APPROVED}') OR (status = '{A.LEASED}' AND expires_at > :now))"),
+    # A linked identity (app/services/persons.py): the person's tasks in the project, through every identity.
+    "person_tasks": (
+        "SELECT count(*) FROM assignments a JOIN workers w ON w.id = a.worker_id WHERE w.person_id = :person "
+        f"AND a.project_id = :pid AND (a.status IN ('{A.SUBMITTED}', '{A.APPROVED}') OR (a.status = '{A.LEASED}' "
+        "AND a.expires_at > :now))"),
     "address_leases": (
         "SELECT count(*) FROM worker_sessions s JOIN assignments a ON a.worker_id = s.worker_id "
         "AND a.project_id = s.project_id AND a.session_id = s.id WHERE s.project_id = :pid AND s.client_ip = :ip "
@@ -119,6 +125,17 @@ SQL = {
         "INSERT INTO assignments (id, project_id, task_id, worker_id, session_id, status, submit_token_hash, "
         f"leased_at, expires_at) SELECT :aid, :pid, :tid, :wid, :sid, '{A.LEASED}', :token_hash, :now, :expires "
         f"WHERE {used_slots_sql(':tid', ':now')} < :required ON CONFLICT (task_id, worker_id) DO NOTHING"),
+    # PostgreSQL, a linked identity: `insert_assignment_if_room`, and none of the person's identities had the
+    # task (read after the lock, as the slots are: two identities of one person leasing at once).
+    "insert_assignment_if_room_person": (
+        "INSERT INTO assignments (id, project_id, task_id, worker_id, session_id, status, submit_token_hash, "
+        f"leased_at, expires_at) SELECT :aid, :pid, :tid, :wid, :sid, '{A.LEASED}', :token_hash, :now, :expires "
+        f"WHERE {used_slots_sql(':tid', ':now')} < :required AND NOT EXISTS (SELECT 1 FROM assignments m "
+        "JOIN workers mw ON mw.id = m.worker_id WHERE m.task_id = :tid AND mw.person_id = :person) "
+        "ON CONFLICT (task_id, worker_id) DO NOTHING"),
+    "person_had_task": (
+        "SELECT 1 FROM assignments m JOIN workers mw ON mw.id = m.worker_id WHERE m.task_id = :tid "
+        "AND mw.person_id = :person LIMIT 1"),
     # PostgreSQL: SKIP LOCKED, and the caller retries after its batch commits: a batch never waits for a
     # row lock while it holds others, so two processes' batches cannot deadlock on each other's tasks.
     "answer_context": f"{_ANSWER_CONTEXT} WHERE a.id = :aid{{lock:OF a, t SKIP LOCKED}}",
@@ -202,13 +219,19 @@ PLANNED_EACH_TIME = frozenset({"many_answer_contexts", "record_answers", "many_p
                                 "many_candidates", "lock_tasks", "insert_assignments_if_room"})
 
 
+# The tasks a worker had are left out: of a linked identity, those of every identity of its person.
+_HAD_BY_WORKER = "m.worker_id = :wid"
+_HAD_BY_PERSON = "m.worker_id IN (SELECT pw.id FROM workers pw WHERE pw.person_id = :person)"
+
+
 @functools.lru_cache(maxsize=None)  # the text of a lease's query, built once per ordering and skip count
-def candidates_sql(orders_key: str, n_skip: int) -> str:
+def candidates_sql(orders_key: str, n_skip: int, by_person: bool = False) -> str:
     skip = (" AND t.id NOT IN (" + ", ".join(f":s{i}" for i in range(n_skip)) + ")") if n_skip else ""
+    had = _HAD_BY_PERSON if by_person else _HAD_BY_WORKER
     return (
         "SELECT t.id, t.required_answers, CAST(t.payload AS TEXT), t.external_id FROM tasks t "
         f"WHERE t.project_id = :pid AND t.status = '{T.OPEN}' "
-        "AND NOT EXISTS (SELECT 1 FROM assignments m WHERE m.task_id = t.id AND m.worker_id = :wid) "
+        f"AND NOT EXISTS (SELECT 1 FROM assignments m WHERE m.task_id = t.id AND {had}) "
         f"AND t.answers_count + {ACTIVE_LEASES} < t.required_answers"
         f"{skip} ORDER BY {lease_order.order_by(orders_key)} LIMIT {CANDIDATES_PER_ROUND}{{skip_locked}}")
 

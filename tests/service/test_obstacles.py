@@ -30,6 +30,7 @@ LEASE = LeaseContext(kind="pairwise_depth", lease_seconds=600, status="active", 
     ({"address_cap": 2}, LeaseObstacle.CAPPED),
     ({"config": {"gold_rate": 0.1}}, LeaseObstacle.MIXES_GOLD),
     ({"config": {"lease_order": "risk_first"}}, LeaseObstacle.OWN_ORDER),
+    ({"person_id": 4}, LeaseObstacle.LINKED),
 ])
 def test_each_lease_rule_alone(change, obstacle):
     assert lease_obstacles(1, LEASE) == frozenset()
