@@ -1,7 +1,8 @@
 """Sybil and collusion signals of a project, for an admin to look at (nothing here blocks anyone): worker
 ids whose sessions share an address or a user agent, and pairs of workers who agree far more often than
 the project's workers do, at a speed no careful person keeps up. Blocking them (`POST /workers/{id}/block`)
-takes their answers out of consolidation."""
+takes their answers out of consolidation; a run's `exclude_suspicious` leaves them out of that run only
+(app/services/consolidate/exclusion.py)."""
 from __future__ import annotations
 
 import json
