@@ -150,6 +150,24 @@ def test_max_tasks_per_worker_caps_the_person(service):
     assert loner.lease().status_code == 204  # the cap itself is unchanged for an identity alone
 
 
+def test_a_failed_gold_check_blocks_the_whole_person(service):
+    from support import depth_payload
+
+    pid = service.admin.post("/api/v1/projects", json={
+        "name": "g", "kind": "pairwise_depth", "redundancy": 2, "identity": "open",
+        "config": {"gold_rate": 1.0, "gold_min_accuracy": 0.7, "gold_min_answers": 3}}).json()["id"]
+    service.admin.post(f"/api/v1/projects/{pid}/tasks", json={"tasks": [
+        {"payload": depth_payload(i), "gold": {"closer": 1}} for i in range(4)]})
+    liar = Identity(service, pid, {"worker_id": "liar"}, "198.51.100.70")
+    alias = Identity(service, pid, {"worker_id": "liar-alias"}, "198.51.100.71")
+    assert _link(service, liar.id, alias.id).status_code == 200
+    for _ in range(3):
+        lease = liar.lease()
+        assert lease.status_code == 201 and liar.answer(lease.json(), closer=0).status_code == 200
+    assert liar.lease().status_code == 403
+    assert alias.lease().status_code == 403  # the alias never answered a gold task
+
+
 def test_predictors_are_not_people(service):
     from app.clock import utcnow
 
