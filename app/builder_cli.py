@@ -38,7 +38,9 @@ def add_commands(subparsers) -> None:
     p.add_argument("--exports-root")
     p.set_defaults(func=cmd_export)
 
-    p = subparsers.add_parser("consolidate", help="run a consolidation of a project and print its summary")
+    p = subparsers.add_parser("consolidate", help="run a consolidation of a project and print its summary",
+                              epilog=example("crowdset consolidate --project 3 --method ds --exclude-suspicious",
+                                             "crowdset consolidate --project 3 --exclude-workers 17,18"))
     p.add_argument("--project", type=int, required=True)
     p.add_argument("--method", help="default: the kind's own merge")
     p.add_argument("--params", default="{}", help="the method's parameters, a JSON object")
