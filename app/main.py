@@ -86,7 +86,8 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
     app.state.clock = clock or Clock()
     app.state.rate_limiter = RateLimiter(settings.rate_limit_per_minute,
                                          address_per_minute=settings.address_rate_limit_per_minute,
-                                         sessions_per_minute=settings.address_sessions_per_minute)
+                                         sessions_per_minute=settings.address_sessions_per_minute,
+                                         storage=settings.rate_limit_storage)
     app.state.signing_key = signing_key(settings, engine)
     # The worker routes' database work: many leases and answers per transaction, with the services'
     # after-answer work registered (here and in the database process).

@@ -11,6 +11,8 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 ENV_PREFIX = "CROWDSET_"
+# `limits`' storages with a moving window that the `redis` package serves (app/ratelimit.py).
+RATE_LIMIT_SCHEMES = ("memory", "redis", "rediss", "redis+unix", "redis+sentinel", "redis+cluster")
 
 
 def default_database_url() -> str:
@@ -49,6 +51,11 @@ class Settings(BaseSettings):
     max_active_leases_per_address: int = Field(50, ge=0, description=(
         "Leases active at once per client address and project (a worker holds one per project: a reload "
         "resumes it); 0: off."))
+    rate_limit_storage: str = Field("memory://", description=(
+        "Where the rate limits above count: `memory://`, in each process (N processes or replicas give a "
+        "client N budgets), or a Redis URL (`redis://host:6379/0`, `rediss://…`, `redis+sentinel://…`), one "
+        "budget shared by all of them. While Redis fails, each process counts on its own "
+        "(docs/operations.md)."))
     trusted_proxies: list[str] = Field(default_factory=list, description=(
         "Peers whose `X-Forwarded-For` is believed (addresses or CIDR networks, JSON list); empty: every "
         "request's address is the peer's own."))
@@ -104,6 +111,15 @@ class Settings(BaseSettings):
         "`X-Forwarded-Proto: https` says (`trusted_proxies`); `true`/`false` forces it."))
     check_schema: bool = Field(True, description=(
         "Refuse to start on a database whose schema is not at this version's head (`crowdset migrate`)."))
+
+    @field_validator("rate_limit_storage")
+    @classmethod
+    def _known_storage(cls, value: str) -> str:
+        """Refused at start with the choices, not at the first request."""
+        scheme = value.split("://", 1)[0] if "://" in value else ""
+        if scheme not in RATE_LIMIT_SCHEMES:
+            raise ValueError(f"{value!r} is not memory:// or a Redis URL ({', '.join(RATE_LIMIT_SCHEMES)}://…)")
+        return value
 
     @field_validator("min_seconds_on_task", mode="before")
     @classmethod

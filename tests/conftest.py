@@ -61,6 +61,20 @@ def postgres_base_url() -> str:
     return url
 
 
+def redis_test_url() -> str:
+    url = os.environ.get("CROWDSET_TEST_REDIS_URL")
+    if not url:
+        pytest.fail("CROWDSET_TEST_REDIS_URL is not set: run the suite with `make test`, which starts a "
+                    "throw-away Redis (scripts/with-redis.sh)")
+    return url
+
+
+@pytest.fixture(scope="session")
+def redis_url() -> str:
+    """The throw-away Redis server of scripts/with-redis.sh."""
+    return redis_test_url()
+
+
 def _pg_admin_engine(base: str) -> sa.Engine:
     return sa.create_engine(sa.engine.make_url(base).set(database="postgres"), isolation_level="AUTOCOMMIT",
                             poolclass=sa.pool.NullPool)

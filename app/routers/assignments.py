@@ -70,7 +70,7 @@ async def _lease(state, project_id: int, raw: bytes, scope) -> tuple[int, bytes,
         # First contact of an API client: the claim opens a session (409 if that worker has one already).
         opened = await open_session(state, project_id, {"worker_id": body.worker_id}, scope, client_ip)
         hashes = (opened.token_hash,)
-    state.rate_limiter.check(client_ip, hashes[0])
+    await state.rate_limiter.check_async(client_ip, hashes[0])
     leased = await state.dispatcher.submit(core.LeaseRequest(project_id, hashes[0], state.clock()))
     headers = [(b"x-worker-token", opened.worker_token.encode())] if opened else []
     if leased is None:
@@ -82,7 +82,7 @@ async def open_session(state, project_id: int, fields: dict, scope, client_ip: s
     """First contact through the group commit: the claim checked, a worker session opened."""
     now = state.clock()
     claim = identity.claim_from(fields, state.signing_key, project_id, now, client_ip, identity.user_agent(scope))
-    state.rate_limiter.check_session(client_ip)
+    await state.rate_limiter.check_session_async(client_ip)
     return await state.dispatcher.submit(core.SessionRequest(project_id, claim, now,
                                                         state.settings.max_active_leases_per_address))
 
@@ -105,7 +105,7 @@ async def _answer(state, assignment_id: str, raw: bytes, scope) -> tuple[int, by
     hashes = identity.credentials(scope, None)
     if not hashes:
         raise Unauthorized(sessions.CREDENTIAL_REQUIRED)
-    state.rate_limiter.check(client_ip, assignment_id)
+    await state.rate_limiter.check_async(client_ip, assignment_id)
     outcome = await state.dispatcher.submit(core.AnswerRequest(
         assignment_id, body.submit_token, body.answer, body.client_submission_id, body.active_ms, state.clock(),
         state.settings.min_seconds_on_task, hashes, lease_next=body.lease_next))
