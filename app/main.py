@@ -49,7 +49,8 @@ def signing_key(settings: Settings, engine: Engine) -> str:
 
 
 def create_app(settings: Settings | None = None, *, clock: Callable | None = None,
-               engine: Engine | None = None) -> FastAPI:
+               engine: Engine | None = None, tracer_provider=None) -> FastAPI:
+    """`tracer_provider`: where spans go when `telemetry` is on (default: the process's OTLP exporter)."""
     settings = settings or Settings()
     engine = engine or make_engine(settings.database_url)
     if settings.check_schema:
@@ -74,10 +75,15 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
         engine.dispose()
 
     # FastAPI's native OpenTelemetry looks up the global providers on every request; off unless asked for.
-    telemetry = None if settings.telemetry else {"tracing": False, "metrics": False, "logs": False}
+    telemetry: dict = {"tracing": False, "metrics": False, "logs": False}
+    if settings.telemetry:
+        from app import telemetry as tracing
+
+        telemetry = tracing.enable(engine, tracer_provider)
     if settings.configure_logging:
         configure_logging(settings.log_format)
-    app = FastAPI(title="crowdset", version="1", description=API_DESCRIPTION, lifespan=lifespan, telemetry=telemetry)
+    app = FastAPI(title="crowdset", version="1", description=API_DESCRIPTION, lifespan=lifespan,
+                  telemetry=telemetry)  # type: ignore[arg-type]
     app.state.settings = settings
     app.state.engine = engine
     app.state.sessionmaker = make_sessionmaker(engine)

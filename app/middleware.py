@@ -8,6 +8,7 @@ import re
 from typing import Any, Awaitable, Callable, Sequence
 from urllib.parse import parse_qsl
 
+from opentelemetry import trace  # FastAPI's dependency, loaded with it
 from pydantic_core import to_json
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -253,6 +254,13 @@ FastRoute = tuple[re.Pattern[str], Callable[[re.Match[str]], Any],
                   Callable[[Any, Any, bytes, Scope], Awaitable[tuple[int, bytes, list]]]]
 
 
+def _name_span(template: str) -> None:
+    span = trace.get_current_span()
+    if span.is_recording():
+        span.set_attribute("http.route", template)
+        span.update_name(f"POST {template}")
+
+
 class WorkerFastPath:
     """Serves the worker routes' lease and answer (nearly all of the traffic) without FastAPI's routing and
     dependency solving, which cost more per request than the work. `routes` (app/routers/assignments.py,
@@ -271,6 +279,8 @@ class WorkerFastPath:
                 match = pattern.fullmatch(scope["path"])
                 if match is not None:
                     scope["crowdset.route"] = template
+                    if "fastapi.telemetry" in scope:  # tracing on (app/telemetry.py): the span's route, as
+                        _name_span(template)          # FastAPI's routing would have named it
                     await self._serve(scope, receive, send, handler, path_value(match))
                     return
         await self.app(scope, receive, send)

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import logging
 import random
-import subprocess
-import sys
+import re
 import types
 import uuid
 from contextlib import contextmanager
@@ -138,8 +137,9 @@ def test_unknown_storages_are_refused_with_the_choices():
 
 
 def test_the_default_path_never_imports_limits():
-    """Only a Redis URL loads `limits` and `redis`."""
-    code = ("import sys; from app.ratelimit import RateLimiter; RateLimiter(5).check('1.2.3.4', 'w'); "
-            "print(sorted(m for m in ('limits', 'redis') if m in sys.modules))")
-    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
+    """Only a Redis URL loads `limits` and `redis`: no module imports them at its top (app/ratelimit.py
+    does inside its shared-storage functions)."""
+    loaders = [path.relative_to(REPO).as_posix() for package in ("app", "consolidation", "exports", "annotation_tasks")
+               for path in (REPO / package).rglob("*.py")
+               if re.search(r"^(from|import) (limits|redis)\b", path.read_text(), re.M)]
+    assert loaders == []
