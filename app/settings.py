@@ -68,8 +68,9 @@ class Settings(BaseSettings):
     invite_seconds: int = Field(30 * 24 * 3600, ge=60, description=(
         "Lifetime of an invitation link when the admin does not give one, in seconds."))
     telemetry: bool = Field(False, description=(
-        "FastAPI's native OpenTelemetry (traces, metrics and logs to the globally configured providers). It "
-        "costs a look-up of the providers on every request, so it is off unless an exporter is set up."))
+        "OpenTelemetry tracing: a span per request (named by its route template) and per SQL statement, "
+        "sent over OTLP/HTTP to `OTEL_EXPORTER_OTLP_ENDPOINT` (default `http://localhost:4318`); "
+        "`OTEL_TRACES_EXPORTER=console` prints them. Off: nothing of the SDK is loaded (docs/operations.md)."))
     log_format: Literal["text", "json"] = Field("text", description=(
         "`json`: every log record one JSON object a line (time, level, logger, message, request_id, fields); "
         "`text`: readable lines. Used by `crowdset serve` and `crowdset worker`."))

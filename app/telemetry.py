@@ -1,6 +1,6 @@
 """OpenTelemetry tracing, on with `telemetry=true` (docs/operations.md).
 
-Imported only then: the SDK, the OTLP exporter and the SQLAlchemy instrumentation cost ~0.2 s of imports
+Imported only then: the SDK, the OTLP exporter and the SQLAlchemy instrumentation cost ~130 ms of CPU in imports
 that the default path never pays. A span per request comes from FastAPI's own OpenTelemetry support
 (named `METHOD /route/{template}`; the worker fast path names its spans the same way,
 app/middleware.py); a span per SQL statement from opentelemetry-instrumentation-sqlalchemy, on the
