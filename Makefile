@@ -23,12 +23,13 @@ test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 	./scripts/ensure-chromium.sh
-	./scripts/with-postgres.sh $(BIN)/python -m pytest -q tests
+	./scripts/ensure-packages.sh nginx:nginx
+	./scripts/with-redis.sh ./scripts/with-postgres.sh $(BIN)/python -m pytest -q tests
 
 # The quick loop while changing code (~245 s of CPU: about 2 minutes on 2 idle cores): no browser, no slow
 # tests, few property examples (tests/conftest.py's `fast` profile), two pytest-xdist workers.
 test-fast: $(STAMP)
-	HYPOTHESIS_PROFILE=fast ./scripts/with-postgres.sh $(BIN)/python -m pytest -q -n 2 -m "not browser and not slow" tests
+	HYPOTHESIS_PROFILE=fast ./scripts/with-redis.sh ./scripts/with-postgres.sh $(BIN)/python -m pytest -q -n 2 -m "not browser and not slow" tests
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -27,7 +27,9 @@ def test_a_request_makes_a_span_named_by_its_route_template(sqlite_url, tmp_path
         pid = client.post("/api/v1/projects", json={"name": "traced", "kind": "pairwise_depth"}).json()["id"]
         client.post(f"/api/v1/projects/{pid}/tasks", json={"tasks": [{"payload": depth_payload(0)}]})
         exporter.clear()
-        assert client.get(f"/api/v1/projects/{pid}").status_code == 200
+        caller = "4bf92f3577b34da6a3ce929d0e0e4736"
+        assert client.get(f"/api/v1/projects/{pid}",
+                          headers={"traceparent": f"00-{caller}-00f067aa0ba902b7-01"}).status_code == 200
         assert client.post(f"/api/v1/projects/{pid}/assignments", json={"worker_id": "w1"}).status_code == 201
     app.state.engine.dispose()
 
@@ -37,6 +39,7 @@ def test_a_request_makes_a_span_named_by_its_route_template(sqlite_url, tmp_path
     assert read.attributes["http.route"] == "/api/v1/projects/{project_id}"
     assert read.attributes["url.path"] == f"/api/v1/projects/{pid}"  # the id only in the path, never the name
     assert read.attributes["http.response.status_code"] == 200
+    assert f"{read.context.trace_id:032x}" == caller  # the caller's trace, continued
     lease = requests["POST /api/v1/projects/{id}/assignments"]  # the fast path, the route of /metrics
     assert lease.attributes["http.route"] == "/api/v1/projects/{id}/assignments"
     assert lease.attributes["http.response.status_code"] == 201
