@@ -75,8 +75,26 @@ def run(name: str, limiter, requests: int, workers: int) -> None:
         w = i % workers
         limiter.check(addresses[w], sessions[w] if i % 2 else assignments[i])
     wall, cpu, thread = (time.perf_counter() - wall, time.process_time() - cpu, time.thread_time() - thread)
-    print(f"{name:14s} {thread / requests * 1e6:7.2f} µs CPU a check on the caller, "
+    print(f"{name:15s} {thread / requests * 1e6:7.2f} µs CPU a check on the caller, "
           f"{cpu / requests * 1e6:7.2f} µs with its threads, {wall / requests * 1e6:7.2f} µs wall")
+
+
+def run_async(name: str, limiter: RateLimiter, requests: int, workers: int) -> None:
+    """The routes' call, `await check_async(...)`, in one coroutine on an event loop."""
+    import asyncio
+
+    addresses = [f"198.51.{i // 250}.{i % 250}" for i in range(workers)]
+    sessions = [uuid.uuid4().hex * 2 for _ in range(workers)]
+    assignments = [str(uuid.uuid4()) for _ in range(requests)]
+
+    async def loop() -> None:
+        for i in range(requests):
+            w = i % workers
+            await limiter.check_async(addresses[w], sessions[w] if i % 2 else assignments[i])
+
+    thread = time.thread_time()
+    asyncio.run(loop())
+    print(f"{name:15s} {(time.thread_time() - thread) / requests * 1e6:7.2f} µs CPU a check on the caller")
 
 
 def main() -> None:
@@ -91,6 +109,7 @@ def main() -> None:
     assert args.requests / args.workers <= min(per, address), "more requests a worker than its budget"
     print(f"{args.requests:,} checks, {args.workers} workers, budgets {per}/{address} a minute")
     run("memory", RateLimiter(per, address_per_minute=address), args.requests, args.workers)
+    run_async("memory, awaited", RateLimiter(per, address_per_minute=address), args.requests, args.workers)
     run("plain", PlainLimiter(per, address), args.requests, args.workers)
     run("limits-memory", LimitsMemory(per, address), args.requests, args.workers)
     if args.redis_url:
