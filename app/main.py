@@ -105,7 +105,8 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
     if settings.job_worker:
         from app.jobs import JobRunner
 
-        app.state.job_runner = JobRunner(app.state.sessionmaker, settings, clock=app.state.clock)
+        app.state.job_runner = JobRunner(app.state.sessionmaker, settings, clock=app.state.clock,
+                                         tracer_provider=telemetry.get("tracer_provider"))
     from app.console_auth import read_console_token
 
     # The console's session cookie also authorises the JSON API (writes need its CSRF header).

@@ -11,6 +11,7 @@ the reason. Transient errors (database unavailable, disk full) are retried with 
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -180,7 +181,7 @@ class JobRunner:
     """Claims and runs jobs; many runners (threads, processes, machines) may share one database."""
 
     def __init__(self, sessionmaker_: sessionmaker, settings, clock: Callable[[], datetime] | None = None,
-                 owner: str | None = None):
+                 owner: str | None = None, tracer_provider=None):
         import app.jobs.handlers  # noqa: F401 - registers the kinds of job
 
         self.sessionmaker = sessionmaker_
@@ -195,6 +196,11 @@ class JobRunner:
         self._thread: threading.Thread | None = None
         self._last_sweep = 0.0
         self.ran: list[int] = []  # ids of the jobs this runner finished (done or failed), in order
+        self._tracer = None  # `telemetry`: a span per job run (app/telemetry.py)
+        if getattr(settings, "telemetry", False):
+            from app import telemetry
+
+            self._tracer = telemetry.job_tracer(sessionmaker_.kw["bind"], tracer_provider)
 
     # claims ------------------------------------------------------------------------------------------
     def claim(self, job_id: int | None = None) -> Job | None:
@@ -279,11 +285,15 @@ class JobRunner:
         started = time.perf_counter()
         log.info("job %s (%s) started, attempt %s", job.id, job.kind, job.attempts,
                  extra={"job_id": job.id, "job_kind": job.kind})
+        span = contextlib.nullcontext() if self._tracer is None else self._tracer.start_as_current_span(
+            f"job {job.kind}", attributes={"crowdset.job.id": job.id, "crowdset.job.kind": job.kind,
+                                           "crowdset.job.attempt": job.attempts})
         try:
-            handler_ = HANDLERS.get(job.kind)
-            if handler_ is None:
-                raise LookupError(f"no handler for jobs of kind {job.kind!r}")
-            handler_.run(Context(self, job.id), dict(job.payload))
+            with span:
+                handler_ = HANDLERS.get(job.kind)
+                if handler_ is None:
+                    raise LookupError(f"no handler for jobs of kind {job.kind!r}")
+                handler_.run(Context(self, job.id), dict(job.payload))
         except Exception as exc:  # noqa: BLE001 - every failure is recorded on the job
             outcome = exc
         except BaseException:  # SIGTERM or Ctrl-C: not the job's fault, give it back as it was
