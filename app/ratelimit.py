@@ -38,8 +38,8 @@ class MemoryWindows:
     """Moving windows in a dict: per key, the times of its last `limit` accepted requests.
 
     A request is accepted unless `limit` of them already lie within the window, that is unless the oldest
-    of the last `limit` does; a deque of at most `limit` times answers that in O(1) (`limits`' list-based
-    window and the plain filter of every time give the same answers: tests/reliability/test_ratelimit.py).
+    of the last `limit` does; a deque of at most `limit` times answers that in O(1) (the plain filter of
+    every time and `limits`' Redis script give the same answers: tests/reliability/test_ratelimit.py).
     """
 
     def __init__(self, clock: Callable[[], float] = time.monotonic):
@@ -88,6 +88,12 @@ def shared_storage(storage_url: str) -> WindowStorage:
     return storage  # type: ignore[return-value]
 
 
+def _storage_error() -> type[Exception]:
+    from limits.errors import StorageError
+
+    return StorageError
+
+
 class RateLimiter:
     """`per_minute` is a worker's (a session's, an assignment's) budget, `address_per_minute` an address's
     (default: the same), `sessions_per_minute` the new worker sessions an address may open; 0 turns one
@@ -101,6 +107,7 @@ class RateLimiter:
         self.shared = is_shared(storage)
         self._local = MemoryWindows(clock)
         self._shared: Any = shared_storage(storage) if self.shared else None
+        self._storage_error: type[Exception] = _storage_error() if self.shared else Exception
         self._shared_down_until = 0.0
         # A shared storage is a network round trip: the async routes wait for it off the event loop.
         self._executor = ThreadPoolExecutor(4, thread_name_prefix="crowdset-ratelimit") if self.shared else None
@@ -109,15 +116,13 @@ class RateLimiter:
         if limit <= 0:
             return True
         if self._shared is not None and time.monotonic() >= self._shared_down_until:
-            from limits.errors import StorageError
-
             try:
                 return self._shared.acquire_entry(key, limit, WINDOW_SECONDS)
-            except StorageError as exc:
+            except self._storage_error as exc:
                 # Abuse control must not take the service down with it: count in this process meanwhile.
                 self._shared_down_until = time.monotonic() + SHARED_RETRY_SECONDS
                 log.warning("rate-limit storage failed (%s); counting in this process for %.0f s",
-                            exc.storage_error, SHARED_RETRY_SECONDS)
+                            getattr(exc, "storage_error", exc), SHARED_RETRY_SECONDS)
         return self._local.acquire_entry(key, limit, WINDOW_SECONDS)
 
     def check(self, client_ip: str | None, worker_key: str) -> None:
