@@ -15,6 +15,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 import zipfile
@@ -186,9 +187,10 @@ def test_the_compose_stack_runs_a_campaign_through_nginx(tmp_path, empty_postgre
     assert "command" not in services["app1"] and "command" not in services["app2"]  # the image's CMD
     assert services["nginx"]["volumes"] == ["./deploy/nginx.conf:/etc/nginx/nginx.conf:ro"]
 
-    scratch = tmp_path / "stack"
-    scratch.mkdir()
-    scratch.chmod(0o755)  # nginx's workers run as another user when the test runs as root
+    # Outside pytest's private tmp directory: as root, nginx's workers run as another user, who must reach
+    # their temp files (request bodies past 16 KB are buffered there).
+    scratch = Path(tempfile.mkdtemp(prefix="crowdset-stack-"))
+    scratch.chmod(0o755)
     bin_dir = tmp_path / "bin"
     crowdset_command(bin_dir)
     data = tmp_path / "data"
@@ -233,6 +235,7 @@ def test_the_compose_stack_runs_a_campaign_through_nginx(tmp_path, empty_postgre
         assert set(ran) >= set(map(str, stack.jobs)), stack.log("worker")[-3000:]
     finally:
         stack.stop_all()
+        shutil.rmtree(scratch, ignore_errors=True)
 
 
 def run_campaign(admin: httpx.Client, proxy: str, stack: Stack, ports: dict, redis_url: str) -> None:
@@ -242,6 +245,13 @@ def run_campaign(admin: httpx.Client, proxy: str, stack: Stack, ports: dict, red
     pid = r.json()["id"]
     r = admin.post(f"/api/v1/projects/{pid}/tasks",
                    json={"tasks": [{"external_id": f"t{i}", "payload": depth_payload(i)} for i in range(6)]})
+    assert r.status_code == 201, r.text
+
+    # A body past nginx's 16 KB in-memory buffer goes through its temp files to the app.
+    bulk = admin.post("/api/v1/projects", json={"name": "bulk", "kind": "pairwise_depth"}).json()["id"]
+    tasks = {"tasks": [{"external_id": f"b{i}", "payload": depth_payload(i)} for i in range(100)]}
+    assert len(json.dumps(tasks)) > 16 * 1024
+    r = admin.post(f"/api/v1/projects/{bulk}/tasks", json=tasks)
     assert r.status_code == 201, r.text
 
     # Three workers, each its own client, in turn through the proxy until nothing is left to any of them.
