@@ -145,6 +145,16 @@ class TaskKind:
     plots: tuple[str, ...] = ()
     #: An example correction (the fields of a record an author may replace), shown on the task page.
     override_hint: str = '{"label": 1}'
+    #: The console's answer form, for an author's correction or a gold answer (annotation_tasks/forms.py):
+    #: `answer_form(payload, answer | None) -> [FormField, ...]`, prefilled from the answer. None: the task
+    #: page offers the JSON correction only.
+    answer_form: Callable[[dict, dict | None], list] | None = None
+    #: `result_as_answer(record, payload) -> answer | None`: a (corrected) record as a worker would have
+    #: answered, to prefill the correction form.
+    result_as_answer: Callable[[dict, dict], dict | None] | None = None
+    #: `correction_fields(answer, payload, record) -> dict`: the record fields an author's (checked) answer
+    #: replaces, stored as the result's `override`.
+    correction_fields: Callable[[dict, dict, dict], dict] | None = None
 
     def parse_payload(self, data: Any) -> BaseModel:
         return self.payload_model.model_validate(data)

@@ -24,6 +24,7 @@ from annotation_tasks.base import (
     TaskKind,
     first_duplicate,
 )
+from annotation_tasks.forms import FormField
 from annotation_tasks.review import BLUE, GREEN, draw_region, vote_shares_confidence
 
 INSTRUCTIONS = (
@@ -170,6 +171,46 @@ def review_scene(scene: dict, payload: dict, answers: list[dict], record: dict) 
         scene["legend"].append({"colour": GREEN, "text": f"object: {obj.get('category', obj.get('ann_id'))}"})
 
 
+def answer_form(payload: dict, answer: dict | None) -> list[FormField]:
+    """Checkboxes of the actions asked for the setting, and one select per adverb it needs."""
+    answer = answer or {}
+    with_object = payload.get("object") is not None
+    allowed = vvn.allowed_action_ids(with_object)
+    actions = tuple((str(a.id), f"{a.name} ({category})") for category, group in vvn.action_groups()
+                    for a in group if a.id in allowed)
+    chosen = {int(a) for a in answer.get("adverbs", [])}
+    fields = [FormField("visual_actions", "Actions", "checkboxes", actions,
+                        [str(a) for a in action_vote(answer)])]
+    for category in _required_adverbs(with_object):
+        adverbs = [a for a in vvn.adverbs() if a.category == category]
+        value = next((str(a.id) for a in adverbs if a.id in chosen), None)
+        fields.append(FormField("adverbs", f"{category.capitalize()} adverb", "select",
+                                tuple((str(a.id), a.name) for a in adverbs), value, as_list=True))
+    return fields
+
+
+def result_as_answer(record: dict, payload: dict) -> dict | None:
+    """The majority's actions, and the most voted adverb of each category the setting needs."""
+    if "action_votes" not in record:
+        return None
+    n = record.get("n_votes") or 0
+    actions = sorted(int(a) for a, c in (record.get("action_votes") or {}).items() if n and c * 2 > n)
+    by_id = vvn.adverbs_by_id()
+    best: dict[str, tuple[int, int]] = {}
+    for a, c in (record.get("adverb_votes") or {}).items():
+        entry = by_id.get(int(a))
+        if entry is not None and c > best.get(entry.category, (-1, 0))[1]:
+            best[entry.category] = (entry.id, c)
+    return {"visual_actions": actions, "adverbs": sorted(a for a, _ in best.values())}
+
+
+def correction_fields(answer: dict, payload: dict, record: dict) -> dict:
+    """The author's actions and adverbs as unanimous votes of the task's voters (so a majority keeps each)."""
+    n = max(int(record.get("n_votes") or 0), 1)
+    return {"action_votes": {str(a): n for a in sorted(action_vote(answer))},
+            "adverb_votes": {str(a): n for a in sorted(answer.get("adverbs", []))}, "n_votes": n}
+
+
 def agreement_units(tasks: list, votes: list, payloads: dict) -> tuple[list, list, str]:
     """Units: (task, action chosen by anyone); values: chosen or not."""
     offered: dict[Any, set] = {}
@@ -206,4 +247,7 @@ KIND = TaskKind(
     agreement_note="units: (task, action chosen by anyone); values: chosen or not",
     plots=("kofn", "actions"),
     override_hint='{"action_votes": {"18": 3}}',
+    answer_form=answer_form,
+    result_as_answer=result_as_answer,
+    correction_fields=correction_fields,
 )

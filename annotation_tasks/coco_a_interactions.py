@@ -17,6 +17,7 @@ from annotation_tasks.base import (
     first_duplicate,
     image_payload,
 )
+from annotation_tasks.forms import FormField
 from annotation_tasks.review import BLUE, GREEN, WHITE, YELLOW, draw_region, vote_shares_confidence
 
 INSTRUCTIONS = (
@@ -160,6 +161,26 @@ def review_scene(scene: dict, payload: dict, answers: list[dict], record: dict) 
     scene["legend"].append({"colour": WHITE, "text": "candidate not kept"})
 
 
+def answer_form(payload: dict, answer: dict | None) -> list[FormField]:
+    answer = answer or {}
+    options = tuple((str(c["ann_id"]), f"{c.get('category', 'object')} #{c['ann_id']}")
+                    for c in payload.get("candidates", []))
+    return [FormField("occluded", "The person is mostly occluded or invisible", "checkbox",
+                      value=bool(answer.get("occluded"))),
+            FormField("interactions", "Interacts with", "checkboxes", options,
+                      [str(i) for i in interaction_vote(answer)])]
+
+
+def result_as_answer(record: dict, payload: dict) -> dict | None:
+    if "object_ids" not in record:
+        return None
+    return {"occluded": bool(record.get("occluded")), "interactions": [int(i) for i in record["object_ids"]]}
+
+
+def correction_fields(answer: dict, payload: dict, record: dict) -> dict:
+    return {"object_ids": sorted(int(i) for i in interaction_vote(answer)), "occluded": bool(answer.get("occluded"))}
+
+
 def agreement_units(tasks: list, votes: list, payloads: dict) -> tuple[list, list, str]:
     """Each candidate of a task is a yes/no question every worker of that task answered."""
     units: list = []
@@ -194,4 +215,7 @@ KIND = TaskKind(
     agreement_reads_payloads=True,
     plots=("kofn",),
     override_hint='{"object_ids": [12, 34], "occluded": false}',
+    answer_form=answer_form,
+    result_as_answer=result_as_answer,
+    correction_fields=correction_fields,
 )

@@ -14,6 +14,7 @@ from typing import Any
 from pydantic import Field, field_validator, model_validator
 
 from annotation_tasks.base import AnswerInvalid, Image, PayloadModel, StrictModel, TaskKind
+from annotation_tasks.forms import VISIBILITY_OPTIONS, FormField, number_text
 from annotation_tasks.review import BLUE, GREEN, WHITE, draw_region, json_summary
 
 COCO_KEYPOINT_NAMES: tuple[str, ...] = (
@@ -177,6 +178,33 @@ def review_scene(scene: dict, payload: dict, answers: list[dict], record: dict) 
         scene["legend"].append({"colour": GREEN, "text": "consolidated part"})
 
 
+def _part_names(payload: dict) -> list[str]:
+    return list(payload.get("keypoint_names") or COCO_KEYPOINT_NAMES)
+
+
+def answer_form(payload: dict, answer: dict | None) -> list[FormField]:
+    """A table: each part's x and y (image pixels) and whether it is visible, occluded or not in the image."""
+    names = _part_names(payload)
+    points = (answer or {}).get("keypoints") or []
+    rows = [[number_text(p[0]), number_text(p[1]), str(int(p[2]))] if int(p[2]) else ["", "", "0"]
+            for p in points[:len(names)]]
+    rows += [["", "", "0"]] * (len(names) - len(rows))
+    image = payload.get("image") or {}
+    return [FormField("keypoints", f"Parts (x from 0 to {image.get('width')}, y from 0 to {image.get('height')})",
+                      "keypoints", VISIBILITY_OPTIONS, rows, cast="float", minimum=0,
+                      rows=tuple(n.replace("_", " ") for n in names))]
+
+
+def result_as_answer(record: dict, payload: dict) -> dict | None:
+    points = record.get("keypoints")
+    return {"keypoints": [[float(x), float(y), int(v)] for x, y, v in points]} if points else None
+
+
+def correction_fields(answer: dict, payload: dict, record: dict) -> dict:
+    """The author's points (the export then drops the crowd's per-part risk, which says nothing of them)."""
+    return {"keypoints": [[float(x), float(y), int(v)] for x, y, v in answer["keypoints"]]}
+
+
 KIND = TaskKind(
     name="keypoints",
     title="Click the body parts of this person",
@@ -193,6 +221,9 @@ KIND = TaskKind(
     result_confidence=result_confidence,
     review_scene=review_scene,
     override_hint='{"keypoints": [[120.0, 80.0, 2], [0, 0, 0]]}',
+    answer_form=answer_form,
+    result_as_answer=result_as_answer,
+    correction_fields=correction_fields,
 )
 
 

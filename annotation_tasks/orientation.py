@@ -20,6 +20,7 @@ from annotation_tasks.base import (
     image_payload,
     labelled_indexes,
 )
+from annotation_tasks.forms import FormField, number_text
 from annotation_tasks.review import BLUE, draw_region, json_summary
 
 INSTRUCTIONS = (
@@ -140,6 +141,22 @@ def review_scene(scene: dict, payload: dict, answers: list[dict], record: dict) 
     scene["dial"] = dial
 
 
+def answer_form(payload: dict, answer: dict | None) -> list[FormField]:
+    value = number_text(answer["angle_deg"]) if answer and "angle_deg" in answer else None
+    return [FormField("angle_deg", "Angle of the torso (degrees: 0 facing the camera, 90 the image's right, "
+                      "180 away, 270 the image's left)", "number", value=value, cast="float",
+                      minimum=0, maximum=359.99)]
+
+
+def result_as_answer(record: dict, payload: dict) -> dict | None:
+    return None if record.get("angle_avg") is None else {"angle_deg": float(record["angle_avg"]) % 360.0}
+
+
+def correction_fields(answer: dict, payload: dict, record: dict) -> dict:
+    """The mean angle; the workers' spread (`angle_dev`) stays what they gave."""
+    return {"angle_avg": angle_vote(answer)}
+
+
 KIND = TaskKind(
     name="orientation",
     title="Which way is this person facing?",
@@ -162,4 +179,7 @@ KIND = TaskKind(
     agreement_note="angles are circular: agreement is the spread of each task's angles (below)",
     plots=("spread",),
     override_hint='{"angle_avg": 90.0}',
+    answer_form=answer_form,
+    result_as_answer=result_as_answer,
+    correction_fields=correction_fields,
 )

@@ -7,6 +7,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from annotation_tasks.base import AnswerInvalid, Image, PayloadModel, StrictModel, TaskKind
+from annotation_tasks.forms import FormField
 from annotation_tasks.review import GREEN, PINK, json_summary
 
 INSTRUCTIONS = (
@@ -90,6 +91,22 @@ def review_scene(scene: dict, payload: dict, answers: list[dict], record: dict) 
                                 + (" — consolidated" if chosen else "")})
 
 
+def answer_form(payload: dict, answer: dict | None) -> list[FormField]:
+    options = tuple((str(i), f"{_part_name(payload, i)} closer") for i in (0, 1))
+    value = str(binary_label(answer)) if answer and "closer" in answer else None
+    return [FormField("closer", "Which part is closer to the camera", "select", options, value)]
+
+
+def result_as_answer(record: dict, payload: dict) -> dict | None:
+    return None if record.get("label") is None else {"closer": int(record["label"])}
+
+
+def correction_fields(answer: dict, payload: dict, record: dict) -> dict:
+    """The author is sure: the label, its probability (of the second part being closer) and no risk."""
+    label = binary_label(answer)
+    return {"label": label, "prob": float(label), "risk": 0.0}
+
+
 def agreement_units(tasks: list, votes: list, payloads: dict) -> tuple[list, list, str]:
     """Units: the tasks; values: the part chosen as closer."""
     return list(tasks), [int(v) for v in votes], "nominal"
@@ -115,6 +132,9 @@ KIND = TaskKind(
     agreement_note="units: tasks; values: the part chosen as closer",
     plots=("votes", "risk", "skills"),
     override_hint='{"label": 1}',
+    answer_form=answer_form,
+    result_as_answer=result_as_answer,
+    correction_fields=correction_fields,
 )
 
 

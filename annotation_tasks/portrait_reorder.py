@@ -15,6 +15,7 @@ from annotation_tasks.base import (
     first_duplicate,
     resolve_url,
 )
+from annotation_tasks.forms import FormField
 from annotation_tasks.review import json_summary, media_href
 
 INSTRUCTIONS = (
@@ -137,6 +138,23 @@ def agreement_units(tasks: list, votes: list, payloads: dict) -> tuple[list, lis
     return units, values, "interval"
 
 
+def answer_form(payload: dict, answer: dict | None) -> list[FormField]:
+    """One select a position, nearest first: the order as a list that needs no dragging."""
+    ids = [str(p["portrait_id"]) for p in payload.get("portraits", [])]
+    order = [str(p) for p in order_vote(answer or {})] or ids
+    return [FormField("order", "Portraits from nearest (1) to farthest", "order",
+                      tuple((i, i) for i in ids), order, cast="str")]
+
+
+def result_as_answer(record: dict, payload: dict) -> dict | None:
+    order = record.get("consensus_order")
+    return {"order": [str(p) for p in order]} if order else None
+
+
+def correction_fields(answer: dict, payload: dict, record: dict) -> dict:
+    return {"consensus_order": [str(p) for p in order_vote(answer)]}
+
+
 KIND = TaskKind(
     name="portrait_reorder",
     title="Sort these portraits from nearest to farthest",
@@ -157,4 +175,7 @@ KIND = TaskKind(
     agreement_units=agreement_units,
     agreement_note="units: (task, portrait); values: position in the order (interval)",
     override_hint='{"consensus_order": ["p1", "p2"]}',
+    answer_form=answer_form,
+    result_as_answer=result_as_answer,
+    correction_fields=correction_fields,
 )

@@ -115,6 +115,21 @@ def normalise_worker_id(value: str, name: str = "worker_id") -> str:
     return text
 
 
+def escaped_id_parts(value: str) -> list[tuple[str, bool]]:
+    """An id as runs of printable ASCII and visible escapes (`\\u{0430}` for a Cyrillic a), each with
+    whether it is an escape: the console shows escapes apart, so look-alike ids read differently."""
+    parts: list[tuple[str, bool]] = []
+    for c in value:
+        if 0x20 < ord(c) < 0x7F and c != "\\":  # a backslash too, so that no id spells an escape
+            if parts and not parts[-1][1]:
+                parts[-1] = (parts[-1][0] + c, False)
+            else:
+                parts.append((c, False))
+        else:
+            parts.append((f"\\u{{{ord(c):04x}}}", True))
+    return parts
+
+
 def escaped_id(value: str) -> str:
     """An id as the console shows it: anything outside printable ASCII as a visible escape."""
-    return "".join(c if 0x20 < ord(c) < 0x7F else f"\\u{{{ord(c):04x}}}" for c in value)
+    return "".join(text for text, _ in escaped_id_parts(value))

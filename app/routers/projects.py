@@ -112,6 +112,13 @@ def set_gold(project_id: int, task_id: int, body: GoldIn, session: SessionDep, c
     return {"task_id": task_id, "gold": svc.set_gold(session, project, task_id, body.answer, clock())}
 
 
+@router.delete("/projects/{project_id}/tasks/{task_id}/gold")
+def remove_gold(project_id: int, task_id: int, session: SessionDep, _: AdminDep) -> dict:
+    """The task is no longer gold: its gold answer is deleted (its workers' answers stay)."""
+    project = svc.get_project(session, project_id)
+    return {"task_id": task_id, "was_gold": svc.remove_gold(session, project, task_id)}
+
+
 @router.get("/projects/{project_id}/progress", response_model=Progress)
 def get_progress(project_id: int, session: ReadSessionDep, clock: ClockDep, _: AdminDep) -> Progress:
     return Progress(**svc.progress(session, svc.get_project(session, project_id), clock()))

@@ -11,12 +11,13 @@ import math
 from collections import defaultdict
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from annotation_tasks import get_kind
+from annotation_tasks import AnswerInvalid, get_kind, pacing
+from annotation_tasks.forms import FormValues, answer_from_form
 from app.models import (
     Answer,
     Assignment,
@@ -30,10 +31,14 @@ from app.models import (
     Task,
     Worker,
 )
+from app.security import escaped_id
 from app.services import consolidate, exporting, quality
 from app.services import projects as project_svc
 from app.services import results as results_store
+from app.services.errors import Conflict, Invalid
+from app.services.gold import DEFAULT_MIN_GOLD_ANSWERS
 from app.statuses import counts_as_vote
+from app.worker_core.answering import validate_answer
 
 SCAN_BATCH = 500  # tasks a filtered results page reads at a time
 RESULT_FILTERS = ("all", "low", "disagree", "overridden")
@@ -147,11 +152,115 @@ def keypoint_errors(session: Session, worker_id: int, project_id: int | None) ->
     return out
 
 
-def worker_rows(session: Session, project: Project) -> list[dict[str, Any]]:
-    """The workers tab: each worker's figures in the project, most answers first."""
+#: The workers tab's sortable columns: each row's sort key (None sorts last whatever the direction).
+WORKER_SORTS: dict[str, Callable[[dict], Any]] = {
+    "worker": lambda r: r["worker_id"], "source": lambda r: r["source"], "answers": lambda r: r["answers"],
+    "rejected": lambda r: r["rejected"], "median_seconds": lambda r: r["median_seconds"],
+    "gold_accuracy": lambda r: r["gold_accuracy"], "skill": lambda r: r["skill_rank"],
+    "flags": lambda r: len(r["flags"]),
+}
+#: The direction a column sorts in when first clicked: most answers, most flags, slowest first.
+FIRST_DESCENDING = frozenset({"answers", "rejected", "median_seconds", "flags"})
+#: A worker's gold accuracy is flagged under the project's `gold_min_accuracy`, or this when it sets none.
+GOLD_FLAG_ACCURACY = 0.7
+
+
+def _skill_rank(skill: Any) -> float | None:
+    """One number to sort skills by: the rate sum tpr + tnr of a rate pair, the scalar otherwise."""
+    if isinstance(skill, dict):
+        if skill.get("tpr") is None or skill.get("tnr") is None:
+            return None
+        return float(skill["tpr"]) + float(skill["tnr"])
+    if isinstance(skill, (int, float)) and not isinstance(skill, bool) and math.isfinite(skill):
+        return float(skill)
+    return None
+
+
+def _too_fast_counts(session: Session, project_id: int) -> dict[int, int]:
+    """Per worker, the answers the too-fast rule flagged (`Answer.flagged_fast`)."""
+    return {int(w): int(n) for w, n in session.execute(
+        select(Answer.worker_id, func.count()).where(Answer.project_id == project_id, Answer.flagged_fast.is_(True))
+        .group_by(Answer.worker_id))}
+
+
+def suspicious_reasons(found: dict) -> dict[int, list[str]]:
+    """Per worker (row id), why `suspicious.suspicious` lists it, in words."""
+    reasons: dict[int, list[str]] = defaultdict(list)
+    for key, what in (("shared_address", "an address"), ("shared_user_agent", "a browser (user agent)")):
+        for group in found.get(key, []):
+            for w in group["workers"]:
+                others = len(group["workers"]) - 1
+                reasons[w["id"]].append(f"shares {what} with {others} other id{'s' if others != 1 else ''}")
+    for pair in found.get("fast_agreeing_pairs", []):
+        for me, other in ((pair["workers"][0], pair["workers"][1]), (pair["workers"][1], pair["workers"][0])):
+            reasons[me["id"]].append(f"agrees with {other['shown_as']} on {pair['agreement']:.0%} of "
+                                     f"{pair['shared_tasks']} shared tasks at {pair['median_seconds']:g} s a task")
+    return reasons
+
+
+def worker_rows(session: Session, project: Project, *, sort: str = "answers", descending: bool | None = None,
+                suspicious: dict | None = None, min_seconds_on_task: float | None = None) -> list[dict[str, Any]]:
+    """The workers tab: each worker's figures in the project with its flags (skill at or below chance, gold
+    failures, too fast, a suspicious group), sorted by a `WORKER_SORTS` column (ties: most answers, id)."""
+    if sort not in WORKER_SORTS:
+        raise ValueError(f"sort must be one of {sorted(WORKER_SORTS)}")
+    run = consolidate.latest(session, project.id)
+    method = run.method if run else None
+    config = project.config or {}
+    gold_threshold = float(config.get("gold_min_accuracy") or GOLD_FLAG_ACCURACY)
+    gold_minimum = int(config.get("gold_min_answers", DEFAULT_MIN_GOLD_ANSWERS))
+    fast_limit = pacing.min_seconds_on_task(project.kind, min_seconds_on_task)
+    fast = _too_fast_counts(session, project.id)
+    reasons = suspicious_reasons(suspicious or {})
     rows = project_svc.worker_stats(session, project)
+    for row in rows:
+        flags = []
+        row["shown_as"] = escaped_id(row["worker_id"])
+        row["skill_rank"] = _skill_rank(row["skill"])
+        row["below_chance"] = quality.skill_below_chance(row["skill"], method)
+        if row["below_chance"]:
+            flags.append(("below_chance", "below chance",
+                          f"estimated skill ({method}) no better than answering at random"))
+        row["gold_failures"] = row["gold_answers"] - row["gold_correct"]
+        if row["gold_answers"] >= gold_minimum and row["gold_accuracy"] < gold_threshold:
+            flags.append(("gold", "gold failures", f"{row['gold_failures']} of {row['gold_answers']} gold answers "
+                          f"wrong (under {gold_threshold:.0%})"))
+        row["too_fast_answers"] = fast.get(row["id"], 0)
+        if row["too_fast_answers"] or (fast_limit > 0 and row["median_seconds"] < fast_limit):
+            flags.append(("too_fast", "too fast", f"{row['too_fast_answers']} answers under {fast_limit:g} s; "
+                          f"median {row['median_seconds']:.1f} s a task"))
+        row["suspicious"] = reasons.get(row["id"], [])
+        if row["suspicious"]:
+            flags.append(("suspicious", "suspicious group", "; ".join(row["suspicious"])))
+        row["flags"] = [{"key": k, "text": t, "title": title} for k, t, title in flags]
     rows.sort(key=lambda r: (-r["answers"], r["worker_id"]))
-    return rows
+    if descending is None:
+        descending = sort in FIRST_DESCENDING
+    key = WORKER_SORTS[sort]
+    known = [r for r in rows if key(r) is not None]
+    known.sort(key=key, reverse=descending)  # stable: ties keep most answers first
+    return known + [r for r in rows if key(r) is None]
+
+
+def skill_points(session: Session, project: Project, run: Consolidation | None) -> list[dict[str, Any]]:
+    """The skill scatter's points: each worker of the run with a true-positive and a true-negative rate, with
+    its id as the console shows it and whether it lies on or under the chance diagonal."""
+    if run is None:
+        return []
+    workers = {f"{w.source}:{w.external_id}": w for w in session.scalars(
+        select(Worker).join(Answer, Answer.worker_id == Worker.id).where(Answer.project_id == project.id).distinct())}
+    points = []
+    for key, skill in sorted((run.worker_skills or {}).items()):
+        if not isinstance(skill, dict) or skill.get("tpr") is None or skill.get("tnr") is None:
+            continue
+        worker = workers.get(key)
+        source, _, external = key.partition(":")
+        points.append({"id": worker.id if worker else None, "worker_id": external, "shown_as": escaped_id(external),
+                       "source": source, "tpr": float(skill["tpr"]), "tnr": float(skill["tnr"]),
+                       "below_chance": quality.skill_below_chance(skill, run.method)})
+    for number, point in enumerate(points, 1):
+        point["number"] = number
+    return points
 
 
 # ---------------------------------------------------------------- results and tasks
@@ -266,6 +375,49 @@ def results_page(session: Session, project: Project, run: Consolidation | None, 
         by_id = {t.id: t for t in session.scalars(select(Task).where(Task.id.in_(shown)))} if shown else {}
         tasks = [by_id[t] for t in shown]
     return ResultsPage(_rows(session, project, run, tasks), int(total), page, max(1, math.ceil(total / page_size)))
+
+
+def posted_answer(project: Project, task: Task, values: FormValues) -> dict:
+    """The answer an author's form describes (the kind's `answer_form`), checked by the kind's schema as a
+    worker's answer is (`validate_answer`): 422 with the kind's message when it does not fit the task."""
+    kind = get_kind(project.kind)
+    if kind.answer_form is None:
+        raise Invalid(f"{project.kind} has no answer form: correct its result as JSON")
+    try:
+        raw = answer_from_form(kind.answer_form(task.payload, None), values)
+    except AnswerInvalid as exc:
+        raise Invalid([{"loc": ["form", *([exc.field] if exc.field else [])], "msg": exc.message,
+                        "type": "answer_invalid"}]) from None
+    return validate_answer(project.kind, task.payload, raw)
+
+
+def correct_result(session: Session, project: Project, task: Task, values: FormValues, *, note: str | None,
+                   by: str) -> dict:
+    """An author's correction from the kind's form: the record fields its answer replaces
+    (`TaskKind.correction_fields`), stored as the latest run's `override` of the task."""
+    run = consolidate.latest(session, project.id)
+    record = results_store.get(session, run.id, task.id) if run else None
+    if run is None or record is None:
+        raise Conflict("this task has no consolidated result to correct: run a consolidation first")
+    kind = get_kind(project.kind)
+    answer = posted_answer(project, task, values)
+    assert kind.correction_fields is not None  # every kind with an answer form says what it corrects
+    override = kind.correction_fields(answer, task.payload, results_store.without_override(record))
+    results_store.set_override(session, run.id, task.id, override, note=note, by=by, fresh=True)
+    session.commit()
+    return override
+
+
+def answer_forms(project: Project, task: Task, record: dict | None, gold: dict | None) -> dict[str, Any]:
+    """The task page's two forms of the kind: the correction (prefilled from the corrected result) and the
+    gold answer (prefilled from the gold, else from the result)."""
+    kind = get_kind(project.kind)
+    if kind.answer_form is None:
+        return {"correction_form": None, "gold_form": None}
+    effective = {**record, **(record.get("override") or {})} if record else None
+    as_answer = kind.result_as_answer(effective, task.payload) if effective and kind.result_as_answer else None
+    return {"correction_form": kind.answer_form(task.payload, as_answer) if record else None,
+            "gold_form": kind.answer_form(task.payload, gold or as_answer)}
 
 
 def task_review(session: Session, project: Project, task: Task) -> dict[str, Any]:

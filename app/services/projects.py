@@ -136,6 +136,21 @@ def set_gold(session: Session, project: Project, task_id: int, answer: Any, now:
     return stored
 
 
+def remove_gold(session: Session, project: Project, task_id: int) -> bool:
+    """The task stops being gold (its answers count again as any task's, and no longer test workers);
+    True if it was gold."""
+    task = session.get(Task, task_id)
+    if task is None or task.project_id != project.id:
+        raise NotFound(f"task {task_id} not found in project {project.id}")
+    gold = session.get(GoldAnswer, task_id)
+    if gold is not None:
+        session.delete(gold)
+    was_gold = task.is_gold or gold is not None
+    task.is_gold = False
+    session.commit()
+    return was_gold
+
+
 def list_tasks(session: Session, project: Project, status: str | None, limit: int, cursor: int | None):
     stmt = select(Task).where(Task.project_id == project.id).order_by(Task.id).limit(limit + 1)
     if status:

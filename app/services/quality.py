@@ -140,6 +140,34 @@ def agreement(session: Session, project: Project, votes: Votes | None = None) ->
     return out
 
 
+def at_or_below_chance(stats: dict[str, Any]) -> list[str]:
+    """The agreement figures of `agreement(...)` that are at or below chance (κ or α ≤ 0): workers agree no
+    more than random answers would, so the votes (or the instructions) need a look before any result."""
+    return [name for name in ("fleiss_kappa", "krippendorff_alpha")
+            if stats.get(name) is not None and stats[name] <= 0]
+
+
+#: What a scalar skill of each method is worth for a worker who answers at random: 0.5 for a yes/no
+#: accuracy (Dawid–Skene's, the agreement with the majority), 0 for a reliability or correlation
+#: (GLAD's alpha, KOS, the circular mean's mean cosine, the rankings' Kendall tau). Methods whose scalar
+#: has no fixed chance level (Jaccard with the kept set, MACE's competence) are not listed: no flag.
+CHANCE_SKILL: dict[str, float] = {
+    "mv": 0.5, "wawa": 0.5, "zbs": 0.5, "ds": 0.5, "bds": 0.5, "ds_ml": 0.5, "ds1": 0.5,
+    "glad": 0.0, "kos": 0.0, "circular": 0.0, "kemeny": 0.0, "borda": 0.0,
+}
+
+
+def skill_below_chance(skill: Any, method: str | None) -> bool:
+    """Whether a worker's estimated skill is no better than random answers: on or under the diagonal
+    tpr + tnr = 1 for rates (the skill scatter's dotted line), at or under the method's `CHANCE_SKILL`."""
+    if isinstance(skill, dict):
+        tpr, tnr = skill.get("tpr"), skill.get("tnr")
+        return tpr is not None and tnr is not None and float(tpr) + float(tnr) <= 1.0
+    if isinstance(skill, (int, float)) and not isinstance(skill, bool) and method in CHANCE_SKILL:
+        return math.isfinite(skill) and float(skill) <= CHANCE_SKILL[method]
+    return False
+
+
 def angle_spreads(votes: Votes, kind: TaskKind | None = None) -> list[float]:
     """The spread (`TaskKind.vote_spread`, degrees) of each task's votes, tasks with two or more."""
     spread = (kind.vote_spread if kind is not None else None) or _circular_std

@@ -36,6 +36,15 @@ async def _checked_post(request: Request, console: ConsoleDep) -> auth.ConsoleSe
 PostDep = Annotated[auth.ConsoleSession, Depends(_checked_post)]
 
 
+async def _posted_values(request: Request) -> dict[str, list[str]]:
+    """Every posted field as a list of its values (checkboxes and selects that repeat a name)."""
+    form = await request.form()
+    return {key: [v for v in form.getlist(key) if isinstance(v, str)] for key in form.keys()}
+
+
+FormValuesDep = Annotated[dict[str, list[str]], Depends(_posted_values)]
+
+
 def secure(request: Request) -> bool:
     return identity.secure_cookies(request.scope, request.app.state.settings)
 

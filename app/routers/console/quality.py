@@ -7,6 +7,7 @@ from fastapi.responses import HTMLResponse, Response
 from annotation_tasks import get_kind
 from app.deps import SessionDep
 from app.routers.console.common import ConsoleDep, page, router
+from app.services import console_views as views
 from app.services import projects as project_svc
 from app.services import quality
 from app.services import results as results_store
@@ -21,7 +22,8 @@ def quality_page(project_id: int, request: Request, console: ConsoleDep, session
     run = quality.latest_consolidation(session, project_id)
     return page(request, console, "quality.html", tab="quality", project=project, stats=stats, kofn=kofn, run=run,
                 run_results=results_store.count(session, run.id) if run else 0,
-                plots=quality.available_plots(project))
+                plots=quality.available_plots(project), below_chance=quality.at_or_below_chance(stats),
+                skill_points=views.skill_points(session, project, run))
 
 
 @router.get("/projects/{project_id}/plots/{name}.svg")

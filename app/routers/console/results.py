@@ -8,9 +8,9 @@ from fastapi import Form, HTTPException, Query, Request
 from fastapi.responses import HTMLResponse, Response
 
 from annotation_tasks import get_kind
-from app.deps import SessionDep
+from app.deps import ClockDep, SessionDep
 from app.models import Task
-from app.routers.console.common import PAGE_SIZE, ConsoleDep, PostDep, back, page, router, to_json
+from app.routers.console.common import PAGE_SIZE, ConsoleDep, FormValuesDep, PostDep, back, page, router, to_json
 from app.services import console_views as views
 from app.services import projects as project_svc
 from app.services import quality
@@ -43,7 +43,9 @@ def task_page(project_id: int, task_id: int, request: Request, console: ConsoleD
     kind = get_kind(project.kind)
     machine = [{"worker": f"machine:{name}", "summary": kind.answer_summary(answer, task.payload), "score": score}
                for _, name, answer, score in machine_votes(session, project_id, task_id)]
-    return page(request, console, "task.html", tab="results", project=project, task=task, **review, machine=machine,
+    forms = views.answer_forms(project, task, result, review["gold"].answer if review["gold"] else None)
+    return page(request, console, "task.html", tab="results", project=project, task=task, **review, **forms,
+                machine=machine,
                 result_json=to_json(results_store.without_override(result)) if result else None,
                 override_json=to_json(result["override"]) if result and "override" in result else "",
                 payload_json=to_json(task.payload))
@@ -71,4 +73,36 @@ def override(project_id: int, task_id: int, console: PostDep, session: SessionDe
     else:
         raise HTTPException(422, "action must be save or clear")
     session.commit()
+    return back(f"/admin/projects/{project_id}/tasks/{task_id}")
+
+
+def _task(session, project_id: int, task_id: int) -> tuple:
+    project = project_svc.get_project(session, project_id)
+    task = session.get(Task, task_id)
+    if task is None or task.project_id != project_id:
+        raise HTTPException(404, f"task {task_id} not found in project {project_id}")
+    return project, task
+
+
+@router.post("/projects/{project_id}/tasks/{task_id}/correction")
+def correction(project_id: int, task_id: int, console: PostDep, session: SessionDep, values: FormValuesDep,
+               note: Annotated[str, Form(max_length=2000)] = "") -> Response:
+    """An author correction from the kind's form: the answer is checked as a worker's would be, and the
+    record fields it replaces are stored as the API stores a correction."""
+    project, task = _task(session, project_id, task_id)
+    views.correct_result(session, project, task, values, note=note.strip() or None, by=console.admin_name)
+    return back(f"/admin/projects/{project_id}/tasks/{task_id}")
+
+
+@router.post("/projects/{project_id}/tasks/{task_id}/gold")
+def gold(project_id: int, task_id: int, console: PostDep, session: SessionDep, clock: ClockDep,
+         values: FormValuesDep, action: Annotated[str, Form()] = "save") -> Response:
+    """Mark the task gold with the form's answer (as `PUT .../gold` does), or make it an ordinary task."""
+    project, task = _task(session, project_id, task_id)
+    if action == "save":
+        project_svc.set_gold(session, project, task_id, views.posted_answer(project, task, values), clock())
+    elif action == "remove":
+        project_svc.remove_gold(session, project, task_id)
+    else:
+        raise HTTPException(422, "action must be save or remove")
     return back(f"/admin/projects/{project_id}/tasks/{task_id}")
