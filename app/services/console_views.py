@@ -225,10 +225,12 @@ def worker_rows(session: Session, project: Project, *, sort: str = "answers", de
         if row["gold_answers"] >= gold_minimum and row["gold_accuracy"] < gold_threshold:
             flags.append(("gold", "gold failures", f"{row['gold_failures']} of {row['gold_answers']} gold answers "
                           f"wrong (under {gold_threshold:.0%})"))
-        row["too_fast_answers"] = fast.get(row["id"], 0)
-        if row["too_fast_answers"] or (fast_limit > 0 and row["median_seconds"] < fast_limit):
-            flags.append(("too_fast", "too fast", f"{row['too_fast_answers']} answers under {fast_limit:g} s; "
-                          f"median {row['median_seconds']:.1f} s a task"))
+        row["too_fast_answers"] = n_fast = fast.get(row["id"], 0)
+        why = [f"{n_fast} answer{'s' if n_fast != 1 else ''} flagged by the too-fast rule"] if n_fast else []
+        if fast_limit > 0 and row["median_seconds"] < fast_limit:
+            why.append(f"median {row['median_seconds']:.1f} s a task, under the kind's {fast_limit:g} s")
+        if why:
+            flags.append(("too_fast", "too fast", "; ".join(why)))
         row["suspicious"] = reasons.get(row["id"], [])
         if row["suspicious"]:
             flags.append(("suspicious", "suspicious group", "; ".join(row["suspicious"])))

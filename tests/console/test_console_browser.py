@@ -106,8 +106,9 @@ def test_depth_project_pages_match_the_api(page, live_server, helpers):
     assert shown["fleiss_kappa"] == f"{cons.fleiss_kappa(tasks, labels):.3f}"
     assert shown["krippendorff_alpha"] == f"{cons.krippendorff_alpha(tasks, labels):.3f}"
     assert shown["n_votes"] == str(len(answers))
-    for name in ("votes", "risk", "skills"):
+    for name in ("votes", "risk"):
         assert page.locator(f"#plot-{name} img").is_visible()
+    assert page.locator("#skill-scatter").is_visible()  # inline, so that its points can carry titles
     wait_images(page)
     helpers.screenshot(page, "quality-depth")
 
@@ -134,12 +135,12 @@ def test_depth_project_pages_match_the_api(page, live_server, helpers):
     confidence = run["results"][str(task_id)]["confidence"]
     assert page.inner_text("#result-confidence") == f"{confidence:.2f}"
     helpers.screenshot(page, "task")
-    page.fill("#override-result", '{"label": 1}')
-    page.fill("#override-note", "checked by eye")
-    page.click("#override-save")
+    page.select_option("#correction-form select[name=closer]", "1")  # the kind's form, not JSON
+    page.fill("#correction-note", "checked by eye")
+    page.click("#correction-save")
     page.wait_for_selector("#override-notice")
     run = live.admin.get(f"/api/v1/projects/{pid}/consolidations/{run_id}").json()
-    assert run["results"][str(task_id)]["override"] == {"label": 1}
+    assert run["results"][str(task_id)]["override"] == {"label": 1, "prob": 1.0, "risk": 0.0}
     assert "left ankle closer" in page.inner_text("#result-summary")
     helpers.screenshot(page, "task-corrected")
 
@@ -257,9 +258,9 @@ def test_orientation_and_actions_plots_render(page, live_server, helpers):
     helpers.screenshot(page, "task-orientation")
 
     # An author correction reaches the CO_LSP export and its manifest.
-    page.fill("#override-result", '{"angle_avg": 15.0}')
-    page.fill("#override-note", "the torso turns right")
-    page.click("#override-save")
+    page.fill("#correction-form input[name=angle_deg]", "15")
+    page.fill("#correction-note", "the torso turns right")
+    page.click("#correction-save")
     page.wait_for_selector("#override-notice")
     assert page.inner_text("#result-summary").startswith("15°")
     page.goto(f"{live.url}/admin/projects/{orient}")
