@@ -30,8 +30,8 @@ PAYLOADS = {
     "coco_a_actions": {"image": IMAGE, "subject": REGION},
     "portrait_reorder": {"subject_id": "s1", "portraits": [{"portrait_id": f"p{j}", "url": f"kinds/p{j}.png"}
                                                            for j in range(3)]},
-    "keypoints": {"image": IMAGE, "bbox": [20.0, 30.0, 80.0, 200.0], "keypoint_names": ["nose", "left_wrist", "right_wrist"],
-                  "skeleton": [[1, 2], [1, 3]]},
+    "keypoints": {"image": IMAGE, "bbox": [20.0, 30.0, 80.0, 200.0],
+                  "keypoint_names": ["nose", "left_wrist", "right_wrist"], "skeleton": [[1, 2], [1, 3]]},
 }
 #: What the three workers answer (the second disagrees), what the author corrects to, and a bad correction
 #: with the words of the kind's refusal.

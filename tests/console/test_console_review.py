@@ -197,7 +197,8 @@ def test_approve_and_reject_from_the_task_page_call_the_review_rules(console, he
         return next(r["status"] for r in rows if r["assignment_id"] == assignment)
 
     assert client.post(review, data={"decision": "reject", "next": url}, follow_redirects=False).status_code == 403
-    assert client.post(review, data={"csrf_token": csrf, "decision": "delete"}, follow_redirects=False).status_code == 422
+    wrong = client.post(review, data={"csrf_token": csrf, "decision": "delete"}, follow_redirects=False)
+    assert wrong.status_code == 422
     res = client.post(review, data={"csrf_token": csrf, "decision": "reject", "next": url}, follow_redirects=False)
     assert res.status_code == 303 and res.headers["location"] == url
     assert status() == "rejected"
