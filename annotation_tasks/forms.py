@@ -106,8 +106,8 @@ def answer_from_form(fields: Sequence[FormField], values: FormValues) -> dict[st
 
 
 def number_text(value: Any) -> str:
-    """A number as an input's value: no trailing .0, no exponent for the sizes an image has."""
+    """A number as an input's value (two decimals at most): no trailing zeros or point, no exponent."""
     if value is None:
         return ""
-    number = float(value)
-    return f"{number:.0f}" if number.is_integer() else f"{number:.2f}".rstrip("0")
+    text = f"{float(value):.2f}".rstrip("0").rstrip(".")  # "53." is no number to a browser's input
+    return "0" if text in ("", "-0") else text

@@ -142,7 +142,8 @@ def review_scene(scene: dict, payload: dict, answers: list[dict], record: dict) 
 
 
 def answer_form(payload: dict, answer: dict | None) -> list[FormField]:
-    value = number_text(answer["angle_deg"]) if answer and "angle_deg" in answer else None
+    # Two decimals, and 359.996 shown as 0, not as 360 (outside [0, 360)).
+    value = number_text(round(float(answer["angle_deg"]), 2) % 360.0) if answer and "angle_deg" in answer else None
     return [FormField("angle_deg", "Angle of the torso (degrees: 0 facing the camera, 90 the image's right, "
                       "180 away, 270 the image's left)", "number", value=value, cast="float",
                       minimum=0, maximum=359.99)]

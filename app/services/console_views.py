@@ -260,8 +260,13 @@ def skill_points(session: Session, project: Project, run: Consolidation | None) 
         points.append({"id": worker.id if worker else None, "worker_id": external, "shown_as": escaped_id(external),
                        "source": source, "tpr": float(skill["tpr"]), "tnr": float(skill["tnr"]),
                        "below_chance": quality.skill_below_chance(skill, run.method)})
+    at: dict[tuple[float, float], list[dict]] = defaultdict(list)  # points that coincide share one label
     for number, point in enumerate(points, 1):
         point["number"] = number
+        at[(round(point["tnr"], 2), round(point["tpr"], 2))].append(point)
+    for same in at.values():
+        for i, point in enumerate(same):
+            point["label"] = ",".join(str(p["number"]) for p in same) if i == 0 else ""
     return points
 
 

@@ -11,7 +11,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from annotation_tasks import KINDS, AnswerInvalid, get_kind, vvn
-from annotation_tasks.forms import FormField, answer_from_form
+from annotation_tasks.forms import FormField, answer_from_form, number_text
 
 IMAGE = {"url": "kinds/im.png", "width": 200, "height": 300}
 REGION = {"ann_id": 1, "bbox": [20.0, 30.0, 80.0, 200.0]}
@@ -136,12 +136,21 @@ def test_a_form_filled_with_an_answer_posts_that_answer_back(kind, answer):
     assert kind_.parse_answer(PAYLOADS[kind], back).model_dump(mode="json") == stored
 
 
-@given(st.floats(min_value=0, max_value=359.99, allow_nan=False))
+@given(st.floats(min_value=0, max_value=360, exclude_max=True, allow_nan=False))
 def test_any_angle_survives_the_orientation_form(angle):
     kind = get_kind("orientation")
     fields = kind.answer_form(PAYLOADS["orientation"], {"angle_deg": angle})
-    back = answer_from_form(fields, posted(fields))["angle_deg"]
-    assert abs(back - angle) <= 0.005 + 1e-9  # the form shows two decimals
+    back = answer_from_form(fields, posted(fields))
+    kind.parse_answer(PAYLOADS["orientation"], back)  # still in [0, 360)
+    diff = abs(back["angle_deg"] - angle) % 360
+    assert min(diff, 360 - diff) <= 0.005 + 1e-9  # the form shows two decimals
+
+
+@given(st.floats(min_value=-1e6, max_value=1e6, allow_nan=False))
+def test_a_number_is_shown_as_an_html_number_input_reads_it(value):
+    text = number_text(value)
+    assert re.fullmatch(r"-?\d+(\.\d{1,2})?", text), text  # "53." or "1e-05" would show an empty box
+    assert abs(float(text) - value) <= 0.005 + 1e-9
 
 
 @given(st.dictionaries(st.sampled_from(["angle_deg", "closer", "order", "x"]),

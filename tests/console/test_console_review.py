@@ -40,13 +40,8 @@ def _truthful_and_contrary(svc, helpers, **kw) -> tuple[int, list[int]]:
 
 def _rows(text: str) -> list[tuple[str, set[str]]]:
     """(worker id, its flags) of each row of the workers table, in the order shown."""
-    out = []
-    for row in re.findall(r'<tr data-worker="([^"]*)".*?</tr>', text, flags=re.S):
-        out.append(html.unescape(row))
-    flags = {}
-    for name, body in re.findall(r'<tr data-worker="([^"]*)"(.*?)</tr>', text, flags=re.S):
-        flags[html.unescape(name)] = set(re.findall(r'data-flag="(\w+)"', body))
-    return [(name, flags[name]) for name in out]
+    return [(html.unescape(name), set(re.findall(r'data-flag="(\w+)"', body)))
+            for name, body in re.findall(r'<tr data-worker="([^"]*)"(.*?)</tr>', text, flags=re.S)]
 
 
 def test_the_workers_table_flags_below_chance_gold_failures_and_too_fast(console, helpers):
