@@ -8,11 +8,13 @@ from contextlib import asynccontextmanager
 from typing import Callable
 
 from fastapi import FastAPI, Request
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy import Engine, text
 from sqlalchemy.exc import DataError, OperationalError, SQLAlchemyError
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app import http_errors
 from app.clock import Clock
@@ -115,13 +117,23 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
         status, detail, headers = rendered
         return JSONResponse({"detail": detail}, status_code=status, headers=headers)
 
+    from app.routers.console import common as console_pages  # a browser's console errors are pages
+
     @app.exception_handler(ServiceError)
     @app.exception_handler(OverflowError)
     @app.exception_handler(DataError)
     @app.exception_handler(RequestValidationError)
-    async def client_error(_: Request, exc: Exception) -> JSONResponse:
+    async def client_error(request: Request, exc: Exception) -> Response:
         status, detail, headers = http_errors.render(exc)
+        if console_pages.wants_page(request):
+            return console_pages.error_page(request, status, detail, headers)
         return JSONResponse({"detail": detail}, status_code=status, headers=headers or None)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        if exc.status_code >= 400 and console_pages.wants_page(request):
+            return console_pages.error_page(request, exc.status_code, exc.detail, exc.headers)
+        return await http_exception_handler(request, exc)
 
     from app.routers import (
         annotate,

@@ -189,3 +189,28 @@ def test_the_correction_form_needs_a_consolidated_result(console, helpers):
     res = client.post(f"{url}/correction", data={"csrf_token": helpers.page_csrf(text), "closer": "1"},
                       follow_redirects=False)
     assert res.status_code == 409 and "run a consolidation first" in res.text
+
+
+def test_a_refused_correction_is_a_page_with_the_kinds_message_for_a_browser(console, helpers):
+    svc, client = console
+    pid, task_id, _ = _seed(svc, helpers, "keypoints")
+    url = f"/admin/projects/{pid}/tasks/{task_id}"
+    csrf = helpers.page_csrf(client.get(url).text)
+    bad, words = CASES["keypoints"][2]
+    browser = {"Accept": "text/html,application/xhtml+xml", "Referer": f"http://testserver{url}"}
+    res = client.post(f"{url}/correction", data={"csrf_token": csrf, **bad}, headers=browser, follow_redirects=False)
+    assert res.status_code == 422 and res.headers["content-type"].startswith("text/html")
+    assert words in html.unescape(res.text) and 'id="error-back"' in res.text and f'href="{url}"' in res.text
+    forged = client.post(f"{url}/correction", data=bad, headers=browser, follow_redirects=False)
+    assert forged.status_code == 403 and "CSRF" in forged.text and "<html" in forged.text
+    missing = client.get("/admin/projects/99999", headers=browser)
+    assert missing.status_code == 404 and "project 99999 not found" in missing.text and "<html" in missing.text
+    # API clients (and the console's own JSON callers) still get JSON.
+    assert client.get("/admin/projects/99999").json()["detail"] == "project 99999 not found"
+    assert svc.admin.get("/api/v1/projects/99999", headers=browser).json()["detail"] == "project 99999 not found"
+    # Logging in is still a redirect, not an error page.
+    from fastapi.testclient import TestClient
+
+    stranger = TestClient(svc.app)  # no cookie; no `with`: the app is already started
+    res = stranger.get("/admin/", headers=browser, follow_redirects=False)
+    assert res.status_code == 303 and res.headers["location"].startswith("/admin/login")

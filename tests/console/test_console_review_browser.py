@@ -11,6 +11,18 @@ from PIL import Image
 pytestmark = pytest.mark.browser
 
 
+@pytest.fixture
+def page_event_fails():
+    """Any error a page reports fails the test, but the refused correction this module sends on purpose."""
+    def fails(event):
+        if event.kind == "console":
+            return not event.text.startswith("Failed to load resource")  # HTTP errors: the response rule
+        if event.kind == "response":
+            return not (event.status == 422 and event.url.endswith("/correction"))
+        return True
+    return fails
+
+
 def _image(live, rel: str, size=(200, 300)) -> None:
     dest = live.media_root / rel
     dest.parent.mkdir(parents=True, exist_ok=True)
@@ -135,3 +147,13 @@ def test_keypoints_are_corrected_in_a_table_of_parts(page, live_server, helpers)
     assert points[0] == [70.0, 65.0, 2] and points[2] == [0.0, 0.0, 0]
     assert page.inner_text("#result-summary").startswith("2 of 3 parts placed")
     helpers.screenshot(page, "task-keypoints-correction")
+    # A part outside the image is refused with the kind's own words, on a page with a way back.
+    page.locator("#correction-form input[aria-label='left wrist x']").fill("900")
+    page.click("#correction-save")
+    page.wait_for_selector("#error-messages")
+    assert "outside the 200x300 image" in page.inner_text("#error-messages")
+    helpers.screenshot(page, "correction-refused")
+    page.click("#error-back")
+    page.wait_for_selector("#correction-form")
+    record = live.admin.get(f"/api/v1/projects/{pid}/consolidations/{run_id}").json()["results"][str(task_id)]
+    assert record["override"]["keypoints"] == points  # nothing changed

@@ -56,6 +56,44 @@ def page(request: Request, console: auth.ConsoleSession | None, name: str, statu
     return templates.TemplateResponse(request, f"admin/{name}", context, status_code=status_code)
 
 
+def wants_page(request: Request) -> bool:
+    """A console request from a browser: its errors are a page with the message, not JSON."""
+    return auth.is_console_path(request.url.path) and "text/html" in request.headers.get("accept", "")
+
+
+ERROR_HEADINGS = {401: "Log in first", 403: "Not allowed", 404: "Not found", 409: "That cannot be done now",
+                  422: "That was not accepted"}
+
+
+def _messages(detail: Any) -> list[str]:
+    if isinstance(detail, list):
+        out = []
+        for item in detail:
+            if isinstance(item, dict):
+                where = [str(p) for p in item.get("loc", ()) if p not in ("body", "form", "answer")]
+                out.append(f"{'.'.join(where)}: {item.get('msg', '')}" if where else str(item.get("msg", "")))
+            else:
+                out.append(str(item))
+        return out
+    return [str(detail)]
+
+
+def error_page(request: Request, status_code: int, detail: Any, headers: dict[str, str] | None) -> HTMLResponse:
+    """A console error as a page: what was refused, in the domain's words, and a way back."""
+    try:
+        console = auth.current_session(request)
+    except Exception:  # the page must render whatever failed (a database down is no reason for a 500)
+        console = None
+    referer = request.headers.get("referer", "")
+    path = referer.split("://", 1)[-1].partition("/")[2] if "://" in referer else ""
+    response = page(request, console, "error.html", status_code=status_code, messages=_messages(detail),
+                    heading=ERROR_HEADINGS.get(status_code, "Something went wrong"),
+                    back=auth.safe_next("/" + path if path else None))
+    for key, value in (headers or {}).items():
+        response.headers[key] = value
+    return response
+
+
 def back(url: str) -> RedirectResponse:
     return RedirectResponse(url, status_code=303)
 
