@@ -86,7 +86,8 @@ def error_page(request: Request, status_code: int, detail: Any, headers: dict[st
         console = None
     referer = request.headers.get("referer", "")
     path = referer.split("://", 1)[-1].partition("/")[2] if "://" in referer else ""
-    response = page(request, console, "error.html", status_code=status_code, messages=_messages(detail),
+    response = page(request, console, "error.html", status_code=status_code, code=status_code,
+                    messages=_messages(detail),
                     heading=ERROR_HEADINGS.get(status_code, "Something went wrong"),
                     back=auth.safe_next("/" + path if path else None))
     for key, value in (headers or {}).items():
