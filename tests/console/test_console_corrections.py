@@ -200,7 +200,8 @@ def test_a_refused_correction_is_a_page_with_the_kinds_message_for_a_browser(con
     browser = {"Accept": "text/html,application/xhtml+xml", "Referer": f"http://testserver{url}"}
     res = client.post(f"{url}/correction", data={"csrf_token": csrf, **bad}, headers=browser, follow_redirects=False)
     assert res.status_code == 422 and res.headers["content-type"].startswith("text/html")
-    assert "HTTP 422." in res.text and words in html.unescape(res.text) and 'id="error-back"' in res.text and f'href="{url}"' in res.text
+    assert "HTTP 422." in res.text and words in html.unescape(res.text)
+    assert re.search(rf'<a href="{url}" id="error-back">', res.text)  # back to the task
     forged = client.post(f"{url}/correction", data=bad, headers=browser, follow_redirects=False)
     assert forged.status_code == 403 and "CSRF" in forged.text and "<html" in forged.text
     missing = client.get("/admin/projects/99999", headers=browser)
