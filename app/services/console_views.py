@@ -407,8 +407,9 @@ def correct_result(session: Session, project: Project, task: Task, values: FormV
     if run is None or record is None:
         raise Conflict("this task has no consolidated result to correct: run a consolidation first")
     kind = get_kind(project.kind)
+    if kind.correction_fields is None:
+        raise Invalid(f"{project.kind} says no record fields an answer corrects: correct its result as JSON")
     answer = posted_answer(project, task, values)
-    assert kind.correction_fields is not None  # every kind with an answer form says what it corrects
     override = kind.correction_fields(answer, task.payload, results_store.without_override(record))
     results_store.set_override(session, run.id, task.id, override, note=note, by=by, fresh=True)
     session.commit()

@@ -215,3 +215,10 @@ def test_a_refused_correction_is_a_page_with_the_kinds_message_for_a_browser(con
     stranger = TestClient(svc.app)  # no cookie; no `with`: the app is already started
     res = stranger.get("/admin/", headers=browser, follow_redirects=False)
     assert res.status_code == 303 and res.headers["location"].startswith("/admin/login")
+
+
+def test_every_kind_offers_the_three_pieces_of_a_correction_together():
+    for kind in KINDS.values():
+        pieces = (kind.answer_form, kind.result_as_answer, kind.correction_fields)
+        assert all(p is not None for p in pieces) or all(p is None for p in pieces), kind.name
+        assert kind.answer_form is not None, f"{kind.name}: the console would fall back to raw JSON"
