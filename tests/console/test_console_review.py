@@ -249,3 +249,26 @@ def test_gold_is_marked_and_removed_from_the_task_page(console, helpers):
                                                                                      "was_gold": True}
     assert not is_gold()
     assert svc.admin.delete(f"/api/v1/projects/{pid}/tasks/999999/gold").status_code == 404
+
+
+def test_the_review_tools_work_on_both_databases(service, helpers):
+    """Flags (a grouped count), the scatter, a correction, gold and a rejection on SQLite and PostgreSQL."""
+    svc, client = service, service.anon
+    assert helpers.login(client, svc.token).status_code == 303
+    pid = helpers.seed_depth_project(svc, n_tasks=4, redundancy=3, gold_tasks=3)
+    helpers.consolidate_now(svc, pid)
+    flags = dict(_rows(client.get(f"/admin/projects/{pid}/workers", params={"sort": "flags"}).text))
+    assert "gold" in flags["carol"] and "gold" not in flags["alice"]  # carol flips on the odd gold task
+    assert 'id="skill-scatter"' in client.get(f"/admin/projects/{pid}/quality").text
+    task = svc.admin.get(f"/api/v1/projects/{pid}/tasks").json()["tasks"][3]["id"]
+    url = f"/admin/projects/{pid}/tasks/{task}"
+    text = client.get(url).text
+    csrf = helpers.page_csrf(text)
+    for path, data in (("correction", {"closer": "1"}), ("gold", {"closer": "1"}), ("gold", {"action": "remove"})):
+        res = client.post(f"{url}/{path}", data={"csrf_token": csrf, **data}, follow_redirects=False)
+        assert res.status_code == 303, (path, res.text)
+    assignment = re.findall(r'data-assignment="(\w+)"', text)[0]
+    res = client.post(f"/admin/assignments/{assignment}/review", data={"csrf_token": csrf, "decision": "reject"},
+                      follow_redirects=False)
+    assert res.status_code == 303
+    assert 'status-rejected' in client.get(url).text
