@@ -59,3 +59,12 @@ def test_the_console_focus_ring_stands_out():
         assert contrast(ring, surface) >= 3
     topbar = re.search(r"\.topbar a:focus-visible[^{]*\{ outline-color: (#\w+)", CONSOLE).group(1)
     assert contrast(topbar, "#1d2330") >= 3
+
+
+@pytest.mark.parametrize("selector", [r"\.flag ", r"\.flag-suspicious", r"\.flag-too_fast", r"\.worker-id \.esc",
+                                      r"\.warning"])
+def test_console_flags_escapes_and_warnings_are_readable(selector):
+    rule = re.search(rf"{selector}\s*\{{([^}}]*)\}}", CONSOLE).group(1)
+    background = re.search(r"background: (#\w+)", rule).group(1)
+    colour = re.search(r"(?<![-\w])color: (#\w+)", rule).group(1)
+    assert contrast(colour, background) >= 4.5, (selector, colour, background)
