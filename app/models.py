@@ -160,6 +160,24 @@ class WorkerSession(Base):
     created_at: Mapped[datetime]
 
 
+class PracticeAnswer(Base):
+    """A worker's first answer to one practice item of a project (migration 0011_i30): the practice score
+    is counted from these, and an item's expected answer is shown only once its row exists."""
+
+    __tablename__ = "practice_answers"
+    __table_args__ = (UniqueConstraint("project_id", "worker_id", "item_key", name="uq_practice_answers_worker_item"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    project_id: Mapped[int] = mapped_column(ForeignKey("projects.id"))
+    worker_id: Mapped[int] = mapped_column(ForeignKey("workers.id"))
+    session_id: Mapped[int] = mapped_column(ForeignKey("worker_sessions.id"))
+    # app/worker_core/practice.py `item_key`: the item's payload and expected answer, digested.
+    item_key: Mapped[str] = mapped_column(String(32))
+    item_index: Mapped[int] = mapped_column(Integer)
+    answer: Mapped[dict[str, Any]]
+    correct: Mapped[bool] = mapped_column(Boolean)
+    created_at: Mapped[datetime]
+
+
 class ServiceSecret(Base):
     """Server-side secrets shared by every process (the MTurk receipt and invitation key), made by migration."""
 

@@ -27,10 +27,11 @@ from app.models import Assignment, Project, Task, TaskProblem, Worker, WorkerSes
 from app.schemas import Body, SessionIn, SessionOut
 from app.security import hash_token, normalise_worker_id, participant_code
 from app.services import errors
-from app.services.projects import answers_agree
+from app.services import practice as practice_svc
 from app.statuses import fills_a_slot
 from app.templating import templates
 from app.worker_core import answering
+from app.worker_core import practice as practice_rules
 from app.worker_core.sessions import IDENTITY_SOURCES, WRONG_MODE, open_session
 
 router = APIRouter()
@@ -371,79 +372,50 @@ def _progress(session, project_id: int, submitted: int) -> dict[str, Any]:
 
 
 # ---- the practice round: items with known answers, shown before real tasks, with feedback ----
-
-MAX_PRACTICE_ITEMS = 20
-
-
-def _practice_items(project: Project) -> list[dict]:
-    """`config.practice`: [{"payload": …, "answer": …, "explanation"?: …}, …]; items that do not fit are left out."""
-    items = (project.config or {}).get("practice")
-    if not isinstance(items, list):
-        return []
-    return [i for i in items[:MAX_PRACTICE_ITEMS]
-            if isinstance(i, dict) and isinstance(i.get("payload"), dict) and isinstance(i.get("answer"), dict)]
-
-
-def _min_correct(project: Project, n_items: int) -> int:
-    try:
-        wanted = int((project.config or {}).get("qualification_min_correct") or 0)
-    except (TypeError, ValueError):
-        wanted = 0
-    return max(0, min(wanted, n_items))
-
+# The rules: app/worker_core/practice.py; the stored first answers and the score: app/services/practice.py.
 
 def _practice_for_page(project: Project) -> dict[str, Any] | None:
-    """The practice payloads (never their answers: the page asks the server whether an answer is right)."""
-    items = _practice_items(project)
+    """The practice payloads (never their answers: the server gives an item's answer once it is answered)."""
+    config = project.config or {}
+    items = practice_rules.items(config)
     if not items:
         return None
-    return {"payloads": [i["payload"] for i in items], "min_correct": _min_correct(project, len(items)),
+    return {"payloads": [i["payload"] for i in items], "min_correct": practice_rules.min_correct(config, len(items)),
             "check_url": f"/annotate/{project.id}/practice"}
 
 
 class PracticeIn(Body):
-    answers: list[dict[str, Any]] = Field(min_length=1, max_length=MAX_PRACTICE_ITEMS, description=(
-        "the worker's answers to the practice items so far, in order; the last one is checked"))
+    item: int = Field(ge=0, lt=practice_rules.MAX_ITEMS, description="the practice item answered (0-based)")
+    answer: dict[str, Any] = Field(description="the worker's answer to it, as a task of the project takes it")
+
+
+_PRACTICE_ERRORS: dict[int | str, dict[str, Any]] = {
+    401: {"description": "no worker session (the page's cookie or a bearer worker token)"},
+    403: {"description": "a cross-site request"}}
+
+
+@router.get("/annotate/{project_id}/practice", tags=["annotate"], responses=_PRACTICE_ERRORS)
+def practice_state(project_id: int, request: Request, session: ReadSessionDep) -> JSONResponse:
+    """The worker's practice round so far: feedback on the items they answered (no other item's answer)
+    and their score against the project's `qualification_min_correct`."""
+    held = practice_svc.worker_session(session, identity.credentials(request.scope, project_id), project_id)
+    return JSONResponse(practice_svc.state(session, project_id, held), headers=PAGE_HEADERS)
 
 
 @router.post("/annotate/{project_id}/practice", tags=["annotate"],
-             responses={401: {"description": "no worker session"}, 404: {"description": "no such practice item"},
+             responses={**_PRACTICE_ERRORS, 404: {"description": "no such practice item"},
                         422: {"description": "the answer does not fit the item"}})
-def check_practice(project_id: int, body: PracticeIn, request: Request, session: SessionDep) -> JSONResponse:
-    """Whether a practice answer is right, with the expected answer and its explanation (practice items are
-    not data: showing their answers is the point). The last item's reply says whether the worker reached
-    the project's `qualification_min_correct`; a worker who did not is flagged for review, and the page
-    shows them no task."""
+def check_practice(project_id: int, body: PracticeIn, request: Request, session: SessionDep,
+                   clock: ClockDep) -> JSONResponse:
+    """Answer one practice item: the first answer to an item is stored and counts (sending it again changes
+    nothing: `first` is then false); the reply says whether it was right, with the expected answer and its
+    explanation, and the score so far. Where the project sets `qualification_min_correct`, real tasks are
+    leased only to a worker whose first answers reach it; one who answered every item below it is flagged."""
     if not identity.same_origin_json(request.scope):
         raise errors.Forbidden("this route takes same-origin JSON only")
-    held = _session_of(session, request, project_id)
-    if held is None:
-        raise errors.Unauthorized("open the task page first: practice needs a worker session")
-    project = session.get(Project, project_id)
-    items = _practice_items(project) if project is not None else []
-    index = len(body.answers) - 1
-    if project is None or index >= len(items):
-        raise errors.NotFound(f"practice item {index} not found")
-
-    def right(i: int) -> tuple[bool, dict]:
-        stored = answering.validate_answer(project.kind, items[i]["payload"], body.answers[i])
-        expected = answering.validate_answer(project.kind, items[i]["payload"], items[i]["answer"])
-        return answers_agree(project.kind, stored, expected), expected
-
-    correct, expected = right(index)
-    reply: dict[str, Any] = {"correct": correct, "expected": expected,
-                             "explanation": str(items[index].get("explanation") or "")[:2000]}
-    if index == len(items) - 1:
-        total = sum(right(i)[0] for i in range(index)) + int(correct)
-        needed = _min_correct(project, len(items))
-        reply.update(correct_total=total, needed=needed, qualified=total >= needed)
-        if total < needed:
-            worker = session.get(Worker, held.worker_id)
-            if worker is not None and not worker.flagged:
-                worker.flagged = True
-                worker.flag_reason = f"practice round: {total} of {len(items)} right (needed {needed})"
-    session.commit()
-    return JSONResponse(reply, headers=PAGE_HEADERS)
+    held = practice_svc.worker_session(session, identity.credentials(request.scope, project_id), project_id)
+    return JSONResponse(practice_svc.answer(session, project_id, held, body.item, body.answer, clock()),
+                        headers=PAGE_HEADERS)
 
 
 class ProblemIn(Body):

@@ -23,7 +23,7 @@ from sqlalchemy.orm import Session
 from app.security import hash_token, new_assignment_id, new_submit_token
 from app.services.errors import Conflict, Forbidden, NotFound, ServiceError, TooMany, Unauthorized
 from app.statuses import ProjectStatus
-from app.worker_core import lease_order
+from app.worker_core import lease_order, practice
 from app.worker_core.requests import Lease, LeaseRequest
 from app.worker_core.sessions import CREDENTIAL_REQUIRED
 from app.worker_core.worker_sql import (
@@ -78,6 +78,8 @@ class LeaseObstacle(StrEnum):
     CAPPED = "a per-worker task cap or a per-address lease cap applies: counted first"
     MIXES_GOLD = "the project mixes in gold tasks: gold first or last, by chance"
     OWN_ORDER = "the project has a lease order of its own (config.lease_order, worker_core/lease_order.py)"
+    QUALIFICATION = ("the project leases only to workers who passed its practice round "
+                     "(config.qualification_min_correct, worker_core/practice.py): their score is read first")
 
 
 def lease_obstacles(project_id: int, ctx: LeaseContext) -> frozenset[LeaseObstacle]:
@@ -104,6 +106,8 @@ def lease_obstacles(project_id: int, ctx: LeaseContext) -> frozenset[LeaseObstac
         obstacles.add(LeaseObstacle.MIXES_GOLD)
     if not lease_order.is_default(ctx.config):
         obstacles.add(LeaseObstacle.OWN_ORDER)
+    if practice.qualifies(ctx.config):
+        obstacles.add(LeaseObstacle.QUALIFICATION)
     return frozenset(obstacles)
 
 
@@ -156,6 +160,10 @@ def lease_in(tx: WorkerTx, request: LeaseRequest) -> Lease | None:
         return None
     kind, worker_id, session_id = ctx.kind, ctx.worker_id, ctx.session_id
     assert kind is not None  # lease_obstacles raised otherwise
+    if LeaseObstacle.QUALIFICATION in obstacles:
+        stored = {key: bool(correct) for key, correct in
+                  tx.run("practice_results", {"pid": project_id, "wid": worker_id}).fetchall()}
+        practice.refuse_unqualified(project_id, ctx.config, stored)
 
     if held is not None:
         # Only the session that took it may resume it (a lease from before sessions, or another's, is not

@@ -88,6 +88,8 @@ SQL = {
         "SELECT count(*) FROM worker_sessions s JOIN assignments a ON a.worker_id = s.worker_id "
         "AND a.project_id = s.project_id AND a.session_id = s.id WHERE s.project_id = :pid AND s.client_ip = :ip "
         f"AND a.status = '{A.LEASED}' AND a.expires_at > :now"),
+    # A worker's first practice answers, read only where the project sets a qualification (`QUALIFICATION`).
+    "practice_results": "SELECT item_key, correct FROM practice_answers WHERE project_id = :pid AND worker_id = :wid",
     # First contact (`open_session_in`).
     "project_identity": "SELECT identity, config FROM projects WHERE id = :pid",
     "session_of_worker": "SELECT id FROM worker_sessions WHERE project_id = :pid AND worker_id = :wid",

@@ -1,5 +1,6 @@
 """The answering rules the task pages rely on, on SQLite and PostgreSQL: the too-fast rule is on by default
-with each kind's own threshold, and "report a problem" records the problem and gives the task back."""
+with each kind's own threshold, and "report a problem" records the problem and gives the task back (the
+practice round: test_practice.py)."""
 from __future__ import annotations
 
 import json
@@ -132,60 +133,6 @@ def test_the_page_session_says_how_many_answers_and_the_cap(service, cap):
     data = json.loads(page.text.split('id="crowdset-data">', 1)[1].split("</script>", 1)[0])
     assert data["progress"] == {"max_tasks": cap}
     assert data["min_seconds_on_task"] == 0.0  # the tests' settings turn the rule off
-
-
-def _worker(svc, external_id: str):
-    from sqlalchemy import select
-
-    from app.models import Worker
-
-    with svc.app.state.sessionmaker() as session:
-        return session.scalars(select(Worker).where(Worker.external_id == external_id)).one()
-
-
-def _practice_project(svc, min_correct: int | None) -> int:
-    image = {"url": "/media/a.png", "width": 640, "height": 480}
-    practice = [{"payload": {"image": image, "bbox": [10, 10, 100, 200]}, "answer": {"angle_deg": a},
-                 "explanation": f"the person faces {a} degrees"} for a in (0.0, 90.0, 180.0)]
-    config = {"practice": practice, **({"qualification_min_correct": min_correct} if min_correct else {})}
-    r = svc.admin.post("/api/v1/projects", json={"name": "practice", "kind": "orientation", "config": config})
-    assert r.status_code == 201, r.text
-    pid = r.json()["id"]
-    svc.admin.post(f"/api/v1/projects/{pid}/tasks", json={"tasks": [{"payload": VALID["orientation"][0]}]})
-    return pid
-
-
-def test_practice_answers_are_checked_with_feedback_and_never_shown_beforehand(service):
-    pid = _practice_project(service, min_correct=2)
-    page = service.anon.get(f"/annotate/{pid}", params={"worker_id": "trainee"})
-    data = json.loads(page.text.split('id="crowdset-data">', 1)[1].split("</script>", 1)[0])
-    assert len(data["practice"]["payloads"]) == 3 and data["practice"]["min_correct"] == 2
-    assert "angle_deg" not in page.text and "faces 90" not in page.text  # no answer before it is given
-    check = f"/annotate/{pid}/practice"
-    assert service.anon.post(check, json={"answers": [{"angle_deg": 5.0}]}).status_code == 401  # no session yet
-    assert service.anon.post(f"/annotate/{pid}/session", json={"worker_id": "trainee"}).status_code == 201
-    first = service.anon.post(check, json={"answers": [{"angle_deg": 5.0}]})
-    assert first.status_code == 200, first.text
-    assert first.json() == {"correct": True, "expected": {"angle_deg": 0.0},
-                            "explanation": "the person faces 0.0 degrees"}
-    wrong = service.anon.post(check, json={"answers": [{"angle_deg": 5.0}, {"angle_deg": 270.0}]}).json()
-    assert wrong["correct"] is False and wrong["expected"] == {"angle_deg": 90.0} and "qualified" not in wrong
-    last = service.anon.post(check, json={"answers": [{"angle_deg": 5.0}, {"angle_deg": 270.0},
-                                                       {"angle_deg": 180.0}]}).json()
-    assert (last["correct_total"], last["needed"], last["qualified"]) == (2, 2, True)
-    assert service.anon.post(check, json={"answers": [{"angle_deg": 1.0}] * 4}).status_code == 404
-    assert service.anon.post(check, json={"answers": [{"angle": 1}]}).status_code == 422
-    assert _worker(service, "trainee").flagged is False
-
-
-def test_a_worker_below_the_qualification_threshold_is_flagged(service):
-    pid = _practice_project(service, min_correct=3)
-    assert service.anon.post(f"/annotate/{pid}/session", json={"worker_id": "w"}).status_code == 201
-    last = service.anon.post(f"/annotate/{pid}/practice", json={"answers": [{"angle_deg": 0.0}, {"angle_deg": 90.0},
-                                                                             {"angle_deg": 0.0}]}).json()
-    assert (last["correct_total"], last["qualified"]) == (2, False)
-    worker = _worker(service, "w")
-    assert worker.flagged and "practice round: 2 of 3 right (needed 3)" in worker.flag_reason
 
 
 def test_the_setting_left_empty_as_env_example_writes_it_means_per_kind(monkeypatch, tmp_path):

@@ -106,7 +106,8 @@ def test_the_batch_gets_the_tasks_one_lease_after_the_other_would(seed, twin_pos
 def test_what_the_batch_leaves_to_lease_in(database_url):
     """A credential the service never issued, a blocked worker, one holding a lease, the same worker twice, an
     unknown project, a project with gold, a paused project, a session of another project, no credential, a
-    project with a per-worker task cap, a session whose address has its lease cap: each goes to `lease_in`,
+    project with a per-worker task cap, a session whose address has its lease cap, a project with a qualification
+    threshold: each goes to `lease_in`,
     which has the rule for it (`lease_rule`, the same function)."""
     engine = make_engine(database_url)
     try:
@@ -125,6 +126,12 @@ def test_what_the_batch_leaves_to_lease_in(database_url):
             insert_sessions(conn, project_id=2, workers=[1], created_at=NOW, first_session_id=100)
             insert_sessions(conn, project_id=3, workers=[2], created_at=NOW, first_session_id=101)
             insert_sessions(conn, project_id=4, workers=[6], created_at=NOW, first_session_id=102)
+            conn.execute(insert(Project).values(id=5, name="qualification", kind="pairwise_depth", redundancy=3,
+                                                lease_seconds=900, adaptive=None, instructions="",
+                                                config={"practice": [{"payload": {"t": 0}, "answer": {"closer": 0}}],
+                                                        "qualification_min_correct": 1},
+                                                status="active", created_at=NOW))
+            insert_sessions(conn, project_id=5, workers=[9], created_at=NOW, first_session_id=103)
             conn.execute(sa.text("UPDATE worker_sessions SET address_lease_cap = 50 WHERE id = 8"))  # w7
         with engine.begin() as conn:
             tx = WorkerTx(conn, orm=False)
@@ -136,12 +143,13 @@ def test_what_the_batch_leaves_to_lease_in(database_url):
                     LeaseRequest(2, worker_credential(1, 2), later), LeaseRequest(3, worker_credential(2, 3), later),
                     LeaseRequest(1, "", later), LeaseRequest(1, worker_credential(5), later),
                     LeaseRequest(2, worker_credential(8), later), LeaseRequest(1, None, later),
-                    LeaseRequest(4, worker_credential(6, 4), later), LeaseRequest(1, worker_credential(7), later)]
+                    LeaseRequest(4, worker_credential(6, 4), later), LeaseRequest(1, worker_credential(7), later),
+                    LeaseRequest(5, worker_credential(9, 5), later)]
         with engine.begin() as conn:
             got = leasing.lease_many(WorkerTx(conn, orm=False), requests)
             placed = [g is not LEASE_ALONE for g in got]
             assert placed == [True, False, False, False, False, False, False, False, False, True,
-                              False, False, False, False]
+                              False, False, False, False, False]
             assert held is not None
             _slots_ok(conn)
     finally:

@@ -30,10 +30,19 @@ LEASE = LeaseContext(kind="pairwise_depth", lease_seconds=600, status="active", 
     ({"address_cap": 2}, LeaseObstacle.CAPPED),
     ({"config": {"gold_rate": 0.1}}, LeaseObstacle.MIXES_GOLD),
     ({"config": {"lease_order": "risk_first"}}, LeaseObstacle.OWN_ORDER),
+    ({"config": {"practice": [{"payload": {}, "answer": {"closer": 1}}], "qualification_min_correct": 1}},
+     LeaseObstacle.QUALIFICATION),
 ])
 def test_each_lease_rule_alone(change, obstacle):
     assert lease_obstacles(1, LEASE) == frozenset()
     assert lease_obstacles(1, dataclasses.replace(LEASE, **change)) == {obstacle}
+
+
+def test_practice_without_a_threshold_or_a_threshold_without_items_is_the_common_path():
+    item = {"payload": {}, "answer": {"closer": 1}}
+    for config in ({"practice": [item]}, {"practice": [item], "qualification_min_correct": 0},
+                   {"qualification_min_correct": 2}, {"practice": [{"payload": {}}], "qualification_min_correct": 1}):
+        assert lease_obstacles(1, dataclasses.replace(LEASE, config=config)) == frozenset(), config
 
 
 def test_a_paused_project_is_nothing_to_lease_whatever_else_applies():

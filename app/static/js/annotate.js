@@ -118,7 +118,7 @@
     this.asked = false; // the kind's confirm question was answered "send it"
     this.submitted = 0; // answers of this worker in this project, as the server counts them
     this.cap = data.progress && data.progress.max_tasks ? Number(data.progress.max_tasks) : 0;
-    this.practiceRun = null; // {index, answers} while the practice round runs
+    this.practiceRun = null; // {index, done: {item: true}} while the practice round runs
     this.els = {
       submit: $("submit-button"), undo: $("undo-button"), message: $("message"), hint: $("hint"),
       progress: $("progress-count"), instructions: $("instructions"), start: $("start-button"),
@@ -294,42 +294,83 @@
     return Math.max(0, this.minMs - this.timer.ms());
   };
 
-  /* ---- the practice round: items with known answers before real tasks; the server says what was right ---- */
-  App.prototype.practiceKey = function () { return "crowdset.practice." + this.data.project.id; };
+  /* ---- the practice round: items with known answers before real tasks. The server keeps the first answer
+     to each item and the score; it gives an item's expected answer only once the item is answered. ---- */
   App.prototype.practiceDue = function () {
     var p = this.data.practice;
-    if (!p || !p.payloads || !p.payloads.length || this.data.preview) return false;
-    var s = storage("local");
-    try { return !(s && s.getItem(this.practiceKey()) === "passed"); } catch (e) { return true; }
+    return !!(p && p.payloads && p.payloads.length && !this.data.preview);
   };
+  App.prototype.practiceGet = function () {
+    return window.fetch(this.data.practice.check_url, {
+      method: "GET", credentials: "same-origin", cache: "no-store",
+      headers: { "Content-Type": "application/json", "Accept": "application/json" },
+    });
+  };
+  /* Where this worker's round stands on the server (after a reload too): the first item not answered yet,
+     the real tasks once the round is complete and passed, or the refusal. */
   App.prototype.startPractice = function () {
-    this.practiceRun = { index: 0, answers: [] };
-    document.body.classList.add("practice");
-    this.showPractice(true);
+    var self = this, retry = { label: "Try again", id: "retry-button", run: function () { self.startPractice(); } };
+    this.practiceGet().then(function (res) {
+      return res.json().then(function (body) { return { ok: res.ok, status: res.status, body: body }; });
+    }).then(function (r) {
+      if (!r.ok) { self.say("error", "Could not load the practice round (HTTP " + r.status + ").", [retry]); self.ready(); return; }
+      var done = {};
+      (r.body.answered || []).forEach(function (a) { done[a.item] = true; });
+      self.practiceRun = { done: done, index: 0 };
+      if (r.body.complete) { self.endPractice(r.body, true); return; }
+      document.body.classList.add("practice");
+      self.practiceRun.index = self.nextPracticeItem(-1);
+      self.showPractice(true);
+    }, function () {
+      self.say("error", "Could not reach the server to load the practice round.", [retry]);
+      self.ready();
+    });
+  };
+  App.prototype.nextPracticeItem = function (after) {
+    var n = this.data.practice.payloads.length;
+    for (var i = after + 1; i < n; i++) if (!this.practiceRun.done[i]) return i;
+    for (var j = 0; j <= after && j < n; j++) if (!this.practiceRun.done[j]) return j;
+    return -1;
   };
   App.prototype.showPractice = function (first) {
     var p = this.data.practice, i = this.practiceRun.index;
     this.loadTask({ assignment_id: null, submit_token: null, expires_at: null,
       task: { id: "practice-" + (i + 1), kind: this.data.project.kind, payload: p.payloads[i] } });
     this.say("info", "Practice " + (i + 1) + " of " + p.payloads.length + ": not recorded as data. After you " +
-      "submit you will see the expected answer." + (p.min_correct ? " You need " + p.min_correct + " right to go on." : ""));
+      "submit you will see the expected answer; your first answer to each item counts." +
+      (p.min_correct ? " You need " + p.min_correct + " right to go on." : ""));
     if (first) { if (!document.body.classList.contains("intro")) this.startTimer(); this.ready(); }
     else { this.startTimer(); window.scrollTo(0, 0); }
+  };
+  /* The round is over: real tasks if the score is enough, else the refusal (the lease would refuse them too). */
+  App.prototype.endPractice = function (summary, first) {
+    var p = this.data.practice;
+    if (summary.qualified === false) {
+      this.say("error", "You got " + summary.correct_total + " of " + p.payloads.length + " practice items right and " +
+        summary.needed + " were needed, so there are no tasks for you in this study. Thank you for trying.");
+      document.body.setAttribute("data-practice", "failed");
+      if (first) this.ready();
+      return;
+    }
+    this.practiceRun = null;
+    document.body.classList.remove("practice");
+    this.nextTask(first);
   };
   App.prototype.checkPractice = function (answer) {
     var self = this, run = this.practiceRun, p = this.data.practice;
     this.busy = true;
     this.refresh();
-    this.post(p.check_url, { answers: run.answers.concat([answer]) }).then(function (res) {
+    this.post(p.check_url, { item: run.index, answer: answer }).then(function (res) {
       return res.json().then(function (body) { return { ok: res.ok, status: res.status, body: body }; });
     }).then(function (r) {
       self.busy = false;
       if (!r.ok) { self.refresh(); self.say("error", "The practice answer was not checked (HTTP " + r.status + ")."); return; }
-      run.answers.push(answer);
+      run.done[run.index] = true;
       self.stored = true;
       self.refresh();
-      var b = r.body, last = run.index === p.payloads.length - 1;
-      var text = (b.correct ? "Right! " : "Not quite. ") + (b.explanation || "") +
+      var b = r.body, last = b.complete;
+      var text = (b.first ? "" : "You had answered this item already: your first answer counts. ") +
+        (b.correct ? "Right! " : "Not quite. ") + (b.explanation || "") +
         (b.correct ? "" : " The expected answer: " + (self.kind.describe ? self.kind.describe(b.expected) : JSON.stringify(b.expected)) + ".");
       if (last && b.qualified === false) {
         self.say("error", text + " You got " + b.correct_total + " of " + p.payloads.length + " right and " +
@@ -338,13 +379,8 @@
         return;
       }
       var next = { label: last ? "Start the real tasks" : "Next practice item", id: "practice-next", run: function () {
-        if (last) {
-          var s = storage("local");
-          try { if (s) s.setItem(self.practiceKey(), "passed"); } catch (e) { /* ignore */ }
-          self.practiceRun = null;
-          document.body.classList.remove("practice");
-          self.nextTask();
-        } else { run.index += 1; self.showPractice(false); }
+        if (last) self.endPractice(b, false);
+        else { run.index = self.nextPracticeItem(run.index); self.showPractice(false); }
       } };
       self.say(b.correct ? "ok" : "warn", text, [next]);
       document.body.setAttribute("data-practice", last ? "done" : "feedback");
