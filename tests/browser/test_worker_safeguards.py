@@ -279,7 +279,9 @@ def test_practice_round_gives_feedback_then_the_real_tasks(page, live_server, ui
     page.keyboard.press("Enter")
     page.locator("#practice-next").wait_for()
     assert "Right!" in page.inner_text("#message") and "practice item 1" in page.inner_text("#message")
-    page.click("#practice-next")
+    # A reload resumes the round on the server's record: item 1 is answered, so item 2 is next.
+    page.reload()
+    page.wait_for_selector("body[data-ready]", state="attached")
     page.wait_for_function("() => document.body.dataset.taskId === 'practice-2'")
     page.keyboard.press("1")  # wrong (closer 1 expected)
     page.keyboard.press("Enter")
@@ -292,6 +294,9 @@ def test_practice_round_gives_feedback_then_the_real_tasks(page, live_server, ui
     ui.submit_and_wait(page, 1)
     (answer,) = ui.stored_answers(live_server, pid)  # practice answers are not data
     assert answer["answer"] == {"closer": 1}
+    # Passed on the server: a reload goes straight to the real tasks (nothing is left: the done page).
+    page.reload()
+    page.wait_for_selector("#done", state="attached")
 
 
 def test_a_participant_below_the_qualification_gets_no_task(page, live_server, ui):
@@ -301,6 +306,9 @@ def test_a_participant_below_the_qualification_gets_no_task(page, live_server, u
     ui.open_task(page, live_server, pid)
     page.keyboard.press("1")
     page.keyboard.press("Enter")
+    page.wait_for_selector("body[data-practice=failed]", state="attached")
+    assert "no tasks for you" in page.inner_text("#message")
+    page.reload()  # the server remembers the first answer: no second try
     page.wait_for_selector("body[data-practice=failed]", state="attached")
     assert "no tasks for you" in page.inner_text("#message")
     assert ui.stored_answers(live_server, pid) == []
