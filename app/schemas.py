@@ -141,10 +141,10 @@ class InvitesOut(BaseModel):
 
 
 class TaskForWorker(BaseModel):
+    """A task as a worker receives it: no external_id (an admin's id may carry the answer)."""
     id: int
     kind: str
     payload: dict[str, Any]
-    external_id: str | None = None
 
 
 class LeaseOut(BaseModel):

@@ -33,7 +33,7 @@ def add_commands(subparsers) -> None:
     target.add_argument("--build", help="build id (its stage projects are answered as they appear)")
     p.add_argument("--source", action="append", default=[], required=True,
                    help="generated source folder (pose set, scenes, portraits) or a JSON truth map "
-                        "{external_id: truth}; repeatable")
+                        "{external_id: truth} (needs --token); repeatable")
     p.add_argument("--workers", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--url", default=os.environ.get("CROWDSET_URL", "http://127.0.0.1:8000"))
@@ -123,6 +123,10 @@ def simulate_command(args) -> int:
         mix = parse_mix(args.mix)
     except (ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if truth.by_external_id and not args.token:
+        print("error: a JSON truth map {external_id: truth} needs --token (or CROWDSET_TOKEN): a lease carries no "
+              "external id, so the tasks' ids come from the admin task listing", file=sys.stderr)
         return 2
     vocabulary = None
     try:

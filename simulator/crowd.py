@@ -49,7 +49,6 @@ class CrowdConfig:
 @dataclass
 class Submission:
     task_id: Any
-    external_id: Any
     kind: str
     worker_id: str
     skill: str
@@ -62,7 +61,7 @@ class CrowdRun:
     project_id: Any
     counts: Counter = field(default_factory=Counter)
     submissions: list[Submission] = field(default_factory=list)
-    tasks: dict[Any, dict] = field(default_factory=dict)  # task id -> {kind, payload, external_id, truth}
+    tasks: dict[Any, dict] = field(default_factory=dict)  # task id -> {kind, payload, truth}
     workers: dict[str, str] = field(default_factory=dict)  # worker id -> skill
     errors: list[str] = field(default_factory=list)
     seconds: float = 0.0
@@ -82,6 +81,7 @@ class Crowd:
         headers = {"Authorization": f"Bearer {token}"} if token else {}
         self.client = httpx.Client(base_url=self.base_url, headers=headers, transport=transport,
                                    timeout=self.config.request_timeout_s)
+        self.token = token
         rng = np.random.default_rng([self.config.seed, 0])
         self.profiles: list[SkillProfile] = draw_profiles(self.config.n_workers, self.config.mix, rng,
                                                           self.config.profile_jitter)
@@ -102,6 +102,7 @@ class Crowd:
     # -- one project ------------------------------------------------------------------------------
     def run_project(self, project_id: Any, deadline: float | None = None, run: CrowdRun | None = None) -> CrowdRun:
         run = run or CrowdRun(project_id)
+        self._link_tasks(project_id)
         start = time.monotonic()
         deadline = deadline or start + self.config.max_seconds
         stop = threading.Event()
@@ -114,6 +115,26 @@ class Crowd:
         stop.set()
         run.seconds += time.monotonic() - start
         return run
+
+    def _link_tasks(self, project_id: Any) -> None:
+        """A truth map by external id, matched to the project's task ids through the admin task listing: a
+        lease carries no external id (an admin's id may carry the answer, so workers never see it)."""
+        link = getattr(self.truth_of, "link_tasks", None)
+        if link is None or not getattr(self.truth_of, "by_external_id", None):
+            return
+        if not self.token:
+            raise ValueError("a truth map by external id needs an admin token: the task ids of its external ids "
+                             "come from the admin task listing")
+        cursor = None
+        while True:
+            r = self.client.get(f"{API}/projects/{project_id}/tasks",
+                                params={"limit": 1000, **({} if cursor is None else {"cursor": cursor})})
+            r.raise_for_status()
+            page = r.json()
+            link((t["id"], t.get("external_id")) for t in page["tasks"])
+            cursor = page.get("next_cursor")
+            if cursor is None:
+                return
 
     def _count(self, run: CrowdRun, key: str, error: str | None = None) -> None:
         with self._lock:
@@ -209,8 +230,7 @@ class Crowd:
                 self._post(f"{API}/assignments/{assignment_id}/return", {"submit_token": token}, token_of_worker)
                 continue
             with self._lock:
-                run.tasks.setdefault(task["id"], {"kind": task["kind"], "payload": task["payload"],
-                                                  "external_id": task.get("external_id"), "truth": truth})
+                run.tasks.setdefault(task["id"], {"kind": task["kind"], "payload": task["payload"], "truth": truth})
             if rng.random() < cfg.abandon_rate:
                 if rng.random() < cfg.abandon_return_fraction:
                     r = self._post(f"{API}/assignments/{assignment_id}/return", {"submit_token": token},
@@ -231,8 +251,7 @@ class Crowd:
                          for _ in range(tries)]
             last = responses[-1]
             if last is not None and last.status_code == 200:
-                sub = Submission(task["id"], task.get("external_id"), task["kind"], worker_id, profile.name,
-                                 given, truth)
+                sub = Submission(task["id"], task["kind"], worker_id, profile.name, given, truth)
                 with self._lock:
                     run.counts["submitted"] += 1
                     run.counts["retried"] += tries - 1

@@ -1,8 +1,9 @@
 """Ground truth of tasks, as the simulated workers (and the report) look it up.
 
 A build registers its truth in one of two ways:
-- by external id: `TruthIndex({external_id: truth})` or `index.register(external_id, truth)`; the
-  lease response must then carry `task.external_id` (an added field of the API);
+- by external id: `TruthIndex({external_id: truth})` or `index.register(external_id, truth)`; a lease
+  carries no external id (an admin's id may carry the answer, so workers never get it), so the crowd
+  matches them to task ids through the admin task listing (`link_tasks`, which needs an admin token);
 - by what the payload shows, which needs nothing from the build: `TruthIndex.from_sources(dir, ...)`
   reads the generated source folders and recognises a task from its image file name, keypoint
   names, annotation ids or portrait ids. Any `callable(task) -> truth | None` works as well.
@@ -21,7 +22,7 @@ from __future__ import annotations
 import csv
 import json
 from pathlib import Path, PurePosixPath
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 from simulator.people import POSE_SET_FILE, pair_truth
 from simulator.portraits import load_portrait_truth
@@ -47,22 +48,30 @@ def _by_stored_name(folder: Path, records: Mapping[str, Any]) -> dict[str, Any]:
 
 
 class TruthIndex:
-    """`truth_of(task)`: external id first, then each payload resolver in turn; None when unknown."""
+    """`truth_of(task)`: the truth linked to the task's id first, then each payload resolver in turn; None
+    when unknown."""
 
     def __init__(self, by_external_id: Mapping[str, Any] | None = None):
         self.by_external_id: dict[str, Any] = dict(by_external_id or {})
+        self.by_task_id: dict[Any, Any] = {}
         self.resolvers: list[TruthOf] = []
 
     def register(self, external_id: str, truth: Any) -> None:
         self.by_external_id[str(external_id)] = truth
 
+    def link_tasks(self, tasks: Iterable[tuple[Any, str | None]]) -> None:
+        """(task id, external id) pairs as the admin task listing gives them: each task whose external id has
+        a truth gets it under its id."""
+        for task_id, external_id in tasks:
+            if external_id is not None and str(external_id) in self.by_external_id:
+                self.by_task_id[task_id] = self.by_external_id[str(external_id)]
+
     def add_resolver(self, resolver: TruthOf) -> None:
         self.resolvers.append(resolver)
 
     def __call__(self, task: Mapping[str, Any]) -> Any:
-        ext = task.get("external_id")
-        if ext is not None and str(ext) in self.by_external_id:
-            return self.by_external_id[str(ext)]
+        if task.get("id") in self.by_task_id:
+            return self.by_task_id[task["id"]]
         for resolver in self.resolvers:
             truth = resolver(task)
             if truth is not None:

@@ -94,8 +94,10 @@ def _lease_json(leased: core.Lease, worker_token: str | None = None) -> bytes:
     if worker_token is not None:
         fields["worker_token"] = worker_token
     head = to_json(fields)
-    task = b'"task":{"id":%d,"kind":%b,"payload":%b,"external_id":%b}}' % (
-        leased.task_id, to_json(leased.kind), leased.payload_json.encode(), to_json(leased.external_id))
+    # Not the task's external_id: an admin chooses it (often from the source's file names), so it may carry
+    # the answer; it stays in the admin API and the exports.
+    task = b'"task":{"id":%d,"kind":%b,"payload":%b}}' % (
+        leased.task_id, to_json(leased.kind), leased.payload_json.encode())
     return head[:-1] + b"," + task
 
 

@@ -74,7 +74,7 @@ class Lease:
     kind: str
     payload_json: str  # the stored JSON text, passed through to the response without a parse
     project_id: int
-    external_id: str | None = None
+    external_id: str | None = None  # the admin's id of the task: never sent to a worker (routers/assignments.py)
 
     @property
     def payload(self) -> dict[str, Any]:

@@ -13,6 +13,7 @@ from pydantic import BaseModel
 
 SHARED = Path(__file__).resolve().parents[2] / ".." / "shared"
 VVN_PATH = SHARED / "data" / "vvn" / "visual_verbnet_beta2015_ids.json"
+ADMIN_TOKEN = "fake-admin-token"
 
 
 @pytest.fixture(scope="session")
@@ -59,7 +60,10 @@ def _check(kind: str, payload: dict, answer: dict) -> None:
 
 
 class FakeService:
-    """Fixed redundancy, leases that expire, idempotent answers, per api.md's worker routes."""
+    """Fixed redundancy, leases that expire, idempotent answers, per api.md's worker routes; leases carry no
+    external id, the admin task listing (`admin_token`) does."""
+
+    admin_token = ADMIN_TOKEN
 
     def __init__(self, tasks: list[dict], redundancy: int = 3, lease_seconds: float = 0.3):
         self.tasks = {i + 1: {"id": i + 1, **t} for i, t in enumerate(tasks)}
@@ -105,9 +109,18 @@ class FakeService:
                         self.assignments[aid] = {"task_id": task["id"], "worker_id": body.worker_id, "token": token,
                                                  "state": "leased", "expires": now + self.lease_seconds}
                         return {"assignment_id": aid, "submit_token": token, "expires_at": "later",
-                                "task": {"id": task["id"], "kind": task["kind"], "payload": task["payload"],
-                                         "external_id": task.get("external_id")}}
+                                "task": {"id": task["id"], "kind": task["kind"], "payload": task["payload"]}}
             return Response(status_code=204)
+
+        @app.get("/api/v1/projects/{project_id}/tasks")
+        async def list_tasks(project_id: int, limit: int = 100, cursor: int = 0, authorization: str = Header("")):
+            """The admin task listing (ids and external ids), paged as the service pages it."""
+            if authorization != f"Bearer {ADMIN_TOKEN}":
+                raise HTTPException(401, "an admin token is required")
+            listed = [t for t in self.tasks.values() if t["id"] > cursor][:limit]
+            more = len(listed) == limit and listed[-1]["id"] < max(self.tasks)
+            return {"tasks": [{"id": t["id"], "external_id": t.get("external_id"), "payload": t["payload"]}
+                              for t in listed], "next_cursor": listed[-1]["id"] if more else None}
 
         @app.post("/api/v1/assignments/{aid}/answer")
         async def answer(aid: int, body: AnswerIn, authorization: str = Header("")):

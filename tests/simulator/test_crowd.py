@@ -2,6 +2,8 @@ import json
 import time
 from collections import Counter, defaultdict
 
+import pytest
+
 from simulator import cli, report
 from simulator.crowd import Crowd, CrowdConfig, stage_project_ids
 from simulator.people import write_pose_set
@@ -40,7 +42,8 @@ def test_crowd_completes_every_task_once_per_slot_despite_retries_and_abandons(t
     tasks = _pose_tasks(tmp_path / "lsp") + _portrait_tasks(tmp_path / "cmdp")
     service = fake_service(tasks, redundancy=3, lease_seconds=0.3)
     url = serve(service)
-    # Portrait truth registered by external id (as a build would); poses found from the payload.
+    # Portrait truth registered by external id (as a build would), which the leases do not carry: the crowd
+    # finds each task's id through the admin task listing. Poses are found from the payload.
     portrait_truth = TruthIndex.from_sources(tmp_path / "cmdp")
     truth = TruthIndex.from_sources(tmp_path / "lsp", by_external_id={
         t["external_id"]: portrait_truth({"kind": t["kind"], "payload": t["payload"]})
@@ -48,8 +51,13 @@ def test_crowd_completes_every_task_once_per_slot_despite_retries_and_abandons(t
     # 8 workers, 10 % abandons: a task runs out of fresh workers with probability ~1e-5.
     config = CrowdConfig(n_workers=8, mix={"good": 1.0}, seed=3, retry_rate=0.3, abandon_rate=0.1,
                          max_seconds=30)
-    with Crowd(url, truth, config) as crowd:
+    with Crowd(url, truth, config) as crowd:  # no admin token: the external ids cannot be matched
+        with pytest.raises(ValueError, match="needs an admin token"):
+            crowd.run_project(1)
+    assert not service.assignments
+    with Crowd(url, truth, config, token=service.admin_token) as crowd:
         run = crowd.run_project(1)
+    assert sorted(truth.by_task_id) == [tid for tid, t in service.tasks.items() if t["kind"] == "portrait_reorder"]
 
     assert run.counts["invalid_answer"] == 0 and run.counts["no_truth"] == 0, run.errors
     per_task = Counter(a["task_id"] for a in service.answers.values())
@@ -131,6 +139,13 @@ def test_cli_simulate_reports_figures(tmp_path, serve, fake_service, capsys):
     assert code == 0
     assert out["counts"]["1"]["submitted"] == 3 * 2 * (len(PAIRS) + 1)
     assert {f["kind"] for f in out["figures"]} == {"pairwise_depth", "orientation"}
+
+
+def test_cli_refuses_a_truth_map_by_external_id_without_a_token(tmp_path, capsys):
+    truth_map = tmp_path / "truth.json"
+    truth_map.write_text(json.dumps({"t0": {"closer": 1}}))
+    code = cli.main(["simulate", "--project", "1", "--source", str(truth_map), "--url", "http://127.0.0.1:9"])
+    assert code == 2 and "needs --token" in capsys.readouterr().err
 
 
 def test_stage_project_ids_reads_the_usual_shapes():
