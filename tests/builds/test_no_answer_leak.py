@@ -233,7 +233,8 @@ def test_coco_a_actions_send_only_the_pair_asked_about(builder):
     assert len(leases) == len(tasks) > 0
     text = page.text + "\n".join(leases)
     _assert_opaque_media(text)
-    for image in json.loads((sources_root(builder) / "scenes" / "annotations" / "instances.json").read_text())["images"]:
+    source = json.loads((sources_root(builder) / "scenes" / "annotations" / "instances.json").read_text())
+    for image in source["images"]:
         assert image["file_name"] not in text
     from simulator.truth import TruthIndex  # the simulator still knows the truth, from the subject and object ids
 
