@@ -180,3 +180,43 @@ def test_a_blocked_or_paused_refusal_comes_before_the_practice_check(service, mi
     headers = _bearer(service, pid, "paused-out")
     assert service.admin.patch(f"/api/v1/projects/{pid}", json={"status": "paused"}).status_code == 200
     assert _lease(service, pid, headers).status_code == 204  # nothing to lease, whatever the practice says
+
+
+def test_two_answers_in_flight_to_one_item_keep_the_first(service):
+    """A script sending two answers to one item at once: the one that commits first counts, the other gets
+    its verdict (`first: false`). On PostgreSQL the second insert waits on the unique key, then finds the
+    first; on SQLite the second transaction waits to begin."""
+    import threading
+    from datetime import datetime, timezone
+
+    from app.models import WorkerSession
+    from app.services import practice as practice_svc
+    from app.worker_core import practice as rules
+
+    pid = _project(service, min_correct=1)
+    _bearer(service, pid, "racer")
+    maker = service.app.state.sessionmaker
+    now = datetime.now(timezone.utc)
+    with maker() as first:
+        held = first.scalars(select(WorkerSession).where(WorkerSession.project_id == pid)).one()
+        config = service.admin.get(f"/api/v1/projects/{pid}").json()["config"]
+        first.add(PracticeAnswer(project_id=pid, worker_id=held.worker_id, session_id=held.id,
+                                 item_key=rules.item_key(config["practice"][0]), item_index=0, answer=WRONG[0],
+                                 correct=False, created_at=now))
+        first.flush()  # written, not committed: the second request comes in now
+        replies: list[dict] = []
+
+        def second() -> None:
+            with maker() as other:
+                mine = other.get(WorkerSession, held.id)
+                replies.append(practice_svc.answer(other, pid, mine, 0, RIGHT[0], now))
+
+        thread = threading.Thread(target=second)
+        thread.start()
+        thread.join(0.5)
+        first.commit()
+        thread.join(30)
+    assert len(replies) == 1, "the second answer did not finish"
+    assert (replies[0]["first"], replies[0]["answer"], replies[0]["correct"]) == (False, WRONG[0], False)
+    with maker() as session:
+        assert session.scalar(select(func.count()).select_from(PracticeAnswer)) == 1
