@@ -23,7 +23,7 @@ from sqlalchemy.orm import Session
 from app.security import hash_token, new_assignment_id, new_submit_token
 from app.services.errors import Conflict, Forbidden, NotFound, ServiceError, TooMany, Unauthorized
 from app.statuses import ProjectStatus
-from app.worker_core import lease_order
+from app.worker_core import lease_order, practice
 from app.worker_core.requests import Lease, LeaseRequest
 from app.worker_core.sessions import CREDENTIAL_REQUIRED
 from app.worker_core.worker_sql import (
@@ -83,6 +83,8 @@ class LeaseObstacle(StrEnum):
     OWN_ORDER = "the project has a lease order of its own (config.lease_order, worker_core/lease_order.py)"
     LINKED = ("the identity is linked to others of one person: their tasks are left out and counted against "
               "max_tasks_per_worker too")
+    QUALIFICATION = ("the project leases only to workers who passed its practice round "
+                     "(config.qualification_min_correct, worker_core/practice.py): their score is read first")
 
 
 def lease_obstacles(project_id: int, ctx: LeaseContext) -> frozenset[LeaseObstacle]:
@@ -111,6 +113,8 @@ def lease_obstacles(project_id: int, ctx: LeaseContext) -> frozenset[LeaseObstac
         obstacles.add(LeaseObstacle.OWN_ORDER)
     if ctx.person_id is not None:
         obstacles.add(LeaseObstacle.LINKED)
+    if practice.qualifies(ctx.config):
+        obstacles.add(LeaseObstacle.QUALIFICATION)
     return frozenset(obstacles)
 
 
@@ -166,6 +170,10 @@ def lease_in(tx: WorkerTx, request: LeaseRequest) -> Lease | None:
         return None
     kind, worker_id, session_id = ctx.kind, ctx.worker_id, ctx.session_id
     assert kind is not None  # lease_obstacles raised otherwise
+    if LeaseObstacle.QUALIFICATION in obstacles:
+        stored = {key: bool(correct) for key, correct in
+                  tx.run("practice_results", {"pid": project_id, "wid": worker_id}).fetchall()}
+        practice.refuse_unqualified(project_id, ctx.config, stored)
 
     if held is not None:
         # Only the session that took it may resume it (a lease from before sessions, or another's, is not
