@@ -1,6 +1,7 @@
 """The FastAPI application: wiring only (routers, middleware, error mapping, state)."""
 from __future__ import annotations
 
+import functools
 import gc
 import secrets
 import sqlite3
@@ -90,10 +91,11 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
     app.state.signing_key = signing_key(settings, engine)
     # The worker routes' database work: many leases and answers per transaction, with the services'
     # after-answer work registered (here and in the database process).
-    worker_hooks.install()
+    setup = functools.partial(worker_hooks.install, inline=settings.after_answer_inline)
+    setup()
     app.state.dispatcher = WorkerDispatcher(engine, max_batch=settings.dispatch_batch,
                                             threads=settings.dispatch_threads or None,
-                                            process=settings.dispatch_process, child_setup=worker_hooks.install)
+                                            process=settings.dispatch_process, child_setup=setup)
     app.state.job_runner = None
     if settings.job_worker:
         from app.jobs import JobRunner

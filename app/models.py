@@ -14,6 +14,7 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    false,
     text,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
@@ -280,6 +281,22 @@ class Job(Base):
     error: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[datetime]
     started_at: Mapped[datetime | None]
+    finished_at: Mapped[datetime | None]
+    # A coalesced job asked for again while it ran: run it once more when it ends (migration 0011).
+    rerun: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+
+
+class Backup(Base):
+    """A backup of the whole database, written by a job (app/backup.py): the file under a temporary name
+    renamed into place, then its manifest (size, sha256); `done` only after both (migration 0011)."""
+
+    __tablename__ = "backups"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    status: Mapped[str] = mapped_column(String(20), default="pending")
+    path: Mapped[str | None] = mapped_column(Text)
+    manifest: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    error: Mapped[str | None] = mapped_column(Text)
+    created_at: Mapped[datetime]
     finished_at: Mapped[datetime | None]
 
 

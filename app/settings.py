@@ -83,8 +83,12 @@ class Settings(BaseSettings):
         "the database client's work does not hold the server's GIL (`crowdset serve` sets it when there "
         "are more cores than server processes)."))
     job_worker: bool = Field(True, description=(
-        "Run background jobs (consolidations, exports, stage transitions; docs/jobs.md) on a thread of each "
+        "Run background jobs (consolidations, exports, stage transitions, adaptive refits, gold checks, backups; docs/jobs.md) on a thread of each "
         "serving process; off: only `crowdset worker` processes run them."))
+    after_answer_inline: bool = Field(False, description=(
+        "The plain path, for differential tests and benchmarks: decide an adaptive task that reached its "
+        "required answers, and check a worker's gold accuracy, inside the answer's transaction instead of "
+        "in the refit and gold jobs (docs/jobs.md)."))
     job_lease_seconds: float = Field(60.0, gt=0, description=(
         "A running job's lease, renewed by its worker every quarter of it; once it runs out the worker is "
         "taken for dead and another may claim the job."))

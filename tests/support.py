@@ -310,3 +310,30 @@ def assert_close_in_content(a, b, path="$", *, same_types=False):
         assert math.isclose(a, b, rel_tol=0, abs_tol=1e-9), path
     else:
         assert a == b and (not same_types or type(a) is type(b)), path
+
+
+def settle_jobs(app, timeout: float = 30.0) -> None:
+    """Run the due jobs (refits, gold checks, stage transitions) until none is due or running: what an
+    answer left to a job (app/jobs) is then done. The app's own runner may take some meanwhile."""
+    import time
+
+    from sqlalchemy import and_, func, or_, select
+
+    from app.clock import utcnow
+    from app.jobs import JobRunner
+    from app.models import Job
+
+    runner = app.state.job_runner or JobRunner(app.state.sessionmaker, app.state.settings)
+    deadline = time.monotonic() + timeout
+    while True:
+        if runner.run_one() is not None:
+            continue
+        with app.state.sessionmaker() as session:
+            busy = session.scalar(select(func.count()).select_from(Job).where(or_(
+                and_(Job.status == "queued", Job.run_after <= utcnow()), Job.status == "running")))
+            session.commit()
+        if not busy:
+            return
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{busy} job(s) still due or running after {timeout} s")
+        time.sleep(0.01)

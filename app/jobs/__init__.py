@@ -100,6 +100,46 @@ def enqueue_advance_in(tx, project_id: int, max_attempts: int = 3) -> None:
     wake()
 
 
+# A coalesced job: one pending run per key however many answers ask for it. Asked for while it waits:
+# nothing to do (its run will see what asked). While it runs: `rerun`, so that it runs once more after
+# it ends (its run may have read the database before what asked committed). Done or failed: queued
+# again. The SET expressions read the row as it was, so `jobs.status` is the status before this write.
+_REQUEUED = {"status": "'queued'", "attempts": "0", "error": "NULL", "run_after": "excluded.run_after",
+             "lease_owner": "NULL", "lease_expires_at": "NULL", "finished_at": "NULL", "progress": "0"}
+_COALESCE_SQL = (
+    "INSERT INTO jobs (kind, dedup_key, payload, status, attempts, max_attempts, run_after, progress, created_at, "
+    "rerun) VALUES (:kind, :key, {json:payload}, 'queued', 0, :max_attempts, :now, 0, :now, :no) "
+    "ON CONFLICT (dedup_key) DO UPDATE SET rerun = (jobs.status = 'running'), "
+    + ", ".join(f"{column} = CASE WHEN jobs.status = 'running' THEN jobs.{column} ELSE {value} END"
+                for column, value in _REQUEUED.items())
+    + " WHERE jobs.status IN ('done', 'failed') OR (jobs.status = 'running' AND NOT jobs.rerun)")
+
+
+def refit_key(project_id: int) -> str:
+    return f"refit:{project_id}"
+
+
+def gold_key(project_id: int, worker_id: int) -> str:
+    return f"gold:{project_id}:{worker_id}"
+
+
+def enqueue_coalesced_in(tx, kind: str, key: str, payload: dict[str, Any], max_attempts: int = 3) -> None:
+    """In a worker transaction (`WorkerTx`) or a session's (`enqueue_coalesced`): ask for the job `key`,
+    coalesced (`_COALESCE_SQL`). On PostgreSQL the statement locks the job's row until the answer commits,
+    so a runner finishing that job sees the answer's rows or sees its `rerun`."""
+    tx.cursor.execute(tx.dialect.sql(_COALESCE_SQL), {
+        "kind": kind, "key": key, "payload": json.dumps(payload), "max_attempts": max_attempts,
+        "now": tx.dialect.when(utcnow()), "no": False})
+    wake()
+
+
+def enqueue_coalesced(session: Session, kind: str, key: str, payload: dict[str, Any]) -> None:
+    """`enqueue_coalesced_in` in a Session's transaction (the caller commits)."""
+    from app.worker_core.worker_sql import WorkerTx
+
+    enqueue_coalesced_in(WorkerTx(session.connection(), session), kind, key, payload)
+
+
 def job_for(session: Session, key: str) -> Job | None:
     return session.scalar(select(Job).where(Job.dedup_key == key))
 
@@ -224,7 +264,7 @@ class JobRunner:
                     if job_id is not None:
                         return None
                     continue
-                job.status, job.lease_owner = RUNNING, self.owner
+                job.status, job.lease_owner, job.rerun = RUNNING, self.owner, False
                 job.lease_expires_at = now + timedelta(seconds=self.lease_seconds)
                 job.attempts += 1
                 job.started_at = job.started_at or now
@@ -308,7 +348,12 @@ class JobRunner:
                         session.commit()
                         log.warning("job %s: lease lost before it finished", job.id)
                         return
-                    if outcome is None:
+                    if outcome is None and owned.rerun:  # asked for again while it ran: once more
+                        owned.status, owned.attempts, owned.error, owned.rerun = QUEUED, 0, None, False
+                        owned.run_after, owned.progress = utcnow(), 0.0
+                        owned.lease_owner, owned.lease_expires_at = None, None
+                        wake()
+                    elif outcome is None:
                         owned.status, owned.progress, owned.error = DONE, 1.0, None
                         owned.finished_at = utcnow()
                         owned.lease_owner, owned.lease_expires_at = None, None
@@ -356,13 +401,16 @@ class JobRunner:
 
     # the loop ----------------------------------------------------------------------------------------
     def sweep(self) -> None:
-        """Queue the stage transitions that no answer queued (a stage completed by a review, a race)."""
-        from app.services import builds
+        """Queue the stage transitions that no answer queued (a stage completed by a review, a race), and
+        the refits of tasks that wait for a decision with no job (adaptive redundancy turned on later)."""
+        from app.services import builds, refits
 
         with self.sessionmaker() as session:
             for project_id in builds.complete_current_stages(session):
                 enqueue(session, "advance", advance_key(project_id), {"project_id": project_id},
                         requeue_finished=True)
+            for project_id in refits.projects_awaiting(session):
+                enqueue_coalesced(session, "refit", refit_key(project_id), {"project_id": project_id})
             session.commit()
 
     def run_forever(self, stop: threading.Event | None = None) -> None:

@@ -66,3 +66,25 @@ def advance_job(ctx, payload: dict) -> None:
             return
         builds.advance(session, project.build_id, ctx.now())
     faults.point("advance.committed")
+
+
+@handler("refit")
+def refit_job(ctx, payload: dict) -> None:
+    """An adaptive project's refit: decide the tasks that reached their required answers
+    (app/services/refits.py; idempotent, coalesced: one pending a project)."""
+    from app.services import refits
+
+    refits.decide_pending(ctx.session, payload["project_id"])
+    faults.point("refit.committed")
+
+
+@handler("gold")
+def gold_job(ctx, payload: dict) -> None:
+    """A worker's gold check after a gold answer: block them if their gold accuracy fell below the
+    project's threshold (idempotent: run again, it reads the same answers)."""
+    from app.services import gold
+
+    with ctx.session() as session:
+        gold.check_worker(session, payload["project_id"], payload["worker_id"])
+        faults.point("gold.before_commit")
+        session.commit()

@@ -30,16 +30,18 @@ from app.services.predictions import machine_votes
 from app.statuses import TaskStatus, counts_as_vote
 from consolidation.machine import MACHINE_PREFIX, MachineWorker
 
-# project id -> (votes seen, last answer id seen, fitted model, worker code of each worker name)
-_cache: dict[int, tuple[int, int, cons.OnlineBinary, dict[str, int]]] = {}
+# (database, project id) -> (votes seen, last answer id seen, fitted model, worker code of each worker name).
+# The database is in the key: a process (a job runner, a test) may serve more than one.
+_cache: dict[tuple[str, int], tuple[int, int, cons.OnlineBinary, dict[str, int]]] = {}
 _lock = threading.Lock()
 REFIT_GROWTH = 1.10
 
 
 def _model(session: Session, project: Project) -> tuple[cons.OnlineBinary, dict[str, int]]:
     """The project's crowd model, fitted on worker codes, and the code of each worker name."""
+    key = _cache_key(session, project.id)
     with _lock:
-        cached = _cache.get(project.id)
+        cached = _cache.get(key)
     if cached is not None:
         seen, last_id, model, code_of = cached
         # Only the answers since the last fit are counted (index on project_id, id): this runs on every
@@ -70,8 +72,19 @@ def _model(session: Session, project: Project) -> tuple[cons.OnlineBinary, dict[
                   np.concatenate([np.asarray(votes.worker_codes), np.asarray(mw, dtype=np.int64)]),
                   np.concatenate([np.asarray(votes["label"]), np.asarray(ml, dtype=np.int64)]))
     with _lock:
-        _cache[project.id] = (len(votes), last_id, model, code_of)
+        _cache[key] = (len(votes), last_id, model, code_of)
     return model, code_of
+
+
+def _cache_key(session: Session, project_id: int) -> tuple[str, int]:
+    return session.get_bind().engine.url.render_as_string(hide_password=True), project_id
+
+
+def warm(session: Session, project: Project) -> None:
+    """Fit (or refresh) the project's model in this process's cache, e.g. on a read-only session before
+    the refit job's short write (app/services/refits.py)."""
+    if get_kind(project.kind).single_label:
+        _model(session, project)
 
 
 def machine_name(predictor: str, score: float | None) -> str:
@@ -80,9 +93,10 @@ def machine_name(predictor: str, score: float | None) -> str:
 
 
 def forget(project_id: int) -> None:
-    """Drop the cached fit (new machine votes: the records must be learned again)."""
+    """Drop the cached fit (new machine votes: the records must be learned again), in every database."""
     with _lock:
-        _cache.pop(project_id, None)
+        for key in [key for key in _cache if key[1] == project_id]:
+            del _cache[key]
 
 
 def task_risk(session: Session, project: Project, task: Task) -> tuple[float, float, int]:

@@ -38,6 +38,15 @@ def enforce_gold_threshold(session: Session, project: Project, worker: Worker) -
     return True
 
 
+def check_worker(session: Session, project_id: int, worker_id: int) -> bool:
+    """`enforce_gold_threshold` by ids: the gold job's work (idempotent: a blocked worker stays blocked,
+    a check run again reads the same answers)."""
+    project, worker = session.get(Project, project_id), session.get(Worker, worker_id)
+    if project is None or worker is None:
+        return False
+    return enforce_gold_threshold(session, project, worker)
+
+
 def kofn_against_gold(session: Session, project: Project) -> list[dict]:
     """Precision/recall of every k-of-n rule against the gold subset (how COCO-a chose 3 of 5)."""
     import consolidation as cons

@@ -7,7 +7,6 @@ from __future__ import annotations
 from sqlalchemy.orm import Session
 
 from app import jobs
-from app.models import Project, Worker
 from app.services import gold, redundancy
 from app.worker_core import hooks
 from app.worker_core.requests import SubmitResult
@@ -20,9 +19,7 @@ def _adaptive_completion(session: Session, project_id: int, task_id: int, answer
 
 
 def _gold_answered(session: Session, project_id: int, worker_id: int) -> None:
-    project, worker = session.get(Project, project_id), session.get(Worker, worker_id)
-    assert project is not None and worker is not None
-    gold.enforce_gold_threshold(session, project, worker)
+    gold.check_worker(session, project_id, worker_id)
 
 
 def _queue_stage_advance(tx: WorkerTx, result: SubmitResult) -> None:
@@ -34,6 +31,25 @@ def _queue_stage_advance(tx: WorkerTx, result: SubmitResult) -> None:
         jobs.enqueue_advance_in(tx, result.project_id)
 
 
-def install() -> None:
+def _queue_refit(tx: WorkerTx, result: SubmitResult) -> None:
+    """An answer that brought an adaptive task to its required answers queues its project's refit job,
+    coalesced (one pending a project), which decides the task (app/services/refits.py)."""
+    if result.awaiting_decision:
+        assert result.project_id is not None
+        jobs.enqueue_coalesced_in(tx, "refit", jobs.refit_key(result.project_id), {"project_id": result.project_id})
+
+
+def _queue_gold_check(tx: WorkerTx, result: SubmitResult) -> None:
+    """A gold task's answer queues its worker's gold check (coalesced per project and worker): a worker
+    below the project's gold accuracy is blocked by the job, one job after the answer that showed it."""
+    if result.gold_worker_id is not None:
+        assert result.project_id is not None
+        jobs.enqueue_coalesced_in(tx, "gold", jobs.gold_key(result.project_id, result.gold_worker_id),
+                                  {"project_id": result.project_id, "worker_id": result.gold_worker_id})
+
+
+def install(inline: bool = False) -> None:
+    """`inline`: the plain path (setting `after_answer_inline`), deciding adaptive tasks and checking gold
+    inside the answer's transaction, for the differential tests and benchmarks."""
     hooks.register(completion=_adaptive_completion, gold_answered=_gold_answered,
-                   after_answer=[_queue_stage_advance])
+                   after_answer=[_queue_refit, _queue_gold_check, _queue_stage_advance], inline=inline)

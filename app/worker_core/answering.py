@@ -110,8 +110,9 @@ class AnswerObstacle(StrEnum):
     BLOCKED = "the worker is blocked: a 403"
     EXPIRED = "the lease expired: the answer keeps its slot only if nobody took it"
     NEWLY_TOO_FAST = "answered faster than the project's minimum by a worker not yet flagged: flags them"
-    GOLD = "a gold task: the gold check runs after it (the ORM)"
-    ADAPTIVE_COMPLETION = "it reaches the required answers under adaptive redundancy: the crowd model decides"
+    GOLD = "a gold task: its worker's gold check is queued as a job (inline: run on the ORM)"
+    ADAPTIVE_COMPLETION = ("it reaches the required answers under adaptive redundancy: the refit job decides "
+                           "(inline: the crowd model, on the ORM)")
 
 
 def too_fast(active_ms: int | None, min_seconds_on_task: float | None, kind: str) -> bool:
@@ -193,8 +194,12 @@ def answer_in(tx: WorkerTx, request: AnswerRequest) -> SubmitResult:
     params = {"aid": aid, "pid": project_id, "tid": task_id, "wid": worker_id, "answer": json.dumps(stored_answer),
               "csid": request.client_submission_id, "started": ctx.leased_at, "now": tx.dialect.when(now),
               "active_ms": request.active_ms, "flagged_fast": flagged_fast, "count": answers_count}
-    if AnswerObstacle.ADAPTIVE_COMPLETION not in obstacles:
-        params["status"], params["required"] = _fixed_next_state(answers_count, required)
+    awaiting = AnswerObstacle.ADAPTIVE_COMPLETION in obstacles and not HOOKS.inline
+    if AnswerObstacle.ADAPTIVE_COMPLETION not in obstacles or awaiting:
+        # Awaiting: the task stays open with no free slot (its answers reach what it requires), so no lease
+        # takes it until the refit job decides it (app/services/refits.py).
+        params["status"], params["required"] = ((TaskStatus.OPEN, required) if awaiting
+                                                else _fixed_next_state(answers_count, required))
         if tx.postgres:
             # The task's next state is known before the write: the three writes as one statement (one round trip).
             tx.run("record_answer", params)
@@ -211,12 +216,15 @@ def answer_in(tx: WorkerTx, request: AnswerRequest) -> SubmitResult:
                                                                        required)
         tx.settle()
         tx.run("count_answer", params)
-    if AnswerObstacle.GOLD in obstacles:
+    gold = AnswerObstacle.GOLD in obstacles
+    if gold and HOOKS.inline:
         session = tx.session()
         HOOKS.gold_check()(session, project_id, worker_id)
         tx.settle()
     return SubmitResult.stored(params["status"] == TaskStatus.COMPLETE, project_id=project_id,
-                               build_id=ctx.build_id, worker=ctx.worker, credential_hash=ctx.session_hash)
+                               build_id=ctx.build_id, worker=ctx.worker, credential_hash=ctx.session_hash,
+                               awaiting_decision=awaiting, gold_worker_id=worker_id if gold and not HOOKS.inline
+                               else None)
 
 
 def _fixed_next_state(answers_count: int, required: int) -> tuple[str, int]:

@@ -4,13 +4,15 @@ Why a registry: the core imports nothing of gold, adaptive redundancy or builds 
 consolidation models and the project services, which import the core's answer validation); it calls what
 was registered here. Three hooks:
 
-- `completion`: whether a task that reached its required answers is complete, for a project with
-  adaptive redundancy (`(status, required answers)`; it reads the answers, this one included). In the
-  answer's transaction, since the task's status is part of what the answer writes.
-- `gold_answered`: after a gold task's answer is written (the gold accuracy check may block the worker).
 - `after_answer`: after every answer that counted, in the answer's transaction, on its `WorkerTx` (no
   ORM: a SQLite batch stays on the event loop). Heavy work is enqueued here as a durable job (app/jobs),
-  never run inside the group commit: a build's next stage is one such job.
+  never run inside the group commit: a build's next stage, an adaptive project's refit (which decides the
+  tasks that reached their required answers: `SubmitResult.awaiting_decision`) and a worker's gold check
+  (`SubmitResult.gold_worker_id`) are such jobs.
+- `completion` and `gold_answered`: the plain path that the jobs replace, kept for the differential tests
+  and benchmarks (`inline=True`, setting `after_answer_inline`): the crowd model decides a task that
+  reached its required answers (`(status, required answers)`; it reads the answers, this one included),
+  and the gold accuracy check runs, inside the answer's transaction, on the ORM.
 
 A project that needs a hook nobody registered is refused with a RuntimeError (a 500), never answered as
 if it had no such rule.
@@ -36,6 +38,7 @@ class AnswerHooks:
     completion: CompletionRule | None = None
     gold_answered: GoldCheck | None = None
     after_answer: list[AfterAnswer] = field(default_factory=list)
+    inline: bool = False  # the plain path: decide and check gold in the answer's transaction
 
     def completion_rule(self) -> CompletionRule:
         if self.completion is None:
@@ -53,8 +56,10 @@ class AnswerHooks:
 HOOKS = AnswerHooks()
 
 
-def register(*, completion: CompletionRule, gold_answered: GoldCheck, after_answer: list[AfterAnswer]) -> None:
+def register(*, completion: CompletionRule, gold_answered: GoldCheck, after_answer: list[AfterAnswer],
+             inline: bool = False) -> None:
     """Set every hook at once (again: replaced, so that installing twice changes nothing)."""
     HOOKS.completion = completion
     HOOKS.gold_answered = gold_answered
     HOOKS.after_answer = list(after_answer)
+    HOOKS.inline = inline

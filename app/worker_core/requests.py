@@ -91,6 +91,9 @@ class SubmitResult:
     build_id: int | None = None
     worker: tuple[str, str] | None = None  # (source, external id) of the worker who answered
     credential_hash: str | None = None  # the session that answered (its next lease is that session's)
+    # The task reached its required answers under adaptive redundancy: the refit job decides it.
+    awaiting_decision: bool = False
+    gold_worker_id: int | None = None  # a gold task's answer: this worker's gold check is queued
 
     @classmethod
     def stored(cls, task_complete: bool, **fields) -> SubmitResult:

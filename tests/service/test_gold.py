@@ -1,7 +1,9 @@
 """Gold tasks: mixed into a worker's stream, accuracy per worker, automatic block, k-of-n against gold."""
 from __future__ import annotations
 
-from support import depth_payload
+import pytest
+import sqlalchemy as sa
+from support import depth_payload, settle_jobs
 
 
 def interactions_payload(i: int) -> dict:
@@ -28,6 +30,7 @@ def test_worker_below_gold_threshold_is_blocked_and_excluded(service):
                               json={"submit_token": lease["submit_token"], "answer": {"closer": 0}})
         assert r.status_code == 200
     assert all(seen_gold)  # gold_rate 1: gold tasks come first
+    settle_jobs(service.app)  # the gold check is a job after the answer
     assert service.anon.post(f"/api/v1/projects/{pid}/assignments", json={"worker_id": "liar"}).status_code == 403
     stats = {w["worker_id"]: w for w in service.admin.get(f"/api/v1/projects/{pid}/workers").json()}
     assert stats["liar"]["blocked"] and stats["liar"]["gold_accuracy"] == 0.0
