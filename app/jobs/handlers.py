@@ -54,17 +54,19 @@ def _advance_failed(session: Session, payload: dict, reason: str) -> None:
 
 @handler("advance", failed=_advance_failed)
 def advance_job(ctx, payload: dict) -> None:
-    """A build's stage transition: consolidate the finished stage and create the next one, in one
-    transaction (`builds.advance`), so that a crash leaves the build as it was, to be advanced again."""
+    """A build's stage transition: consolidate the finished stage on a read-only snapshot, then store it and
+    create the next one in one short transaction (`builds.advance`), so that a crash leaves the build as it
+    was, to be advanced again."""
     from app.models import Project
     from app.services import builds
 
     with ctx.session() as session:
         project = session.get(Project, payload["project_id"])
-        if project is None or project.build_id is None:
-            session.commit()
+        build_id = project.build_id if project is not None else None
+        session.commit()  # no transaction left open while `advance` fits (on SQLite: the write lock)
+        if build_id is None:
             return
-        builds.advance(session, project.build_id, ctx.now())
+        builds.advance(session, build_id, ctx.now())
     faults.point("advance.committed")
 
 

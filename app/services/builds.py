@@ -20,6 +20,7 @@ import exports
 import exports._io
 from annotation_tasks import coco_a_actions, get_kind
 from annotation_tasks import media as media_names
+from app.db import read_only_bind
 from app.jobs import faults
 from app.models import Build, Project, Task
 from app.services import consolidate, projects
@@ -386,25 +387,76 @@ def stage_complete(session: Session, project_id: int) -> bool:
     return total > 0 and total == done
 
 
-def advance(session: Session, build_id: int, now: datetime) -> Build:
-    """Consolidate the current stage if it is complete and start the next one (or finish)."""
+MAX_ADVANCE_ROUNDS = 5  # fits of one transition whose votes changed under it before it could write
+
+
+def advance(session: Session, build_id: int, now: datetime) -> Build | None:
+    """Consolidate the current stage if it is complete and start the next one (or finish).
+
+    Why in two parts: the consolidation's fit is the long part, and on SQLite a write transaction holds
+    the database's one write lock, so every answer of every project waited for it. The fit reads a
+    snapshot (a read-only session: on SQLite a deferred transaction, no write lock); then one short
+    write, under the build's row lock, checks that what it read still holds (the build at that stage,
+    the stage complete, the same votes) and stores the run and the next stage. If the votes changed
+    meanwhile (a review, a block), it fits again."""
+    for _ in range(MAX_ADVANCE_ROUNDS):
+        with Session(bind=read_only_bind(session.get_bind()), expire_on_commit=False) as reader:
+            build = reader.get(Build, build_id)
+            if build is None or build.status != BuildStatus.RUNNING:
+                reader.commit()
+                return build
+            recipe = RECIPES[build.recipe]
+            index = build.state["stage_index"]
+            project_id = build.state["stages"][index]["project_id"]
+            if not stage_complete(reader, project_id):
+                reader.commit()
+                return build
+            spec = recipe.stages[index]
+            params = dict(spec.params)
+            if "k" in build.params and spec.method == "kofn":
+                params["k"] = int(build.params["k"])
+            basis = _votes_basis(reader, project_id)
+            method, results = consolidate.fit_results(reader, reader.get(Project, project_id), spec.method, params)
+            with consolidate.made(results) as items:
+                reader.commit()
+                written = _write_advance(session, build_id, index, basis, recipe, method, params, results, items, now)
+        if written is _STALE:
+            continue
+        if written.status == BuildStatus.RUNNING and written.state["stage_index"] != index:
+            continue  # the next stage may have nothing to ask (e.g. every subject occluded): on at once
+        return written
+    raise RuntimeError(f"build {build_id}: the stage's votes kept changing while it was consolidated")
+
+
+_STALE = object()
+
+
+def _votes_basis(session: Session, project_id: int) -> tuple:
+    """What a consolidation of the project read: its answers and which of them vote (reviews, blocks)."""
+    from app.models import Answer, Assignment, Worker
+    from app.statuses import counts_as_vote
+
+    return tuple(session.execute(
+        select(func.count(Answer.id), func.max(Answer.id),
+               func.count().filter(counts_as_vote(Assignment.status, Worker.blocked)))
+        .join(Assignment, Assignment.id == Answer.assignment_id).join(Worker, Worker.id == Answer.worker_id)
+        .where(Answer.project_id == project_id)).one())
+
+
+def _write_advance(session: Session, build_id: int, index: int, basis: tuple, recipe: Recipe, method: str,
+                   params: dict, results, items, now: datetime):
+    """The transition's write, if the snapshot it was fitted on still holds (else `_STALE`, rolled back)."""
     build = _lock_build(session, build_id)
-    if build.status != BuildStatus.RUNNING:
-        session.commit()
-        return build
-    recipe = RECIPES[build.recipe]
     state = dict(build.state)
-    index = state["stage_index"]
-    current = state["stages"][index]
-    if not stage_complete(session, current["project_id"]):
+    project_id = state["stages"][index]["project_id"]
+    if build.status != BuildStatus.RUNNING or state["stage_index"] != index:
         session.commit()
-        return build
-    spec = recipe.stages[index]
-    project = session.get(Project, current["project_id"])
-    params = dict(spec.params)
-    if "k" in build.params and spec.method == "kofn":
-        params["k"] = int(build.params["k"])
-    run = consolidate.run_now(session, project, spec.method, params, now)
+        return build  # another process advanced it meanwhile
+    if not stage_complete(session, project_id) or _votes_basis(session, project_id) != basis:
+        session.rollback()
+        return _STALE
+    project = session.get(Project, project_id)
+    run = consolidate.store_done(session, project_id, method, params, results, items, now)
     stages = [dict(s) for s in state["stages"]]
     stages[index]["consolidation_id"] = run.id
     if index + 1 < len(recipe.stages):
@@ -413,10 +465,6 @@ def advance(session: Session, build_id: int, now: datetime) -> Build:
         next_project = _create_stage(session, build, nxt, payloads, build.params, now)
         stages.append({"name": nxt.name, "project_id": next_project.id})
         state.update(stage_index=index + 1, stages=stages)
-        if not payloads:  # e.g. every subject occluded: nothing to ask, move on at once
-            build.state = state
-            session.flush()
-            return advance(session, build_id, now)
     else:
         state.update(stages=stages, consolidated_at=now.isoformat())
         build.status = BuildStatus.CONSOLIDATED

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from support import settle_jobs
 from annotation_tasks.keypoints import generate_tasks, persons_from_coco
 
 COCO_SAMPLE = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "coco_sample" / "test_coco.json"
@@ -190,6 +191,7 @@ def test_adaptive_redundancy_stops_a_person_once_every_part_is_sure(sqlite_servi
     for worker, decide in (("alice", careful), ("bob", mixes_arms_on_disputed)):
         for _ in range(2):
             assert answer_once(svc.admin, pid, worker, decide) is not None
+    settle_jobs(svc.app)  # the refit job decides the tasks that reached their votes
     tasks = {t["id"]: t for t in svc.admin.get(f"/api/v1/projects/{pid}/tasks").json()["tasks"]}
     assert tasks[agreed]["status"] == "complete" and tasks[agreed]["answers_count"] == 2
     assert tasks[disputed]["status"] == "open" and tasks[disputed]["required_answers"] == 3
@@ -197,6 +199,7 @@ def test_adaptive_redundancy_stops_a_person_once_every_part_is_sure(sqlite_servi
     leased = answer_once(svc.admin, pid, "carol", careful)
     assert leased["id"] == disputed
     assert answer_once(svc.admin, pid, "dave", careful) is None
+    settle_jobs(svc.app)
     tasks = {t["id"]: t for t in svc.admin.get(f"/api/v1/projects/{pid}/tasks").json()["tasks"]}
     assert tasks[disputed]["status"] == "complete" and tasks[disputed]["answers_count"] == 3
 

@@ -23,10 +23,12 @@ from app.services.consolidate.runs import (
     get,
     job_key,
     latest,
+    made,
     mark_failed,
     mark_retrying,
     run_now,
     start,
+    store_done,
     task_payloads,
 )
 from app.services.consolidate.votes import ListValued, Votes, counted_votes, label_column, vote_column
@@ -34,6 +36,6 @@ from app.services.consolidate.votes import ListValued, Votes, counted_votes, lab
 __all__ = [
     "METHODS", "NO_RESULTS", "ListValued", "Method", "RangeResults", "Results", "SpilledResults", "Votes", "compute",
     "counted_votes", "current", "execute", "fit_results", "get", "job_key", "label_column", "latest",
-    "mark_failed", "mark_retrying", "methods", "methods_for", "run_now", "runs", "start", "task_payloads",
-    "vote_column", "votes",
+    "made", "mark_failed", "mark_retrying", "methods", "methods_for", "run_now", "runs", "start", "store_done",
+    "task_payloads", "vote_column", "votes",
 ]

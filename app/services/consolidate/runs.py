@@ -153,15 +153,26 @@ def run_now(session: Session, project: Project, method: str | None = None, param
     now = now or utcnow()
     method, results = fit_results(session, project, method, params)
     with _made(results) as items:
-        run = Consolidation(project_id=project.id, method=method, params=_with_choice(params, results),
-                            status=RunStatus.DONE, worker_skills=results.skills, created_at=now, finished_at=now)
-        session.add(run)
-        session.flush()
-        # Inserted a batch at a time, in task-id order (app/services/results.py).
-        results_store.write(session, run.id, items)
-    _store_worker_skills(session, project.id, run.worker_skills)
+        return store_done(session, project.id, method, params, results, items, now)
+
+
+def store_done(session: Session, project_id: int, method: str, params: dict | None,
+               results: Results | RangeResults | SpilledResults, items: Iterable[tuple[int, dict]],
+               now: datetime) -> Consolidation:
+    """A finished run's row, records and skills, written in the session (fitted before, maybe on another
+    session: a build's transition fits on a read-only snapshot and writes here, under the write lock)."""
+    run = Consolidation(project_id=project_id, method=method, params=_with_choice(params, results),
+                        status=RunStatus.DONE, worker_skills=results.skills, created_at=now, finished_at=now)
+    session.add(run)
+    session.flush()
+    # Inserted a batch at a time, in task-id order (app/services/results.py).
+    results_store.write(session, run.id, items)
+    _store_worker_skills(session, project_id, run.worker_skills)
     session.flush()
     return run
+
+
+made = _made  # for callers that fit on one session and write with another (builds.advance)
 
 
 def get(session: Session, project_id: int, consolidation_id: int) -> Consolidation:
