@@ -201,8 +201,8 @@ def lease_in(tx: WorkerTx, request: LeaseRequest) -> Lease | None:
                          task_external_id)
         if len(rows) == CANDIDATES_PER_ROUND and len(skip) < MAX_SKIPPED:
             continue  # every candidate of this round was full; look further
-        if tx.first("awaiting_decision", {"pid": project_id, "wid": worker_id}) is not None:
-            raise RetryLater()  # a task the refit job is about to decide may open a slot for them
+        if tx.first("awaiting_decision", {"pid": project_id}) is not None:
+            raise RetryLater()  # a task the refit job is about to decide may open a slot: not "nothing left"
         if not tx.postgres:
             return None
         # Nothing unlocked is left. Tasks locked by other leases in flight may still have a slot once those

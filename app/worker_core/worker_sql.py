@@ -107,12 +107,11 @@ SQL = {
         f"WHERE a.project_id = :pid AND a.worker_id = :wid AND a.status = '{A.LEASED}' AND a.expires_at > :now "
         "ORDER BY a.leased_at LIMIT 1"),
     "new_token": "UPDATE assignments SET submit_token_hash = :token_hash WHERE id = :aid",
-    # Nothing to lease, but a task the worker has not had waits for its adaptive decision (the refit job,
-    # app/services/refits.py): it may get one more slot in a moment.
+    # Nothing to lease, but a task waits for its adaptive decision (the refit job, app/services/refits.py):
+    # it may get one more slot in a moment. "Nothing left" (204) is only said once no decision is pending.
     "awaiting_decision": (
         f"SELECT 1 FROM tasks t WHERE t.project_id = :pid AND t.status = '{T.OPEN}' "
-        "AND t.answers_count >= t.required_answers "
-        "AND NOT EXISTS (SELECT 1 FROM assignments m WHERE m.task_id = t.id AND m.worker_id = :wid) LIMIT 1"),
+        "AND t.answers_count >= t.required_answers LIMIT 1"),
     "used_slots": (
         f"SELECT count(*) FROM assignments WHERE task_id = :tid AND (status IN ('{A.SUBMITTED}', '{A.APPROVED}') "
         f"OR (status = '{A.LEASED}' AND expires_at > :now)){{exclude}}"),

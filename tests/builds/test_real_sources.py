@@ -5,7 +5,7 @@ import json
 import shutil
 
 from builds_support import answer_all, export_and_wait, sources_root
-from support import SHARED_DATA
+from support import SHARED_DATA, settle_jobs
 
 H36M = SHARED_DATA / "h36m_sample"
 
@@ -33,6 +33,7 @@ def test_lsp_relative_on_h36m_frames_matches_the_3d_truth(builder):
         return {"closer": 1 if z[kp1] < z[kp0] else 0}
 
     assert answer_all(builder, pid, truthful, workers=3) == 3 * 4 * len(coco["annotations"])
+    settle_jobs(builder.app)  # the last tasks' adaptive decisions are the refit job's
     assert builder.admin.get(f"/api/v1/builds/{build['id']}").json()["status"] == "consolidated"
     export = export_and_wait(builder, pid)
     from pathlib import Path

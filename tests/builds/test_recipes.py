@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 from builds_support import answer_all, export_and_wait, sources_root
-from support import SHARED_DATA
+from support import SHARED_DATA, settle_jobs
 
 import exports
 
@@ -97,6 +97,7 @@ def test_lsp_relative_adaptive_stops_early_on_agreement(builder):
 
     # Unanimous workers: the online model is sure after the floor of 2 votes.
     used = answer_all(builder, pid, lambda w, task: {"closer": truth[task["id"]]}, workers=6)
+    settle_jobs(builder.app)  # the last tasks' adaptive decisions are the refit job's
     assert used < 5 * len(tasks)
     progress = builder.admin.get(f"/api/v1/projects/{pid}/progress").json()
     assert progress["tasks_complete"] == len(tasks)

@@ -313,6 +313,6 @@ def test_lease_waits_for_a_pending_decision_instead_of_saying_nothing_left(sqlit
         with make_session() as session:
             got = leasing.lease_next(session, pid, credentials[2], now)
             assert got is not None and got.external_id == "t0"
-            assert leasing.lease_next(session, pid, credentials[0], now) is None  # they had it: nothing left
+            assert leasing.lease_next(session, pid, credentials[0], now) is None  # decided, they had it: 204
     finally:
         engine.dispose()
