@@ -1,4 +1,5 @@
-"""`crowdset backup --out FILE` and `crowdset restore FILE`: a consistent copy of the whole database.
+"""`crowdset backup --out FILE` and `crowdset restore FILE`: a consistent copy of the whole database; and
+backups as jobs (`POST /api/v1/backups`, `crowdset backup --queue`), written into `backups_root`.
 
 SQLite: sqlite3's online backup API, so a backup taken while the server runs is a consistent
 snapshot (WAL readers never block writers) and never a torn copy of the file. PostgreSQL: the
@@ -8,6 +9,8 @@ libpq URL and the password passed in PGPASSWORD rather than on the command line.
 from __future__ import annotations
 
 import glob
+import hashlib
+import json
 import os
 import shutil
 import sqlite3
@@ -16,6 +19,9 @@ import sys
 from pathlib import Path
 
 from sqlalchemy.engine import URL, make_url
+
+from app.services.errors import Conflict, NotFound, ServiceError
+from app.statuses import RunStatus
 
 SQLITE_MAGIC = b"SQLite format 3\x00"
 PG_CUSTOM_MAGIC = b"PGDMP"
@@ -153,7 +159,151 @@ def _postgres_has_tables(url: URL) -> bool:
         engine.dispose()
 
 
+# -- backups as jobs --------------------------------------------------------------------------------------
+#
+# A backup requested through the API or `crowdset backup --queue` is a row of `backups` and a job (the
+# row and the job commit together). The job writes `<backups_root>/backup-<id>.<ext>` under a temporary
+# name (`.partial`, fsynced, renamed: `backup` above), then its manifest `backup-<id>.manifest.json`
+# (size and sha256 of the file; itself written under a temporary name and renamed) last, then marks the
+# row `done`. Run again after a crash, it removes what an earlier attempt left and starts over. A download
+# checks the file against the manifest: gone or changed, it answers 410, never a torn file.
+
+MANIFEST_SUFFIX = ".manifest.json"
+
+
+class Gone(ServiceError):
+    status_code = 410
+
+
+def job_key(backup_id: int) -> str:
+    return f"backup:{backup_id}"
+
+
+def request_backup(session, now, *, job_delay: float = 0.0):
+    """The backup's row and its job, committed together."""
+    from app import jobs
+    from app.models import Backup
+
+    row = Backup(status=RunStatus.PENDING, manifest={}, created_at=now)
+    session.add(row)
+    session.flush()
+    jobs.enqueue(session, "backup", job_key(row.id), {"backup_id": row.id}, delay=job_delay)
+    session.commit()
+    return row
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _replace_atomically(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".partial")
+    with open(tmp, "w", encoding="utf-8") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def _fsync_dir(directory: Path) -> None:
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def backup_paths(backups_root: Path, backup_id: int, backend: str) -> tuple[Path, Path]:
+    """(the backup file, its manifest)."""
+    name = f"backup-{backup_id}.{'sqlite' if backend == 'sqlite' else 'pgdump'}"
+    return Path(backups_root) / name, Path(backups_root) / f"backup-{backup_id}{MANIFEST_SUFFIX}"
+
+
+def execute(make_session, backup_id: int, backups_root: Path, now, pg_bin: str | None = None) -> None:
+    """The job's work, idempotent: a `done` backup is left alone; otherwise what an earlier attempt left is
+    removed and the backup written again: the file, then its manifest, then the row `done`."""
+    from app.jobs import faults
+    from app.models import Backup
+    from app.services.exporting import claim_root
+
+    with make_session() as session:
+        row = session.get(Backup, backup_id)
+        if row is None or row.status in (RunStatus.DONE, RunStatus.FAILED):
+            session.commit()
+            return
+        url = session.get_bind().engine.url
+        root = claim_root(session, Path(backups_root))  # one database per root, as for exports
+        row.status, row.error = RunStatus.RUNNING, None
+        session.commit()
+    target, manifest_path = backup_paths(root, backup_id, url.get_backend_name())
+    for leftover in (manifest_path, target, target.with_name(target.name + ".partial")):
+        leftover.unlink(missing_ok=True)
+    backup(url.render_as_string(hide_password=False), target, pg_bin=pg_bin)
+    with open(target, "rb") as fh:
+        os.fsync(fh.fileno())
+    _fsync_dir(root)
+    faults.point("backup.file_written")
+    manifest = {"file": target.name, "bytes": target.stat().st_size, "sha256": _sha256(target),
+                "database": url.get_backend_name(), "backup_id": backup_id}
+    _replace_atomically(manifest_path, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    with make_session() as session:
+        row = session.get(Backup, backup_id)
+        row.status, row.path, row.manifest, row.finished_at = RunStatus.DONE, str(target), manifest, now()
+        session.commit()
+
+
+def mark_failed(session, backup_id: int, reason: str) -> None:
+    from app.models import Backup
+
+    row = session.get(Backup, backup_id)
+    if row is not None and row.status != RunStatus.DONE:
+        row.status, row.error = RunStatus.FAILED, reason
+
+
+def mark_retrying(session, backup_id: int, reason: str) -> None:
+    from app.models import Backup
+
+    row = session.get(Backup, backup_id)
+    if row is not None and row.status != RunStatus.DONE:
+        row.status, row.error = RunStatus.PENDING, reason
+
+
+def get_backup(session, backup_id: int):
+    from app.models import Backup
+
+    row = session.get(Backup, backup_id)
+    if row is None:
+        raise NotFound(f"backup {backup_id} not found")
+    return row
+
+
+def checked_file(row) -> Path:
+    """The file to send, checked against its manifest (there, and the size it was written with); 409 while
+    it is being written, 410 when it is gone or changed."""
+    if row.status != RunStatus.DONE or not row.path:
+        raise Conflict(f"backup {row.id} is {row.status}; the file is there once it is done")
+    path = Path(row.path)
+    manifest_path = path.with_name(f"backup-{row.id}{MANIFEST_SUFFIX}")
+    missing = [p.name for p in (path, manifest_path) if not p.is_file()]
+    if missing:
+        raise Gone(f"the files of backup {row.id} are gone from {path.parent} (missing: {', '.join(missing)}); "
+                   "request a new backup")
+    if path.stat().st_size != row.manifest.get("bytes"):
+        raise Gone(f"the file of backup {row.id} changed since it was written; request a new backup")
+    return path
+
+
 def cmd_backup(args) -> int:
+    if args.queue:
+        return _queue_backup(args)
+    if not args.out:
+        print("crowdset backup: give --out FILE (a backup written here) or --queue (a backup job)", file=sys.stderr)
+        return 2
     try:
         out = backup(args.database_url, Path(args.out), pg_bin=args.pg_bin)
     except BackupError as exc:
@@ -161,6 +311,49 @@ def cmd_backup(args) -> int:
         return 1
     print(f"backup written to {out} ({out.stat().st_size} bytes)")
     return 0
+
+
+def _queue_backup(args) -> int:
+    """`--queue`: a backup job in the database; with `--wait`, run here at once and wait for it."""
+    from app.clock import utcnow
+    from app.db import make_engine, make_sessionmaker
+    from app.jobs import JobRunner, wait_for
+    from app.models import Backup
+    from app.settings import Settings
+
+    overrides = {k: v for k, v in (("database_url", args.database_url), ("backups_root", args.backups_root)) if v}
+    settings = Settings(**overrides)
+    engine = make_engine(settings.database_url)
+    try:
+        make_session = make_sessionmaker(engine)
+        with make_session() as session:
+            row = request_backup(session, utcnow())
+            backup_id = row.id
+            job_id = session.scalar(_job_id_of(backup_id))
+            session.commit()
+        print(f"backup {backup_id} queued (job {job_id})", flush=True)
+        if not args.wait:
+            return 0
+        JobRunner(make_session, settings).run_one(job_id)
+        job = wait_for(make_session, job_id, timeout=24 * 3600)
+        with make_session() as session:
+            row = session.get(Backup, backup_id)
+            session.commit()
+        if row.status != RunStatus.DONE:
+            print(f"crowdset backup: backup {backup_id} is {row.status}: {row.error or job.error}", file=sys.stderr)
+            return 1
+        print(f"backup written to {row.path} ({row.manifest['bytes']} bytes, sha256 {row.manifest['sha256']})")
+        return 0
+    finally:
+        engine.dispose()
+
+
+def _job_id_of(backup_id: int):
+    from sqlalchemy import select
+
+    from app.models import Job
+
+    return select(Job.id).where(Job.dedup_key == job_key(backup_id))
 
 
 def cmd_restore(args) -> int:
@@ -178,8 +371,12 @@ def add_commands(subparsers) -> None:
     help_bin = "directory of pg_dump/pg_restore (default: $CROWDSET_PG_BIN, PATH, /usr/lib/postgresql/*/bin)"
     p = subparsers.add_parser("backup", help="write a consistent backup of the database (safe while serving)")
     p.add_argument("--database-url", help=help_url)
-    p.add_argument("--out", required=True, help="backup file to write (SQLite file or pg_dump archive)")
+    p.add_argument("--out", help="backup file to write here (SQLite file or pg_dump archive)")
     p.add_argument("--pg-bin", help=help_bin)
+    p.add_argument("--queue", action="store_true",
+                   help="instead: queue a backup job (written into --backups-root by a job worker)")
+    p.add_argument("--wait", action="store_true", help="with --queue: run the job here and wait for it")
+    p.add_argument("--backups-root", help="with --queue: default $CROWDSET_BACKUPS_ROOT or var/backups")
     p.set_defaults(func=cmd_backup)
     p = subparsers.add_parser("restore", help="restore a backup written by `crowdset backup`")
     p.add_argument("file", help="backup file")

@@ -128,6 +128,7 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
     from app.routers import (
         annotate,
         assignments,
+        backups,
         builds,
         console,
         consolidations,
@@ -139,8 +140,8 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
     )
 
     # The worker routes first: routes are matched in order, and they carry nearly all of the traffic.
-    for module in (assignments, health, projects, predictions, consolidations, builds, jobs, media, annotate,
-                   console):
+    for module in (assignments, health, projects, predictions, consolidations, builds, jobs, backups, media,
+                   annotate, console):
         app.include_router(module.router)
     app.include_router(console.front_door)  # `/` and `/console` lead to `/admin`
     app.mount("/static", StaticFiles(directory=str(STATIC_DIR)), name="static")

@@ -25,6 +25,8 @@ class Settings(BaseSettings):
         "`postgresql+psycopg://user@host/db`."))
     media_root: Path = Field(Path("var/media"), description="Directory of the task images, served under `/media`.")
     exports_root: Path = Field(Path("var/exports"), description="Directory the exports are written into.")
+    backups_root: Path = Field(Path("var/backups"), description=(
+        "Directory the backup jobs write into (`POST /api/v1/backups`, `crowdset backup --queue`)."))
     sources_root: Path = Field(Path("var/sources"), description=(
         "Builds created over HTTP may only read source datasets under this directory."))
     max_body_bytes: int = Field(2_000_000, description=(

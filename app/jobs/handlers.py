@@ -90,3 +90,23 @@ def gold_job(ctx, payload: dict) -> None:
         gold.check_worker(session, payload["project_id"], payload["worker_id"])
         faults.point("gold.before_commit")
         session.commit()
+
+
+def _backup_failed(session: Session, payload: dict, reason: str) -> None:
+    from app import backup
+
+    backup.mark_failed(session, payload["backup_id"], reason)
+
+
+def _backup_retrying(session: Session, payload: dict, reason: str) -> None:
+    from app import backup
+
+    backup.mark_retrying(session, payload["backup_id"], reason)
+
+
+@handler("backup", failed=_backup_failed, retrying=_backup_retrying)
+def backup_job(ctx, payload: dict) -> None:
+    """A backup of the whole database into `backups_root` (app/backup.py: file, then manifest, then `done`)."""
+    from app import backup
+
+    backup.execute(ctx.session, payload["backup_id"], Path(ctx.settings.backups_root), ctx.now)
