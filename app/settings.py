@@ -85,7 +85,8 @@ class Settings(BaseSettings):
         "the database client's work does not hold the server's GIL (`crowdset serve` sets it when there "
         "are more cores than server processes)."))
     job_worker: bool = Field(True, description=(
-        "Run background jobs (consolidations, exports, stage transitions, adaptive refits, gold checks, backups; docs/jobs.md) on a thread of each "
+        "Run background jobs (consolidations, exports, stage transitions, adaptive refits, gold checks, backups; "
+        "docs/jobs.md) on a thread of each "
         "serving process; off: only `crowdset worker` processes run them."))
     after_answer_inline: bool = Field(False, description=(
         "The plain path, for differential tests and benchmarks: decide an adaptive task that reached its "

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from support import settle_jobs
+
 from annotation_tasks.keypoints import generate_tasks, persons_from_coco
 
 COCO_SAMPLE = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "coco_sample" / "test_coco.json"

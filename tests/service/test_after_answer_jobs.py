@@ -90,7 +90,8 @@ def _play(make_session, pid, credentials, seed: int, after_each=lambda: None, ma
         worker = active[order.randrange(len(active))]
         with make_session() as session:
             try:
-                lease = leasing.lease_next(session, pid, credentials[worker], now, rng=random.Random(seed * 7919 + step))
+                lease = leasing.lease_next(session, pid, credentials[worker], now,
+                                           rng=random.Random(seed * 7919 + step))
             except ServiceError:  # blocked
                 lease = None
         if lease is None:
@@ -266,8 +267,8 @@ def test_a_failed_gold_worker_is_blocked_by_the_job_and_a_rerun_changes_nothing(
                                               .where(Worker.external_id == f"w{liar}")).one()
             done = session.get(Job, job.id)
             assert blocked and "gold accuracy 0/2" in reason and (done.status, done.attempts) == ("done", 2)
-        from app.jobs.handlers import gold_job
         from app.jobs import Context
+        from app.jobs.handlers import gold_job
 
         gold_job(Context(runner, job.id), dict(job.payload))  # a rerun, as after a crash past its commit
         with make_session() as session:

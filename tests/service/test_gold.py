@@ -1,8 +1,6 @@
 """Gold tasks: mixed into a worker's stream, accuracy per worker, automatic block, k-of-n against gold."""
 from __future__ import annotations
 
-import pytest
-import sqlalchemy as sa
 from support import depth_payload, settle_jobs
 
 
