@@ -17,6 +17,8 @@ over uvicorn's `--workers`), or one `crowdset serve --workers N` (`--mode worker
     .venv/bin/python bench/serve.py --rounds 3 --duration 8  # 3 interleaved rounds; verdict on the medians
     .venv/bin/python bench/serve.py --postgres-url postgresql+psycopg://...
     .venv/bin/python bench/serve.py --tiny                  # a few seconds, a smoke test
+    .venv/bin/python bench/serve.py --adaptive --protocols next  # an adaptive project: decisions in the
+                                                            # answer's transaction vs the refit job
     .venv/bin/python bench/serve.py --profile               # where the time of one lease+answer goes
     ./scripts/with-postgres.sh .venv/bin/python bench/serve.py --round-trips
                                                             # what one statement costs the server's process
@@ -164,7 +166,8 @@ def fresh_database(backend: str, tmp: Path, postgres_url: str | None, label: str
             conn.exec_driver_sql(f"DROP DATABASE IF EXISTS {name} WITH (FORCE)")
 
 
-def make_project(port: int, token: str, n_tasks: int, redundancy: int) -> tuple[int, float]:
+def make_project(port: int, token: str, n_tasks: int, redundancy: int,
+                 adaptive: dict | None = None) -> tuple[int, float]:
     """A `pairwise_depth` project with n_tasks tasks, through the admin API; (id, upload seconds)."""
     import httpx
 
@@ -173,7 +176,8 @@ def make_project(port: int, token: str, n_tasks: int, redundancy: int) -> tuple[
                       timeout=300) as client:
         # `open`: the bench's annotators name themselves at first contact, as a simulation does.
         r = client.post("/api/v1/projects", json={"name": "bench depth", "kind": "pairwise_depth",
-                                                  "redundancy": redundancy, "lease_seconds": 3600, "identity": "open"})
+                                                  "redundancy": redundancy, "lease_seconds": 3600, "identity": "open",
+                                                  **({"adaptive": adaptive} if adaptive else {})})
         r.raise_for_status()
         pid = r.json()["id"]
         for start in range(0, n_tasks, TASK_BATCH):
@@ -320,15 +324,25 @@ BENCH_LIMITS = {"CROWDSET_RATE_LIMIT_PER_MINUTE": "0", "CROWDSET_ADDRESS_RATE_LI
                 "CROWDSET_ADDRESS_SESSIONS_PER_MINUTE": "0", "CROWDSET_MAX_ACTIVE_LEASES_PER_ADDRESS": "0"}
 
 
-def run_crowdset(args, backend: str, processes: int, tmp: Path, protocol: str = "two") -> dict:
-    label = f"{backend}-{processes}-{protocol}"
+# `--adaptive`: an adaptive project (2 to 5 votes a task), whose answers at a task's required votes ask the
+# crowd model; run with the decision in the answer's transaction (the plain path) and as the refit job.
+ADAPTIVE_POLICY = {"min_votes": 2, "max_votes": 5, "min_risk": 0.05}
+AFTER_ANSWER_PATHS = {"inline": "true", "job": "false"}
+
+
+def run_crowdset(args, backend: str, processes: int, tmp: Path, protocol: str = "two",
+                 after_answer: str | None = None) -> dict:
+    label = f"{backend}-{processes}-{protocol}" + (f"-{after_answer}" if after_answer else "")
     lease_next = protocol == "next"
     env = {**os.environ, "CROWDSET_MEDIA_ROOT": str(tmp / "media"), "CROWDSET_EXPORTS_ROOT": str(tmp / "exports"),
            **BENCH_LIMITS}
+    if after_answer:
+        env["CROWDSET_AFTER_ANSWER_INLINE"] = AFTER_ANSWER_PATHS[after_answer]
     with fresh_database(backend, tmp, args.postgres_url, label) as url:
         token = migrate_and_token(url)
         with start_servers(crowdset_argv(url), processes, args.mode, tmp, f"crowdset-{label}", env=env) as servers:
-            pid, upload_s = make_project(servers.ports[0], token, args.tasks, args.redundancy)
+            pid, upload_s = make_project(servers.ports[0], token, args.tasks, args.redundancy,
+                                         ADAPTIVE_POLICY if after_answer else None)
             rec, cpu = asyncio.run(drive(
                 servers.ports, args.clients, args.warmup, args.duration, servers.pids,
                 lambda i, conn, window, rec: annotator(i, conn, pid, "bench", window, rec, lease_next)))
@@ -337,7 +351,20 @@ def run_crowdset(args, backend: str, processes: int, tmp: Path, protocol: str = 
             "requests_per_s": rec.requests / args.duration,
             "lease": [percentile(lease, q) for q in (50, 95, 99)],
             "answer": [percentile(answer, q) for q in (50, 95, 99)],
-            "errors": dict(rec.errors), "ran_out": rec.ran_out, "upload_s": upload_s, **cpu}
+            "errors": dict(rec.errors), "ran_out": rec.ran_out, "upload_s": upload_s, "after_answer": after_answer,
+            **cpu}
+
+
+def adaptive_report(args, results: list[dict]) -> None:
+    """`--adaptive`: the two after-answer paths side by side, per database and protocol."""
+    ms = lambda v: "-" if v != v else f"{v:.0f}" if v >= 10 else f"{v:.1f}"  # noqa: E731
+    print(f"\nmachine: {machine_description()}; {args.clients} clients; {args.duration:g} s window after "
+          f"{args.warmup:g} s warm-up; {args.tasks} tasks; adaptive {ADAPTIVE_POLICY}; {args.rounds} round(s)\n")
+    print(table(["round", "db", "protocol", "after answer", "pairs/s", "answer p50 ms", "answer p99 ms",
+                 "server CPU", "errors"],
+                [[r["round"] + 1, r["backend"], PROTOCOL_NAMES[r["protocol"]], r["after_answer"],
+                  f"{r['pairs_per_s']:.0f}", ms(r["answer"][0]), ms(r["answer"][2]), f"{r['server_cpu']:.2f}",
+                  sum(r["errors"].values())] for r in results]))
 
 
 def verdict(ratio: float, worst_p99: float) -> str:
@@ -633,6 +660,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pg-statements", action="store_true",
                         help="after the runs, what PostgreSQL spent executing each statement (pg_stat_statements, "
                              "which the server must preload: see scripts/with-postgres.sh)")
+    parser.add_argument("--adaptive", action="store_true",
+                        help="instead: an adaptive project, its decisions in the answer's transaction (inline) "
+                             "and as the refit job (job), side by side, one server process")
     parser.add_argument("--round-trips", action="store_true",
                         help="time one statement of each database, serial and (PostgreSQL) pipelined, instead")
     args = parser.parse_args(argv)
@@ -664,6 +694,18 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--protocols: a comma-separated list of {', '.join(PROTOCOL_NAMES)}")
     processes = [int(p) for p in (args.processes or ("1" if args.tiny else "1,2")).split(",")]
     results, ceilings = [], {}
+    if args.adaptive:
+        with tempfile.TemporaryDirectory(prefix="crowdset-bench-") as tmp:
+            for round_no in range(args.rounds):
+                for backend in backends:
+                    for protocol in protocols:
+                        for path in AFTER_ANSWER_PATHS:
+                            results.append({**run_crowdset(args, backend, 1, Path(tmp), protocol, path),
+                                            "round": round_no})
+                            print(f"round {round_no + 1}: {backend} ({PROTOCOL_NAMES[protocol]}, {path}): "
+                                  f"{results[-1]['pairs_per_s']:.0f} pairs/s", flush=True)
+        adaptive_report(args, results)
+        return 0
     with tempfile.TemporaryDirectory(prefix="crowdset-bench-") as tmp:
         # Rounds interleave the ceiling and every configuration, so that a change in the machine's load
         # shows as a spread across rounds instead of biasing one configuration.
