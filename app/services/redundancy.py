@@ -12,7 +12,8 @@ def next_state(session: Session, project_id: int, task_id: int, answers_count: i
                adaptive: bool) -> tuple[str, int]:
     """(status, required answers) of a task that now counts `answers_count` answers, the new one included.
 
-    Called in the answer's transaction, after the answer row is written."""
+    Called by the refit job for a task waiting for its decision (app/services/refits.py), or, on the
+    plain path (`after_answer_inline`), in the answer's transaction after the answer row is written."""
     if answers_count < required:
         return TaskStatus.OPEN, required
     if adaptive:
