@@ -171,3 +171,52 @@ def test_kill9_during_a_stage_transition_then_restart_advances_once(database_url
                             {"b": build["id"]}).scalar() == 2
     engine.dispose()
     admin.close()
+
+
+def test_kill9_during_a_gold_check_then_restart_blocks_the_worker_once(database_url, servers, tmp_path):
+    """The gold job is killed after it decided to block the worker, before its commit: the answer stood, the
+    worker is not blocked yet; after the restart the job runs again (attempt 2) and blocks them, once."""
+    from reliability.harness import depth_payload
+
+    token = migrate_and_token(database_url)
+    server = servers(database_url, env=fault_env(tmp_path, "gold.before_commit"))
+    admin = httpx.Client(base_url=server.url, headers={"Authorization": f"Bearer {token}"}, timeout=30)
+    r = admin.post("/api/v1/projects", json={
+        "name": "gold", "kind": "pairwise_depth", "redundancy": 1, "identity": "open",
+        "config": {"gold_rate": 1.0, "gold_min_accuracy": 0.6, "gold_min_answers": 1}})
+    pid = r.json()["id"]
+    r = admin.post(f"/api/v1/projects/{pid}/tasks", json={"tasks": [
+        {"external_id": f"g{i}", "payload": depth_payload(i), "gold": {"closer": 1}} for i in range(3)]})
+    assert r.status_code == 201, r.text
+    lease = admin.post(f"/api/v1/projects/{pid}/assignments", json={"worker_id": "liar"}).json()
+    answered = admin.post(f"/api/v1/assignments/{lease['assignment_id']}/answer",
+                          json={"submit_token": lease["submit_token"], "answer": {"closer": 0}},
+                          headers={"Authorization": f"Bearer {lease['worker_token']}"})
+    assert answered.status_code == 200, answered.text  # the answer does not wait for the gold check
+    wait_for(lambda: (tmp_path / "faults" / "gold.before_commit").exists(), what="the gold job's fault point")
+    server.kill9()
+    admin.close()
+    engine = sa.create_engine(database_url)
+    blocked_sql = sa.text("SELECT blocked, blocked_reason FROM workers WHERE external_id = 'liar'")
+    try:
+        with engine.connect() as conn:
+            assert conn.execute(blocked_sql).one() == (False, None)
+
+        server = servers(database_url, env=fault_env(tmp_path, None))
+        admin = httpx.Client(base_url=server.url, headers={"Authorization": f"Bearer {token}"}, timeout=30)
+
+        def checked():
+            jobs = admin.get("/api/v1/jobs", params={"kind": "gold"}).json()
+            return jobs if jobs and all(j["status"] == "done" for j in jobs) else None
+
+        jobs = wait_for(checked, what="the gold check after restart")
+        assert [j["attempts"] for j in jobs] == [2]
+        with engine.connect() as conn:
+            blocked, reason = conn.execute(blocked_sql).one()
+        assert blocked and reason.startswith("gold accuracy 0/1")
+        refused = admin.post(f"/api/v1/projects/{pid}/assignments", json={},
+                             headers={"Authorization": f"Bearer {lease['worker_token']}"})
+        assert refused.status_code == 403
+        admin.close()
+    finally:
+        engine.dispose()
