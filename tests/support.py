@@ -313,9 +313,11 @@ def assert_close_in_content(a, b, path="$", *, same_types=False):
 
 
 def settle_jobs(app, timeout: float = 30.0) -> None:
-    """Run the due jobs (refits, gold checks, stage transitions) until none is due or running: what an
-    answer left to a job (app/jobs) is then done. The app's own runner may take some meanwhile."""
+    """Run the jobs (refits, gold checks, stage transitions) until none is queued or running: what an
+    answer left to a job (app/jobs) is then done. The app's own runner may take some meanwhile; a job
+    waiting for its retry (a transient error) is waited for too."""
     import time
+    from datetime import timedelta
 
     from sqlalchemy import and_, func, or_, select
 
@@ -330,10 +332,11 @@ def settle_jobs(app, timeout: float = 30.0) -> None:
             continue
         with app.state.sessionmaker() as session:
             busy = session.scalar(select(func.count()).select_from(Job).where(or_(
-                and_(Job.status == "queued", Job.run_after <= utcnow()), Job.status == "running")))
+                and_(Job.status == "queued", Job.run_after <= utcnow() + timedelta(seconds=timeout)),
+                Job.status == "running")))
             session.commit()
         if not busy:
             return
         if time.monotonic() > deadline:
-            raise AssertionError(f"{busy} job(s) still due or running after {timeout} s")
+            raise AssertionError(f"{busy} job(s) still queued or running after {timeout} s")
         time.sleep(0.01)

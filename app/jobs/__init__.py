@@ -362,7 +362,7 @@ class JobRunner:
                         reason = f"attempt {owned.attempts} of {owned.max_attempts} failed " \
                                  f"({describe_error(outcome)}); " \
                                  f"retrying in {delay:g} s"
-                        owned.status, owned.error = QUEUED, reason
+                        owned.status, owned.error, owned.rerun = QUEUED, reason, False
                         owned.run_after = utcnow() + timedelta(seconds=delay)
                         owned.lease_owner, owned.lease_expires_at = None, None
                         HANDLERS[owned.kind].retrying(session, owned.payload, reason)
@@ -471,3 +471,19 @@ def run_here(state, job_id: int) -> None:
     runner = getattr(state, "job_runner", None)
     if runner is not None:
         runner.run_one(job_id)
+
+
+def wait_while_running(session_factory: sessionmaker, job_id: int, timeout: float = 30.0) -> None:
+    """Return once the job is not running (another runner of this process may hold it: a stage transition
+    fits without the write lock, so a reader no longer queues behind it)."""
+    from app.db import read_only_bind
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with session_factory() as session:
+            session.bind = read_only_bind(session.get_bind())  # a look, not a write transaction
+            status = session.scalar(select(Job.status).where(Job.id == job_id))
+            session.commit()
+        if status != RUNNING:
+            return
+        time.sleep(0.05)

@@ -52,6 +52,8 @@ def get_build(build_id: int, request: Request, session: SessionDep, clock: Clock
     job_id = builds.request_advance(session, build, jobs.start_delay(request.app.state))
     if job_id is not None:
         jobs.run_here(request.app.state, job_id)
+        if getattr(request.app.state, "job_runner", None) is not None:  # its own thread may hold it
+            jobs.wait_while_running(request.app.state.sessionmaker, job_id)
         build = builds.get_build(session, build_id)
         session.refresh(build)
     return builds.describe(session, build, clock())

@@ -44,8 +44,10 @@ def decide_pending(make_session, project_id: int) -> int:
     with make_session() as session:
         project = session.get(Project, project_id)
         assert project is not None
-        tasks = session.scalars(select(Task).where(Task.project_id == project_id, AWAITING)
-                                .order_by(Task.id)).all()
+        stmt = select(Task).where(Task.project_id == project_id, AWAITING).order_by(Task.id)
+        if session.get_bind().dialect.name == "postgresql":
+            stmt = stmt.with_for_update()  # a review changing a count meanwhile waits (it locks the task too)
+        tasks = session.scalars(stmt).all()
         completed = False
         for task in tasks:
             status, required = redundancy.next_state(session, project_id, task.id, task.answers_count,

@@ -14,7 +14,9 @@ def test_overview_and_export_page_show_their_jobs(sqlite_service, helpers):
     helpers.login(svc.anon, svc.token)
     page = svc.anon.get("/admin/").text
     rows = {int(m.group(1)): m.group(2) for m in re.finditer(r'<tr id="job-(\d+)">(.*?)</tr>', page, re.S)}
-    assert set(rows) == {run["job_id"], bad["job_id"], export["job_id"]}
+    # Besides these, the seed's gold answers queued a gold check per worker.
+    assert {job for job, row in rows.items() if "gold" not in row} == {run["job_id"], bad["job_id"],
+                                                                      export["job_id"]}
     assert "consolidate" in rows[run["job_id"]] and "status-done" in rows[run["job_id"]]
     assert "status-failed" in rows[bad["job_id"]] and "bad parameters" in rows[bad["job_id"]]
     assert "export" in rows[export["job_id"]] and "1 / 3" in rows[export["job_id"]]
