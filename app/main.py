@@ -1,6 +1,7 @@
 """The FastAPI application: wiring only (routers, middleware, error mapping, state)."""
 from __future__ import annotations
 
+import functools
 import gc
 import secrets
 import sqlite3
@@ -99,10 +100,11 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
     app.state.signing_key = signing_key(settings, engine)
     # The worker routes' database work: many leases and answers per transaction, with the services'
     # after-answer work registered (here and in the database process).
-    worker_hooks.install()
+    setup = functools.partial(worker_hooks.install, inline=settings.after_answer_inline)
+    setup()
     app.state.dispatcher = WorkerDispatcher(engine, max_batch=settings.dispatch_batch,
                                             threads=settings.dispatch_threads or None,
-                                            process=settings.dispatch_process, child_setup=worker_hooks.install)
+                                            process=settings.dispatch_process, child_setup=setup)
     app.state.job_runner = None
     if settings.job_worker:
         from app.jobs import JobRunner
@@ -146,6 +148,7 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
     from app.routers import (
         annotate,
         assignments,
+        backups,
         builds,
         console,
         consolidations,
@@ -157,8 +160,8 @@ def create_app(settings: Settings | None = None, *, clock: Callable | None = Non
     )
 
     # The worker routes first: routes are matched in order, and they carry nearly all of the traffic.
-    for module in (assignments, health, projects, predictions, consolidations, builds, jobs, media, annotate,
-                   console):
+    for module in (assignments, health, projects, predictions, consolidations, builds, jobs, backups, media,
+                   annotate, console):
         app.include_router(module.router)
     app.include_router(console.front_door)  # `/` and `/console` lead to `/admin`
     app.mount("/static", StaticFiles(directory=str(STATIC_DIR)), name="static")

@@ -330,3 +330,33 @@ def run_cli(*args, cwd):
     with contextlib.chdir(cwd), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         code = crowdset_cli.main(list(args))
     return CliResult(code, out.getvalue(), err.getvalue())
+
+
+def settle_jobs(app, timeout: float = 30.0) -> None:
+    """Run the jobs (refits, gold checks, stage transitions) until none is queued or running: what an
+    answer left to a job (app/jobs) is then done. The app's own runner may take some meanwhile; a job
+    waiting for its retry (a transient error) is waited for too."""
+    import time
+    from datetime import timedelta
+
+    from sqlalchemy import and_, func, or_, select
+
+    from app.clock import utcnow
+    from app.jobs import JobRunner
+    from app.models import Job
+
+    runner = app.state.job_runner or JobRunner(app.state.sessionmaker, app.state.settings)
+    deadline = time.monotonic() + timeout
+    while True:
+        if runner.run_one() is not None:
+            continue
+        with app.state.sessionmaker() as session:
+            busy = session.scalar(select(func.count()).select_from(Job).where(or_(
+                and_(Job.status == "queued", Job.run_after <= utcnow() + timedelta(seconds=timeout)),
+                Job.status == "running")))
+            session.commit()
+        if not busy:
+            return
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{busy} job(s) still queued or running after {timeout} s")
+        time.sleep(0.01)
