@@ -10,12 +10,11 @@ ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PORT=8000 WEB_CONCURRENCY=1 \
 RUN apt-get update && apt-get install -y --no-install-recommends postgresql-client \
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /app
-COPY requirements.lock pyproject.toml README.md ./
-# torch serves the training hooks, and the test tools the suite: the service image leaves them out.
-RUN grep -v -E '^(torch|playwright|schemathesis|pytest|pytest-timeout|pytest-xdist|execnet|hypothesis|ruff|mypy|pandas|datasets|mlcroissant|absl-py|etils|jsonpath-rw|pandas-stubs|ply|rdflib|six|zipp|decorator)==' requirements.lock \
-    > /tmp/req.txt && pip install --no-cache-dir -r /tmp/req.txt
+COPY requirements/runtime.txt pyproject.toml README.md ./
+# The service's own set only (requirements/runtime.txt, with hashes): training and test tools stay out.
+RUN pip install --no-cache-dir --require-hashes -r runtime.txt
 COPY . .
-RUN pip install --no-cache-dir --no-deps . && useradd --create-home crowdset && mkdir -p /data && chown crowdset /data
+RUN pip install --no-cache-dir --no-deps --no-build-isolation . && useradd --create-home crowdset && mkdir -p /data && chown crowdset /data
 USER crowdset
 VOLUME /data
 EXPOSE 8000

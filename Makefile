@@ -2,21 +2,30 @@
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-STAMP := $(VENV)/.installed
+# Two sets, each a lock with hashes (requirements/*.txt, compiled from pyproject.toml): the service's own
+# (`make demo`), and everything the suite needs on top (`make test`: training, evaluation, test tools).
+RUNTIME_STAMP := $(VENV)/.installed-runtime
+STAMP := $(VENV)/.installed-test
 
-.PHONY: demo test test-fast lint venv clean serve bench
+.PHONY: demo test test-fast lint venv clean serve bench lock
 
-$(STAMP): requirements.lock pyproject.toml
+$(RUNTIME_STAMP): requirements/runtime.txt pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install -q -r requirements.lock
+	$(BIN)/python -m pip install -q --require-hashes -r requirements/runtime.txt
 	$(BIN)/python -m pip install -q --no-deps --no-build-isolation -e .
-	touch $(STAMP)
+	touch $(RUNTIME_STAMP)
+
+$(STAMP): requirements/test.txt pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --require-hashes -r requirements/test.txt
+	$(BIN)/python -m pip install -q --no-deps --no-build-isolation -e .
+	touch $(STAMP) $(RUNTIME_STAMP)
 
 venv: $(STAMP)
 
 PORT ?= 8000
 
-demo: $(STAMP)
+demo: $(RUNTIME_STAMP)
 	$(BIN)/crowdset demo --host 127.0.0.1 --port $(PORT)
 
 test: $(STAMP)
@@ -34,6 +43,17 @@ test-fast: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
+
+# Relock after changing pyproject.toml's pins: each set with the hashes of its files (pip-tools, installed
+# in a throw-away venv of its own).
+lock:
+	test -x var/piptools/bin/pip-compile || ($(PYTHON) -m venv var/piptools && var/piptools/bin/pip install -q pip-tools==7.5.1)
+	var/piptools/bin/pip-compile -q --generate-hashes --strip-extras --allow-unsafe --no-emit-index-url \
+		--no-emit-find-links -o requirements/runtime.txt pyproject.toml requirements/build.in
+	var/piptools/bin/pip-compile -q --generate-hashes --strip-extras --allow-unsafe --no-emit-index-url \
+		--no-emit-find-links --extra train -o requirements/train.txt pyproject.toml requirements/build.in
+	var/piptools/bin/pip-compile -q --generate-hashes --strip-extras --allow-unsafe --no-emit-index-url \
+		--no-emit-find-links --all-extras -o requirements/test.txt pyproject.toml requirements/build.in
 
 bench: $(STAMP)
 	$(BIN)/python bench/consolidate.py
