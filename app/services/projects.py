@@ -205,32 +205,31 @@ def answers_agree(kind_name: str, answer: dict, gold: dict) -> bool:
 
 
 def worker_stats(session: Session, project: Project) -> list[dict[str, Any]]:
-    rows = session.execute(
-        select(Worker, Answer.active_ms, Answer.started_at, Answer.submitted_at, Answer.answer,
-               GoldAnswer.answer, Assignment.status)
-        .join(Answer, Answer.worker_id == Worker.id)
-        .join(Assignment, Assignment.id == Answer.assignment_id)
-        .outerjoin(GoldAnswer, GoldAnswer.task_id == Answer.task_id)
-        .where(Answer.project_id == project.id)
-        .order_by(Worker.id)
-    ).all()
+    """Each answering worker's counts, median time and gold accuracy. Plain columns, and an answer's JSON
+    only where its task is gold: the console's workers tab reads this for every answer of the project."""
+    answered = select(Answer.worker_id).where(Answer.project_id == project.id).distinct()
     stats: dict[int, dict[str, Any]] = {}
-    times: dict[int, list[float]] = {}
-    for worker, active_ms, started, submitted, answer, gold, status in rows:
-        s = stats.setdefault(worker.id, {
-            "worker_id": worker.external_id, "source": worker.source, "id": worker.id,
-            "answers": 0, "rejected": 0, "gold_answers": 0, "gold_correct": 0,
-            "blocked": worker.blocked, "flagged": worker.flagged, "flag_reason": worker.flag_reason,
-            "person_id": worker.person_id,
-            "skill": (worker.skill or {}).get(str(project.id)),
-        })
+    key = str(project.id)
+    for wid, external_id, source, blocked, flagged, flag_reason, person_id, skill in session.execute(
+            select(Worker.id, Worker.external_id, Worker.source, Worker.blocked, Worker.flagged, Worker.flag_reason,
+                   Worker.person_id, Worker.skill).where(Worker.id.in_(answered)).order_by(Worker.id)):
+        stats[wid] = {"worker_id": external_id, "source": source, "id": wid, "answers": 0, "rejected": 0,
+                      "gold_answers": 0, "gold_correct": 0, "blocked": blocked, "flagged": flagged,
+                      "flag_reason": flag_reason, "person_id": person_id, "skill": (skill or {}).get(key)}
+    times: dict[int, list[float]] = {wid: [] for wid in stats}
+    rejected = AssignmentStatus.REJECTED
+    for wid, active_ms, started, submitted, status in session.execute(
+            select(Answer.worker_id, Answer.active_ms, Answer.started_at, Answer.submitted_at, Assignment.status)
+            .join(Assignment, Assignment.id == Answer.assignment_id).where(Answer.project_id == project.id)):
+        s = stats[wid]
         s["answers"] += 1
-        s["rejected"] += status == AssignmentStatus.REJECTED
-        seconds = active_ms / 1000 if active_ms is not None else (submitted - started).total_seconds()
-        times.setdefault(worker.id, []).append(seconds)
-        if gold is not None:
-            s["gold_answers"] += 1
-            s["gold_correct"] += answers_agree(project.kind, answer, gold)
+        s["rejected"] += status == rejected
+        times[wid].append(active_ms / 1000 if active_ms is not None else (submitted - started).total_seconds())
+    for wid, answer, gold in session.execute(
+            select(Answer.worker_id, Answer.answer, GoldAnswer.answer)
+            .join(GoldAnswer, GoldAnswer.task_id == Answer.task_id).where(Answer.project_id == project.id)):
+        stats[wid]["gold_answers"] += 1
+        stats[wid]["gold_correct"] += answers_agree(project.kind, answer, gold)
     out = []
     for wid, s in stats.items():
         s["median_seconds"] = statistics.median(times[wid])
