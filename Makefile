@@ -25,10 +25,12 @@ test: $(STAMP)
 	./scripts/ensure-chromium.sh
 	./scripts/with-postgres.sh $(BIN)/python -m pytest -q tests
 
-# The quick loop while changing code (~245 s of CPU: about 2 minutes on 2 idle cores): no browser, no slow
-# tests, few property examples (tests/conftest.py's `fast` profile), two pytest-xdist workers.
+# The quick loop while changing code (under 2 minutes on 2 idle cores): no browser, no slow tests, each
+# test on SQLite only where it also runs on PostgreSQL (PostgreSQL's own paths still run), few property
+# examples (tests/conftest.py's `fast` profile), two pytest-xdist workers. `make test` runs everything.
 test-fast: $(STAMP)
-	HYPOTHESIS_PROFILE=fast ./scripts/with-postgres.sh $(BIN)/python -m pytest -q -n 2 -m "not browser and not slow" tests
+	HYPOTHESIS_PROFILE=fast ./scripts/with-postgres.sh $(BIN)/python -m pytest -q -n 2 -p no:schemathesis \
+		-m "not browser and not slow and not postgres_twin" tests
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

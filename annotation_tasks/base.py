@@ -89,6 +89,9 @@ def first_duplicate(values: Iterable[Any]) -> Any | None:
     return None
 
 
+SPREAD_DIGITS = 6  # decimals of the disagreement of circular votes (`TaskKind.disagreement`)
+
+
 def _no_confidence(result: dict) -> float | None:
     return None
 
@@ -141,10 +144,24 @@ class TaskKind:
     agreement_reads_payloads: bool = False
     #: `vote_spread(votes of one task) -> degrees`, for circular votes, whose agreement is their spread.
     vote_spread: Callable[[list], float] | None = None
+    #: The answer's field that `vote` reads, for queries that compute over the votes in SQL (the console's
+    #: disagreement of circular votes, from their angles in degrees).
+    vote_field: str | None = None
     #: The console's plots for every project of the kind (app/services/quality.py `PLOTS`).
     plots: tuple[str, ...] = ()
     #: An example correction (the fields of a record an author may replace), shown on the task page.
     override_hint: str = '{"label": 1}'
+    #: Whether adaptive redundancy judges a task by the risk of each of its parts (a click model over the
+    #: answers' points) instead of a yes/no label model's risk.
+    risk_per_part: bool = False
+    #: Whether a worker's gold answers are diagnosed as pose-estimation errors (swaps, jitter, misses;
+    #: COCO's OKS constants), shown on the console's worker page.
+    diagnoses_pose_errors: bool = False
+    #: This kind's stage in its export format's multi-stage release, by the stage's name in a build
+    #: (COCO-a: "interactions", then "actions", whose records the release writes); None for one-stage formats.
+    export_stage: str | None = None
+    #: `page_context() -> dict`: what the kind's template needs besides the task (a vocabulary to offer).
+    page_context: Callable[[], dict[str, Any]] | None = None
 
     def parse_payload(self, data: Any) -> BaseModel:
         return self.payload_model.model_validate(data)
@@ -180,13 +197,21 @@ class TaskKind:
 
     def disagreement(self, answers: list[dict]) -> float:
         """Share of a task's answers that differ from its most common answer (0 = unanimous); for
-        circular votes, their spread over 90 degrees."""
+        circular votes, their spread over 90 degrees, to `SPREAD_DIGITS` decimals (equal angles have a
+        spread of a few 1e-8 from rounding, which is no disagreement). The console's filter computes the
+        same in SQL (app/services/console_views.py `disagreement_sql`)."""
         if len(answers) < 2:
             return 0.0
-        if self.vote_spread is not None and self.vote is not None:
-            return min(1.0, self.vote_spread([self.vote(a) for a in answers]) / 90.0)
+        if self.circular_votes:
+            assert self.vote_spread is not None and self.vote is not None
+            return round(min(1.0, self.vote_spread([self.vote(a) for a in answers]) / 90.0), SPREAD_DIGITS)
         keys = Counter(canonical_key(a) for a in answers)
         return 1.0 - keys.most_common(1)[0][1] / len(answers)
+
+    @property
+    def circular_votes(self) -> bool:
+        """Whether a task's disagreement is the spread of its votes (angles), not a share of them."""
+        return self.vote_spread is not None and self.vote is not None
 
     def answer_summary(self, answer: dict | None, payload: dict | None = None) -> str:
         return "–" if not answer else self.summarize_answer(answer, payload)

@@ -9,6 +9,7 @@ in the vocabulary fits); agreement across workers decides what is kept.
 """
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Any, Iterable, Mapping
 
 from pydantic import Field
@@ -185,6 +186,44 @@ def agreement_units(tasks: list, votes: list, payloads: dict) -> tuple[list, lis
     return units, values, "nominal"
 
 
+VVN_CATEGORY_LABELS = {
+    "posture": "Posture", "solo": "Solo actions", "communication": "Communication", "perception": "Perception",
+    "contact": "Contact", "social": "Social", "objects": "With objects", "nutrition": "Nutrition",
+}
+
+
+def _label(name: str) -> str:
+    return name.replace("_", " ")
+
+
+@lru_cache(maxsize=1)
+def visual_verbnet() -> dict[str, Any]:
+    """Actions in their 8 groups and adverbs by kind, with the groups each setting may use."""
+    groups = [
+        {
+            "category": category,
+            "label": VVN_CATEGORY_LABELS.get(category, category.title()),
+            "actions": [{"id": a.id, "name": a.name, "label": _label(a.name)} for a in members],
+        }
+        for category, members in vvn.action_groups()
+    ]
+    adverbs: dict[str, list[dict[str, Any]]] = {c: [] for c in vvn.ADVERB_CATEGORIES}
+    for adverb in vvn.adverbs():
+        adverbs.setdefault(adverb.category, []).append(
+            {"id": adverb.id, "name": adverb.name, "label": _label(adverb.name)})
+    return {
+        "groups": groups,
+        "adverbs": adverbs,
+        "solo_categories": sorted(vvn.SUBJECT_ALONE_CATEGORIES),
+        "pair_categories": sorted(vvn.PAIR_CATEGORIES),
+    }
+
+
+def page_context() -> dict[str, Any]:
+    """The page offers Visual VerbNet's actions in their groups and its adverbs."""
+    return {"vvn": visual_verbnet()}
+
+
 KIND = TaskKind(
     name="coco_a_actions",
     title="What is this person doing?",
@@ -206,4 +245,6 @@ KIND = TaskKind(
     agreement_note="units: (task, action chosen by anyone); values: chosen or not",
     plots=("kofn", "actions"),
     override_hint='{"action_votes": {"18": 3}}',
+    export_stage="actions",
+    page_context=page_context,
 )

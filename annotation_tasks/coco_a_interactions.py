@@ -193,5 +193,6 @@ KIND = TaskKind(
     agreement_note="units: (task, candidate); values: clicked or not",
     agreement_reads_payloads=True,
     plots=("kofn",),
+    export_stage="interactions",
     override_hint='{"object_ids": [12, 34], "occluded": false}',
 )

@@ -193,6 +193,8 @@ KIND = TaskKind(
     result_confidence=result_confidence,
     review_scene=review_scene,
     override_hint='{"keypoints": [[120.0, 80.0, 2], [0, 0, 0]]}',
+    risk_per_part=True,
+    diagnoses_pose_errors=True,
 )
 
 

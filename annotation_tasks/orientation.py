@@ -159,6 +159,7 @@ KIND = TaskKind(
     result_confidence=result_confidence,
     review_scene=review_scene,
     vote_spread=vote_spread,
+    vote_field="angle_deg",
     agreement_note="angles are circular: agreement is the spread of each task's angles (below)",
     plots=("spread",),
     override_hint='{"angle_avg": 90.0}',

@@ -6,6 +6,7 @@ own (`TaskKind.scene`); this module holds what they share, so that no kind impor
 """
 from __future__ import annotations
 
+import hashlib
 import json
 from typing import Any
 
@@ -27,6 +28,13 @@ def canonical(value: Any) -> Any:
 
 def canonical_key(value: Any) -> str:
     return json.dumps(canonical(value), sort_keys=True)
+
+
+def vote_key(answer: Any) -> str:
+    """A short digest of `canonical_key(answer)`, stored with each answer: two answers that mean the same
+    have the same key, so that the share of a task's votes that differ from its most common one
+    (`TaskKind.disagreement`) is a query over stored columns."""
+    return hashlib.blake2b(canonical_key(answer).encode(), digest_size=8).hexdigest()
 
 
 def json_summary(record: dict, payload: dict | None = None) -> str:

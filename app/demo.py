@@ -60,6 +60,7 @@ def run_demo(args) -> int:
     from app.tokens import create_token
     from simulator.cli import run_report, service_results
     from simulator.crowd import Crowd, CrowdConfig
+    from simulator.report import figure_line
     from simulator.scenes import load_vvn
     from simulator.truth import TruthIndex
 
@@ -170,7 +171,7 @@ def run_demo(args) -> int:
         print(f"{recipe:16s} {status:13s} {votes:6d}  {export_status}: {where}")
     print("\naccuracy of the consolidated results against the synthetic truth:")
     for f in figures:
-        print("  " + _figure_line(f))
+        print("  " + figure_line(f))
     print(f"\nfinished in {time.monotonic() - started:.0f} s; {total} first-stage tasks; exports in {exports_root}/")
 
     linger = args.linger if args.linger is not None else (float("inf") if sys.stdin.isatty() else 0.0)
@@ -197,22 +198,3 @@ def _method_of(build: dict, project_id: int) -> str:
         if stage["project_id"] == project_id:
             return spec.method
     return recipe.stages[0].method
-
-
-def _figure_line(f: dict) -> str:
-    if "error" in f:
-        return f"{f['recipe']}: project {f.get('project_id')}: {f['error']}"
-    kind = f.get("kind")
-    if kind == "pairwise_depth":
-        return f"{f['recipe']}: depth order right for {f['accuracy']:.1%} of {f['n']} pairs"
-    if kind == "coco_a_interactions":
-        return (f"{f['recipe']}: interactions precision {f.get('precision', float('nan')):.2f}, "
-                f"recall {f.get('recall', float('nan')):.2f}")
-    if kind == "coco_a_actions":
-        a = f.get("actions", {})
-        return (f"{f['recipe']}: actions precision {a.get('precision', float('nan')):.2f}, "
-                f"recall {a.get('recall', float('nan')):.2f}")
-    if kind in ("portrait_reorder", "orientation"):
-        keys = [k for k in f if k not in ("recipe", "kind", "project_id", "merge") and isinstance(f[k], (int, float))]
-        return f"{f['recipe']}: " + ", ".join(f"{k} {f[k]:.3g}" for k in keys)
-    return str(f)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import fcntl
+from functools import lru_cache
 from pathlib import Path
 
 from alembic import command
@@ -64,7 +65,15 @@ def upgrade_to_head(database_url: str) -> str:
 
 
 def head_revision(database_url: str = "sqlite://") -> str:
-    return ScriptDirectory.from_config(alembic_config(database_url)).get_current_head()
+    """The newest migration's revision (the scripts' location does not depend on the URL)."""
+    return _script_head()
+
+
+@lru_cache(maxsize=1)
+def _script_head() -> str:
+    # Read once per process: reading the scripts compiles every migration file (~40 ms), which every
+    # app start and every readiness probe would pay again for the same answer.
+    return ScriptDirectory.from_config(alembic_config("sqlite://")).get_current_head()
 
 
 def current_revision(bind: Engine | Connection) -> str | None:

@@ -18,6 +18,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
+from annotation_tasks.review import vote_key
 from app.db_types import JSONType, UTCDateTime
 
 
@@ -193,6 +194,12 @@ class Assignment(Base):
     answer: Mapped["Answer | None"] = relationship(back_populates="assignment", uselist=False)
 
 
+def _vote_key_of_insert(context) -> str | None:
+    """An ORM or Core insert's `vote_key`, from its answer (the worker core's SQL passes its own)."""
+    answer = context.get_current_parameters().get("answer")
+    return None if answer is None else vote_key(answer)
+
+
 class Answer(Base):
     __tablename__ = "answers"
     __table_args__ = (Index("ix_answers_project_id", "project_id", "id"),)
@@ -207,6 +214,9 @@ class Answer(Base):
     submitted_at: Mapped[datetime]
     active_ms: Mapped[int | None] = mapped_column(Integer)
     flagged_fast: Mapped[bool] = mapped_column(Boolean, default=False)
+    # `annotation_tasks.review.vote_key(answer)`: equal for answers that mean the same, so that a task's
+    # disagreement is a query (the console's "disagree" results filter).
+    vote_key: Mapped[str | None] = mapped_column(String(16), default=_vote_key_of_insert)
     assignment: Mapped[Assignment] = relationship(back_populates="answer")
 
 
@@ -235,6 +245,9 @@ class ConsolidationResult(Base):
     task_id: Mapped[int] = mapped_column(ForeignKey("tasks.id"), primary_key=True)
     result: Mapped[dict[str, Any]]
     overridden: Mapped[bool] = mapped_column(Boolean, default=False)
+    # `TaskKind.confidence(result)`, kept in step by results.py: the console's "low confidence" filter
+    # and its order are a query.
+    confidence: Mapped[float | None] = mapped_column(Float)
 
 
 class Export(Base):

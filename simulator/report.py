@@ -182,3 +182,23 @@ def summarize(kind: str, results: Mapping[Any, Mapping[str, Any]], truths: Mappi
         orders = {k: list(_first(results[k], ("consensus_order", "order"), "order")) for k in keys}
         return {"kind": kind, **position_accuracy(orders, {k: true_order(truths[k]) for k in keys})}
     raise ValueError(f"unknown task kind {kind!r}")
+
+
+def figure_line(f: Mapping[str, Any]) -> str:
+    """One line of the demo's summary for a project's figures (`summarize`'s, with its recipe)."""
+    if "error" in f:
+        return f"{f['recipe']}: project {f.get('project_id')}: {f['error']}"
+    kind = f.get("kind")
+    if kind == "pairwise_depth":
+        return f"{f['recipe']}: depth order right for {f['accuracy']:.1%} of {f['n']} pairs"
+    if kind == "coco_a_interactions":
+        return (f"{f['recipe']}: interactions precision {f.get('precision', float('nan')):.2f}, "
+                f"recall {f.get('recall', float('nan')):.2f}")
+    if kind == "coco_a_actions":
+        a = f.get("actions", {})
+        return (f"{f['recipe']}: actions precision {a.get('precision', float('nan')):.2f}, "
+                f"recall {a.get('recall', float('nan')):.2f}")
+    if kind in ("portrait_reorder", "orientation"):
+        keys = [k for k in f if k not in ("recipe", "kind", "project_id", "merge") and isinstance(f[k], (int, float))]
+        return f"{f['recipe']}: " + ", ".join(f"{k} {f[k]:.3g}" for k in keys)
+    return str(f)

@@ -109,7 +109,12 @@ def migrated_sqlite_url(template: Path, path: Path) -> str:
     return f"sqlite:///{path}"
 
 
-@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+# The PostgreSQL run of a test that also runs on SQLite: `make test` runs it, `make test-fast` leaves it out
+# (the tests of PostgreSQL's own paths, marked `postgres` alone, run in both).
+ON_POSTGRES_TOO = pytest.param("postgres", marks=[pytest.mark.postgres, pytest.mark.postgres_twin])
+
+
+@pytest.fixture(params=["sqlite", ON_POSTGRES_TOO])
 def database_url(request, tmp_path, sqlite_template):
     """A migrated, empty database of each kind."""
     if request.param == "sqlite":
@@ -134,7 +139,7 @@ def twin_postgres_engines():
         drop_postgres_database(url)
 
 
-@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+@pytest.fixture(params=["sqlite", ON_POSTGRES_TOO])
 def empty_database_url(request, tmp_path):
     """An empty database (no migration run) of each kind, for migration tests."""
     if request.param == "sqlite":

@@ -10,7 +10,6 @@ A cross-site `<img>` or form therefore cannot lease, and cannot touch a worker's
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
 from typing import Any, Literal
 from urllib.parse import urlsplit
 
@@ -20,7 +19,7 @@ from pydantic import Field
 from sqlalchemy import func, select
 
 import annotation_tasks
-from annotation_tasks import pacing, vvn
+from annotation_tasks import pacing
 from app import identity
 from app.deps import AdminDep, ClockDep, ReadSessionDep, SessionDep
 from app.models import Assignment, Project, Task, TaskProblem, Worker, WorkerSession
@@ -153,47 +152,6 @@ def _safe_http_url(value: Any) -> str | None:
     return value.strip()
 
 
-# ---- Visual VerbNet for the actions page ----
-
-VVN_CATEGORY_LABELS = {
-    "posture": "Posture", "solo": "Solo actions", "communication": "Communication", "perception": "Perception",
-    "contact": "Contact", "social": "Social", "objects": "With objects", "nutrition": "Nutrition",
-}
-
-
-def _label(name: str) -> str:
-    return name.replace("_", " ")
-
-
-@lru_cache(maxsize=1)
-def visual_verbnet() -> dict[str, Any]:
-    """Actions in their 8 groups and adverbs by kind, with the groups each setting may use."""
-    groups = [
-        {
-            "category": category,
-            "label": VVN_CATEGORY_LABELS.get(category, category.title()),
-            "actions": [{"id": a.id, "name": a.name, "label": _label(a.name)} for a in members],
-        }
-        for category, members in vvn.action_groups()
-    ]
-    adverbs: dict[str, list[dict[str, Any]]] = {c: [] for c in vvn.ADVERB_CATEGORIES}
-    for adverb in vvn.adverbs():
-        adverbs.setdefault(adverb.category, []).append(
-            {"id": adverb.id, "name": adverb.name, "label": _label(adverb.name)})
-    return {
-        "groups": groups,
-        "adverbs": adverbs,
-        "solo_categories": sorted(vvn.SUBJECT_ALONE_CATEGORIES),
-        "pair_categories": sorted(vvn.PAIR_CATEGORIES),
-    }
-
-
-def _kind_context(kind_name: str) -> dict[str, Any]:
-    if kind_name == "coco_a_actions":
-        return {"vvn": visual_verbnet()}
-    return {}
-
-
 # ---- rendering ----
 
 def _message(request: Request, error: PageError) -> HTMLResponse:
@@ -294,7 +252,7 @@ def _render(request: Request, project: Project, kind: annotation_tasks.TaskKind,
         "preview": visitor.preview,
         "preview_banner": preview_banner,
         "page_data": page_data,
-        **_kind_context(kind.name),
+        **(kind.page_context() if kind.page_context is not None else {}),
     }
     return templates.TemplateResponse(request, kind.template, context, headers=PAGE_HEADERS)
 

@@ -142,7 +142,7 @@ def keypoints_risk(session: Session, project: Project, task: Task) -> tuple[list
 
 def needs_more_votes(session: Session, project: Project, task: Task) -> bool:
     policy = project.adaptive or {}
-    if project.kind == "keypoints":
+    if get_kind(project.kind).risk_per_part:
         risk, n = keypoints_risk(session, project, task)
         task.risk = max(risk) if risk else None
         if n >= int(policy.get("max_votes", 5)):

@@ -1,9 +1,10 @@
 """What each admin console page reads: the queries behind its tabs, so that the routers only render.
 
 Pages read a bounded amount whatever the project's size: the results tab reads one page of tasks (and
-their results and answers) by `LIMIT`/`OFFSET` in SQL; its filters on figures the kind computes from a
-record (confidence) or from a task's votes (disagreement) scan the tasks in keyset batches and keep only
-the matching tasks' ids and sort keys, never their records or answers.
+their results and answers) by `LIMIT`/`OFFSET` in SQL, its filters too. The figures they filter and sort
+on are columns or SQL expressions: a record's confidence is stored with it (`consolidation_results.confidence`,
+app/services/results.py), a task's disagreement is computed from its counted votes' `answers.vote_key`
+(or, for circular votes, their angles) by `disagreement_sql`, equal to `TaskKind.disagreement`.
 """
 from __future__ import annotations
 
@@ -11,12 +12,13 @@ import math
 from collections import defaultdict
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Any, Iterator
+from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import Float, Numeric, case, cast, func, literal, null, select
 from sqlalchemy.orm import Session
 
-from annotation_tasks import get_kind
+from annotation_tasks import KINDS, TaskKind, get_kind
+from annotation_tasks.base import SPREAD_DIGITS
 from app.models import (
     Answer,
     Assignment,
@@ -35,8 +37,8 @@ from app.services import projects as project_svc
 from app.services import results as results_store
 from app.statuses import counts_as_vote
 
-SCAN_BATCH = 500  # tasks a filtered results page reads at a time
 RESULT_FILTERS = ("all", "low", "disagree", "overridden")
+_POSE_KINDS = sorted(name for name, kind in KINDS.items() if kind.diagnoses_pose_errors)
 
 
 # ---------------------------------------------------------------- overview and project
@@ -117,7 +119,7 @@ def keypoint_errors(session: Session, worker_id: int, project_id: int | None) ->
     stmt = (select(Answer.project_id, Answer.task_id, Answer.answer)
             .join(Project, Project.id == Answer.project_id)
             .join(GoldAnswer, GoldAnswer.task_id == Answer.task_id)
-            .where(Answer.worker_id == worker_id, Project.kind == "keypoints").order_by(Answer.id))
+            .where(Answer.worker_id == worker_id, Project.kind.in_(_POSE_KINDS)).order_by(Answer.id))
     if project_id is not None:
         stmt = stmt.where(Answer.project_id == project_id)
     answers_by_project: dict[int, list[dict]] = defaultdict(list)
@@ -215,37 +217,66 @@ def _rows(session: Session, project: Project, run: Consolidation | None, tasks: 
     return rows
 
 
-def _sort_key(confidence: float | None, disagreement: float) -> tuple[float, float]:
-    return (confidence if confidence is not None else 2, -disagreement)
+def _counted(project_id: int, *columns):
+    """`columns` of the project's answers that count as votes (`app.statuses.counts_as_vote`)."""
+    return (select(*columns).join(Worker, Worker.id == Answer.worker_id)
+            .join(Assignment, Assignment.id == Answer.assignment_id)
+            .where(Answer.project_id == project_id, counts_as_vote(Assignment.status, Worker.blocked)))
 
 
-def _scan(session: Session, project: Project, run: Consolidation | None, show: str,
-          threshold: float) -> Iterator[tuple[tuple[float, float], int]]:
-    """`(sort key, task id)` of the tasks that pass a `low` or `disagree` filter, read `SCAN_BATCH` tasks
-    at a time in task-id order (each batch's results and votes, then dropped)."""
+def disagreement_sql(session: Session, kind: TaskKind, project_id: int):
+    """`(task_id, disagreement)` of the project's tasks with a counted vote, as a subquery:
+    `TaskKind.disagreement` of each task's counted answers, computed in SQL. The share of votes that
+    differ from the most common one (answers with equal `vote_key` mean the same); for circular votes
+    the circular standard deviation `sqrt(-2 ln R)` of their angles over 90 degrees, rounded alike."""
+    if not kind.circular_votes:
+        per_key = _counted(project_id, Answer.task_id.label("task_id"), func.count().label("c")).group_by(
+            Answer.task_id, Answer.vote_key).subquery()
+        n, most = cast(func.sum(per_key.c.c), Float), cast(func.max(per_key.c.c), Float)
+        split = case((n < 2, literal(0.0)), else_=literal(1.0) - most / n)
+        return select(per_key.c.task_id, split.label("split")).group_by(per_key.c.task_id).subquery()
+    if kind.vote_field is None:
+        raise ValueError(f"task kind {kind.name!r} has circular votes but no `vote_field` for SQL to read")
+    rad = func.radians(Answer.answer[kind.vote_field].as_float())
+    per_task = _counted(project_id, Answer.task_id.label("task_id"), func.count().label("n"),
+                        func.avg(func.sin(rad)).label("s"), func.avg(func.cos(rad)).label("c")).group_by(
+        Answer.task_id).subquery()
+    resultant = func.sqrt(per_task.c.s * per_task.c.s + per_task.c.c * per_task.c.c)
+    resultant = case((resultant > 1.0, literal(1.0)), (resultant < 1e-300, literal(1e-300)), else_=resultant)
+    spread = func.degrees(func.sqrt(literal(-2.0) * func.ln(resultant))) / 90.0
+    spread = case((spread > 1.0, literal(1.0)), else_=spread)
+    if session.get_bind().dialect.name == "postgresql":  # round(double, int) does not exist there
+        spread = cast(func.round(cast(spread, Numeric), SPREAD_DIGITS), Float)
+    else:
+        spread = func.round(spread, SPREAD_DIGITS)
+    split = case((per_task.c.n < 2, literal(0.0)), else_=spread)
+    return select(per_task.c.task_id, split.label("split")).subquery()
+
+
+def _filtered(session: Session, project: Project, run: Consolidation | None, show: str, threshold: float):
+    """The `low` or `disagree` filter as one query of `(task_id, confidence, split)`, least sure first:
+    by confidence (none last), then the most disagreement, then task id."""
     kind = get_kind(project.kind)
-    last = 0
-    while True:
-        batch = session.execute(select(Task.id).where(Task.project_id == project.id, Task.id > last)
-                                .order_by(Task.id).limit(SCAN_BATCH)).scalars().all()
-        if not batch:
-            return
-        last = batch[-1]
-        records = _records(session, run, list(batch))
-        votes = _voting_answers(session, project.id, list(batch))
-        for task_id in batch:
-            confidence = kind.confidence(records.get(task_id))
-            split = kind.disagreement(votes.get(task_id, []))
-            if show == "low" and not (confidence is not None and confidence < threshold):
-                continue
-            if show == "disagree" and not split > 0:
-                continue
-            yield _sort_key(confidence, split), task_id
+    splits = disagreement_sql(session, kind, project.id)
+    split = func.coalesce(splits.c.split, 0.0)
+    if run is not None:
+        confidence = ConsolidationResult.confidence
+        stmt = select(Task.id, confidence, split).outerjoin(ConsolidationResult, (
+            ConsolidationResult.task_id == Task.id) & (ConsolidationResult.consolidation_id == run.id))
+    else:
+        confidence = cast(null(), Float)
+        stmt = select(Task.id, confidence, split)
+    stmt = stmt.outerjoin(splits, splits.c.task_id == Task.id).where(Task.project_id == project.id)
+    if show == "low":
+        stmt = stmt.where(confidence.is_not(None), confidence < threshold)
+    else:
+        stmt = stmt.where(split > 0)
+    return stmt.order_by(func.coalesce(confidence, 2.0), split.desc(), Task.id)
 
 
 def results_page(session: Session, project: Project, run: Consolidation | None, *, show: str = "all",
                  threshold: float = quality.LOW_CONFIDENCE, page: int = 1, page_size: int = 50) -> ResultsPage:
-    """One page of the results tab: every task (or the corrected ones) in task-id order, paginated in SQL;
+    """One page of the results tab, paginated in SQL: every task (or the corrected ones) in task-id order;
     the low-confidence or disagreeing tasks, least sure first."""
     if show not in RESULT_FILTERS:
         raise ValueError(f"show must be one of {RESULT_FILTERS}")
@@ -260,9 +291,10 @@ def results_page(session: Session, project: Project, run: Consolidation | None, 
         tasks = list(session.scalars(tasks_of_project.order_by(Task.id).limit(page_size)
                                      .offset((page - 1) * page_size)))
     else:
-        matching = sorted(_scan(session, project, run, show, threshold))  # stable on (key, task id)
-        total = len(matching)
-        shown = [task_id for _, task_id in matching[(page - 1) * page_size: page * page_size]]
+        matching = _filtered(session, project, run, show, threshold)
+        total = session.scalar(select(func.count()).select_from(matching.order_by(None).subquery())) or 0
+        shown = list(session.scalars(matching.with_only_columns(Task.id).limit(page_size)
+                                     .offset((page - 1) * page_size)))
         by_id = {t.id: t for t in session.scalars(select(Task).where(Task.id.in_(shown)))} if shown else {}
         tasks = [by_id[t] for t in shown]
     return ResultsPage(_rows(session, project, run, tasks), int(total), page, max(1, math.ceil(total / page_size)))

@@ -45,6 +45,7 @@ def formats_for(kind_name: str) -> list[str]:
 TASK_BATCH = 2_000  # task rows per query
 PROGRESS_EVERY = 20_000  # records between two updates of the export row's progress
 DATASET_SHARE = 0.9  # progress when the dataset and the votes are written (the manifest is the rest)
+COCOA_RECORDS_STAGE = "actions"  # the COCO-a release writes this stage's records (`TaskKind.export_stage`)
 
 
 class _Progress:
@@ -170,10 +171,10 @@ def _plan_cocoa(session: Session, project: Project, run: Consolidation) -> dict:
     actions_project, interactions_project = project, None
     if build is not None:
         by_stage = {s["name"]: s for s in build.state["stages"]}
-        if project.kind == "coco_a_interactions" and "actions" in by_stage:
-            actions_project = session.get(Project, by_stage["actions"]["project_id"])
+        if get_kind(project.kind).export_stage != COCOA_RECORDS_STAGE and COCOA_RECORDS_STAGE in by_stage:
+            actions_project = session.get(Project, by_stage[COCOA_RECORDS_STAGE]["project_id"])
         interactions_project = session.get(Project, by_stage["interactions"]["project_id"])
-    if actions_project.kind != "coco_a_actions":
+    if get_kind(actions_project.kind).export_stage != COCOA_RECORDS_STAGE:
         raise Invalid("a cocoa export needs the consolidated actions stage of a COCO-a build")
     if actions_project is not project:
         run = _consolidation_for(session, actions_project, None)

@@ -3,20 +3,22 @@
 The one place that reads and writes them. A record is the JSON object the method made for the task
 (`{"label": ..., "confidence": ..., ...}`); an author's correction adds `override` (the fields it
 replaces) and `override_note` / `override_by` to it, and sets the row's `overridden` flag, so that
-the corrections of a run are found without reading its other rows.
+the corrections of a run are found without reading its other rows; each write also keeps the row's
+`confidence` (`TaskKind.confidence` of the record), which the console's "low confidence" filter reads.
 
 Bulk reads go in task-id order in keyset batches of plain rows (no ORM objects, so nothing
 accumulates in the identity map); `as_dict` is for the small reads of the API and the console.
 """
 from __future__ import annotations
 
-from typing import Any, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 from sqlalchemy import func, insert, select, update
 from sqlalchemy.orm import Session
 
+from annotation_tasks import get_kind
 from app.db import keyset_batches
-from app.models import ConsolidationResult
+from app.models import Consolidation, ConsolidationResult, Project
 
 RESULT_BATCH = 2_000  # rows per insert or per read
 OVERRIDE_FIELDS = ("override", "override_note", "override_by")
@@ -25,15 +27,23 @@ _R = ConsolidationResult
 _TABLE = ConsolidationResult.__table__  # Core executemany: no ORM bookkeeping per row
 
 
+def _confidence_of_run(session: Session, consolidation_id: int) -> Callable[[dict | None], float | None]:
+    """The `TaskKind.confidence` of the run's project's kind."""
+    kind = session.scalar(select(Project.kind).join(Consolidation, Consolidation.project_id == Project.id)
+                          .where(Consolidation.id == consolidation_id))
+    return get_kind(kind).confidence
+
+
 def write(session: Session, consolidation_id: int, items: Iterable[tuple[int, dict]], *,
           batch: int = RESULT_BATCH) -> int:
     """Insert the results `(task_id, record)` of a run (whose row is flushed) in executemany batches
     of `batch` rows; `items` may be a generator, only one batch is held. Returns the number written."""
+    confidence = _confidence_of_run(session, consolidation_id)
     rows: list[dict] = []
     n = 0
     for task_id, record in items:
         rows.append({"consolidation_id": consolidation_id, "task_id": int(task_id), "result": record,
-                     "overridden": "override" in record})
+                     "overridden": "override" in record, "confidence": confidence(record)})
         if len(rows) >= batch:
             session.execute(insert(_TABLE), rows)
             n += len(rows)
@@ -113,7 +123,8 @@ def without_override(record: dict) -> dict:
 def put(session: Session, consolidation_id: int, task_id: int, record: dict) -> None:
     """Replace one task's record (which must exist)."""
     session.execute(update(_R).where(_R.consolidation_id == consolidation_id, _R.task_id == task_id)
-                    .values(result=record, overridden="override" in record))
+                    .values(result=record, overridden="override" in record,
+                            confidence=_confidence_of_run(session, consolidation_id)(record)))
 
 
 def set_override(session: Session, consolidation_id: int, task_id: int, value: dict, *, note: str | None = None,

@@ -22,6 +22,7 @@ from pydantic import ValidationError
 from sqlalchemy.orm import Session
 
 from annotation_tasks import AnswerInvalid, get_kind, pacing
+from annotation_tasks.review import vote_key
 from app.models import Assignment, WorkerSession
 from app.security import token_matches
 from app.services.errors import Conflict, Forbidden, Invalid, NotFound, ServiceError, Unauthorized
@@ -192,7 +193,8 @@ def answer_in(tx: WorkerTx, request: AnswerRequest) -> SubmitResult:
                                "reason": f"answered in {request.active_ms} ms (minimum {limit:g} s)"})
     params = {"aid": aid, "pid": project_id, "tid": task_id, "wid": worker_id, "answer": json.dumps(stored_answer),
               "csid": request.client_submission_id, "started": ctx.leased_at, "now": tx.dialect.when(now),
-              "active_ms": request.active_ms, "flagged_fast": flagged_fast, "count": answers_count}
+              "active_ms": request.active_ms, "flagged_fast": flagged_fast, "count": answers_count,
+              "vote_key": vote_key(stored_answer)}
     if AnswerObstacle.ADAPTIVE_COMPLETION not in obstacles:
         params["status"], params["required"] = _fixed_next_state(answers_count, required)
         if tx.postgres:
@@ -265,12 +267,14 @@ def answer_many(tx: WorkerTx, requests: list[AnswerRequest]) -> list[SubmitResul
                                      build_id=ctx.build_id, worker=ctx.worker, credential_hash=ctx.session_hash)
         answers.append((i, (ctx.assignment_id, ctx.project_id, ctx.task_id, ctx.worker_id, json.dumps(stored_answer),
                             request.client_submission_id, ctx.leased_at, tx.dialect.when(request.now),
-                            request.active_ms, too_fast(request.active_ms, request.min_seconds_on_task, ctx.kind)),
+                            request.active_ms, too_fast(request.active_ms, request.min_seconds_on_task, ctx.kind),
+                            vote_key(stored_answer)),
                         result))
     if not answers:
         return out
     columns = [list(column) for column in zip(*(values for _, values, _ in answers))]
-    params = dict(zip(("aids", "pids", "tids", "wids", "answers", "csids", "starts", "nows", "active", "fast"),
+    params = dict(zip(("aids", "pids", "tids", "wids", "answers", "csids", "starts", "nows", "active", "fast",
+                       "vote_keys"),
                       columns))
     params.update(task_ids=list(counted), counts=[c for c, _ in counted.values()],
                   statuses=[s for _, s in counted.values()])

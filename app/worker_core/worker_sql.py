@@ -131,8 +131,8 @@ SQL = {
     "expire": f"UPDATE assignments SET status = '{A.EXPIRED}' WHERE id = :aid",
     "insert_answer": (
         "INSERT INTO answers (assignment_id, project_id, task_id, worker_id, answer, client_submission_id, "
-        "started_at, submitted_at, active_ms, flagged_fast) VALUES (:aid, :pid, :tid, :wid, {json:answer}, "
-        ":csid, :started, :now, :active_ms, :flagged_fast)"),
+        "started_at, submitted_at, active_ms, flagged_fast, vote_key) VALUES (:aid, :pid, :tid, :wid, {json:answer}, "
+        ":csid, :started, :now, :active_ms, :flagged_fast, :vote_key)"),
     "mark_submitted": f"UPDATE assignments SET status = '{A.SUBMITTED}', submitted_at = :now WHERE id = :aid",
     "flag_worker": "UPDATE workers SET flagged = :yes, flag_reason = :reason WHERE id = :wid",
     "count_answer": (
@@ -140,8 +140,8 @@ SQL = {
     # PostgreSQL only (SQLite has no writes in WITH): insert_answer, mark_submitted and count_answer at once.
     "record_answer": (
         "WITH stored AS (INSERT INTO answers (assignment_id, project_id, task_id, worker_id, answer, "
-        "client_submission_id, started_at, submitted_at, active_ms, flagged_fast) VALUES (:aid, :pid, :tid, :wid, "
-        "{json:answer}, :csid, :started, :now, :active_ms, :flagged_fast)), "
+        "client_submission_id, started_at, submitted_at, active_ms, flagged_fast, vote_key) VALUES (:aid, :pid, "
+        ":tid, :wid, {json:answer}, :csid, :started, :now, :active_ms, :flagged_fast, :vote_key)), "
         f"submitted AS (UPDATE assignments SET status = '{A.SUBMITTED}', submitted_at = :now WHERE id = :aid) "
         "UPDATE tasks SET answers_count = :count, status = :status, required_answers = :required WHERE id = :tid"),
     # PostgreSQL, `answer_many`: `record_answer` for many answers at once; a task answered more than once in
@@ -149,11 +149,12 @@ SQL = {
     "record_answers": (
         "WITH v AS (SELECT * FROM unnest(CAST(:aids AS TEXT[]), CAST(:pids AS BIGINT[]), CAST(:tids AS BIGINT[]), "
         "CAST(:wids AS BIGINT[]), CAST(:answers AS JSONB[]), CAST(:csids AS TEXT[]), CAST(:starts AS TIMESTAMP[]), "
-        "CAST(:nows AS TIMESTAMP[]), CAST(:active AS INTEGER[]), CAST(:fast AS BOOLEAN[])) "
-        "AS v(aid, pid, tid, wid, answer, csid, started, now, active_ms, flagged_fast)), "
+        "CAST(:nows AS TIMESTAMP[]), CAST(:active AS INTEGER[]), CAST(:fast AS BOOLEAN[]), "
+        "CAST(:vote_keys AS TEXT[])) AS v(aid, pid, tid, wid, answer, csid, started, now, active_ms, flagged_fast, "
+        "vote_key)), "
         "stored AS (INSERT INTO answers (assignment_id, project_id, task_id, worker_id, answer, client_submission_id, "
-        "started_at, submitted_at, active_ms, flagged_fast) SELECT aid, pid, tid, wid, answer, csid, started, now, "
-        "active_ms, flagged_fast FROM v), "
+        "started_at, submitted_at, active_ms, flagged_fast, vote_key) SELECT aid, pid, tid, wid, answer, csid, "
+        "started, now, active_ms, flagged_fast, vote_key FROM v), "
         f"submitted AS (UPDATE assignments a SET status = '{A.SUBMITTED}', submitted_at = v.now FROM v "
         "WHERE a.id = v.aid) "
         "UPDATE tasks t SET answers_count = c.count, status = c.status FROM unnest(CAST(:task_ids AS BIGINT[]), "

@@ -52,3 +52,48 @@ def test_a_pairwise_depth_answer_votes_one_way_everywhere():
     assert [t["text"] for t in scene["texts"]] == ["1/3", "2/3"]
     assert kind.answer_summary(answers[0], payload) == "nose closer"  # pair[1] is the nose
     assert kind.result_summary({"label": 0, "override": {"label": 1}}, payload) == "nose closer"
+
+
+def _kind_switches(path) -> list[str]:
+    """`x == "<kind>"`, `x != "<kind>"`, `x in ("<kind>", ...)` in one module (not `"keypoints" in record`,
+    a field's name)."""
+    import ast
+
+    def names(node) -> set:
+        constants = node.elts if isinstance(node, (ast.Tuple, ast.List, ast.Set)) else [node]
+        return {c.value for c in constants if isinstance(c, ast.Constant) and isinstance(c.value, str)}
+
+    found = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if not isinstance(node, ast.Compare):
+            continue
+        left = node.left
+        for op, right in zip(node.ops, node.comparators):
+            if isinstance(op, (ast.Eq, ast.NotEq)):
+                compared = names(left) | names(right)
+            elif isinstance(op, (ast.In, ast.NotIn)):
+                compared = names(right)
+            else:
+                compared = set()
+            if compared & set(KINDS):
+                found.append(f"{path}:{node.lineno}: {ast.unparse(node)}")
+            left = right
+    return found
+
+
+def test_no_module_of_the_web_layer_or_services_switches_on_a_kind_name():
+    """What differs between kinds is a `TaskKind` field, set in the kind's own module: a kind added or
+    changed there reaches every page, rule and export without an edit elsewhere."""
+    from pathlib import Path
+
+    app = Path(__file__).resolve().parents[2] / "app"
+    modules = sorted(app.rglob("*.py"))
+    assert len(modules) > 50
+    assert [hit for path in modules for hit in _kind_switches(path)] == []
+    # The scan finds what it looks for.
+    assert _kind_switches(Path(exporting.__file__).with_name("adaptive.py")) == []
+    probe = app.parent / "test-output" / "kind_switch_probe.py"
+    probe.parent.mkdir(exist_ok=True)
+    probe.write_text('def f(kind, record):\n    return (kind == "keypoints" or kind in ("orientation", "x")\n'
+                     '            or "keypoints" in record)\n')
+    assert len(_kind_switches(probe)) == 2

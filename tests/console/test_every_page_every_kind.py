@@ -103,13 +103,11 @@ def test_every_console_page_opens_for_every_kind_after_a_consolidation(console, 
 
 def test_the_results_page_is_paginated_in_sql_and_its_filters_count_what_they_show(console, helpers, monkeypatch):
     from app.routers.console import results as results_tab
-    from app.services import console_views
 
     svc, client = console
     pid = helpers.seed_depth_project(svc, n_tasks=7)  # carol flips on every second task: 3 disagree
     helpers.consolidate_now(svc, pid)
     monkeypatch.setattr(results_tab, "PAGE_SIZE", 3)
-    monkeypatch.setattr(console_views, "SCAN_BATCH", 2)  # the filters read a few tasks at a time
     all_ids = [t["id"] for t in svc.admin.get(f"/api/v1/projects/{pid}/tasks").json()["tasks"]]
     seen = []
     for page in (1, 2, 3):
@@ -179,9 +177,8 @@ def _plain_rows(session, project, run, show: str, threshold: float) -> list[int]
     return [task_id for _, _, task_id in rows]
 
 
-@pytest.mark.parametrize("page_size, scan_batch", [(1, 1), (2, 3), (50, 500)])
-def test_paginated_results_list_what_the_plain_in_memory_page_lists(sqlite_service, helpers, monkeypatch,
-                                                                     page_size, scan_batch):
+@pytest.mark.parametrize("page_size", [1, 2, 50])
+def test_paginated_results_list_what_the_plain_in_memory_page_lists(sqlite_service, helpers, page_size):
     from app.models import Project
     from app.services import console_views, consolidate
     from app.services import results as results_store
@@ -189,7 +186,6 @@ def test_paginated_results_list_what_the_plain_in_memory_page_lists(sqlite_servi
     svc = sqlite_service
     pid = helpers.seed_depth_project(svc, n_tasks=9)
     run_id = helpers.consolidate_now(svc, pid)
-    monkeypatch.setattr(console_views, "SCAN_BATCH", scan_batch)
     with svc.app.state.sessionmaker() as session:
         task_ids = sorted(t for t, _ in results_store.iterate(session, run_id))
         results_store.set_override(session, run_id, task_ids[2], {"label": 1}, note="checked")

@@ -96,7 +96,7 @@ def _state(conn) -> dict:
     q = lambda text: sorted(tuple(row) for row in conn.execute(sa.text(text)).all())  # noqa: E731
     return {
         "answers": q("SELECT assignment_id, project_id, task_id, worker_id, CAST(answer AS TEXT), "
-                     "client_submission_id, started_at, submitted_at, active_ms, flagged_fast FROM answers"),
+                     "client_submission_id, started_at, submitted_at, active_ms, flagged_fast, vote_key FROM answers"),
         "assignments": q("SELECT id, status, submitted_at FROM assignments"),
         "tasks": q("SELECT id, answers_count, required_answers, status FROM tasks"),
         "workers": q("SELECT id, flagged, flag_reason, blocked FROM workers"),

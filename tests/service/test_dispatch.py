@@ -438,6 +438,7 @@ def _answer_hooks_registered(tx) -> bool:
         and bool(hooks.HOOKS.after_answer)
 
 
+@pytest.mark.slow  # starts two database processes: ~7 s of CPU
 @pytest.mark.postgres
 def test_the_database_process_registers_what_the_app_registers(pg_notes):
     """The child answers adaptive, gold and build-stage tasks too: `child_setup` (the app passes
