@@ -179,7 +179,10 @@ def _plain_rows(session, project, run, show: str, threshold: float) -> list[int]
 
 @pytest.mark.parametrize("page_size", [1, 2, 50])
 def test_paginated_results_list_what_the_plain_in_memory_page_lists(sqlite_service, helpers, page_size):
-    from app.models import Project
+    from sqlalchemy import select
+
+    from annotation_tasks.review import vote_key
+    from app.models import Answer, Project
     from app.services import console_views, consolidate
     from app.services import results as results_store
 
@@ -187,6 +190,9 @@ def test_paginated_results_list_what_the_plain_in_memory_page_lists(sqlite_servi
     pid = helpers.seed_depth_project(svc, n_tasks=9)
     run_id = helpers.consolidate_now(svc, pid)
     with svc.app.state.sessionmaker() as session:
+        # The worker core stored each answer's vote key, which the "disagree" filter groups by.
+        stored = session.execute(select(Answer.answer, Answer.vote_key).where(Answer.project_id == pid)).all()
+        assert stored and all(key == vote_key(answer) for answer, key in stored)
         task_ids = sorted(t for t, _ in results_store.iterate(session, run_id))
         results_store.set_override(session, run_id, task_ids[2], {"label": 1}, note="checked")
         session.commit()

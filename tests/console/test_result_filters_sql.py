@@ -159,3 +159,56 @@ def test_the_stored_figures_are_the_kinds_own(sqlite_url):
                                                   .where(ConsolidationResult.consolidation_id == run.id)):
             assert confidence == kind.confidence(record)
     engine.dispose()
+
+
+def test_the_migration_fills_the_filters_columns_for_the_rows_already_there(empty_database_url):
+    import json
+
+    import sqlalchemy as sa
+    from alembic import command
+
+    from app.migrate import alembic_config
+
+    url = empty_database_url
+    cfg = alembic_config(url)
+    command.upgrade(cfg, "0010_i34_machine_worker")
+    engine = sa.create_engine(url)
+    at = NOW.replace(tzinfo=None)
+    answers = [{"interactions": [3, 2], "occluded": False}, {"interactions": [2, 3], "occluded": False},
+               {"interactions": [], "occluded": True}]
+    records = {1: {"interactions": [2], "confidence": 0.25}, 2: {"interactions": []}}
+    try:
+        with engine.begin() as conn:
+            conn.execute(sa.text("INSERT INTO projects (id, name, kind, redundancy, lease_seconds, instructions, "
+                                 "config, status, identity, created_at) VALUES (1, 'p', 'coco_a_interactions', 3, "
+                                 "900, '', '{}', 'active', 'open', :at)"), {"at": at})
+            conn.execute(sa.text("INSERT INTO tasks (id, project_id, payload, status, required_answers, answers_count,"
+                                 " is_gold, created_at) VALUES (:id, 1, '{}', 'open', 3, 0, false, :at)"),
+                         [{"id": t, "at": at} for t in (1, 2)])
+            conn.execute(sa.text("INSERT INTO workers (id, source, external_id, blocked, flagged, skill, created_at) "
+                                 "VALUES (:id, 'local', :ext, false, false, '{}', :at)"),
+                         [{"id": w, "ext": f"w{w}", "at": at} for w in (1, 2, 3)])
+            for i, answer in enumerate(answers, start=1):
+                conn.execute(sa.text("INSERT INTO assignments (id, project_id, task_id, worker_id, status, "
+                                     "submit_token_hash, leased_at, expires_at) VALUES (:id, 1, 1, :w, 'submitted', "
+                                     "'h', :at, :at)"), {"id": f"a{i}", "w": i, "at": at})
+                conn.execute(sa.text("INSERT INTO answers (assignment_id, project_id, task_id, worker_id, answer, "
+                                     "started_at, submitted_at, flagged_fast) VALUES (:id, 1, 1, :w, :answer, :at, "
+                                     ":at, false)"), {"id": f"a{i}", "w": i, "answer": json.dumps(answer), "at": at})
+            conn.execute(sa.text("INSERT INTO consolidations (id, project_id, method, params, status, worker_skills, "
+                                 "created_at) VALUES (1, 1, 'kofn', '{}', 'done', '{}', :at)"), {"at": at})
+            for task_id, record in records.items():
+                conn.execute(sa.text("INSERT INTO consolidation_results (consolidation_id, task_id, result, "
+                                     "overridden) VALUES (1, :t, :r, false)"), {"t": task_id, "r": json.dumps(record)})
+        command.upgrade(cfg, "head")
+        kind = get_kind("coco_a_interactions")
+        with engine.connect() as conn:
+            keys = conn.execute(sa.text("SELECT vote_key FROM answers ORDER BY id")).scalars().all()
+            confidences = dict(conn.execute(sa.text("SELECT task_id, confidence FROM consolidation_results")).all())
+        assert keys == [vote_key(a) for a in answers] and keys[0] == keys[1] != keys[2]
+        assert confidences == {t: kind.confidence(r) for t, r in records.items()} == {1: 0.25, 2: None}
+        command.downgrade(cfg, "0010_i34_machine_worker")
+        assert "vote_key" not in {c["name"] for c in sa.inspect(engine).get_columns("answers")}
+        assert "confidence" not in {c["name"] for c in sa.inspect(engine).get_columns("consolidation_results")}
+    finally:
+        engine.dispose()

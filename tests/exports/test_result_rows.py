@@ -234,7 +234,9 @@ def test_the_migration_moves_result_blobs_into_rows_and_back(empty_database_url)
 
         with engine.connect() as conn:  # the models and the migrated schema agree on these tables
             diffs = compare_metadata(MigrationContext.configure(conn), Base.metadata)
-        assert [d for d in diffs if "consolidation" in repr(d)] == []
+        later = {("consolidation_results", "confidence")}  # added by 0011
+        assert [d for d in diffs if "consolidation" in repr(d)
+                and not (d[0] == "add_column" and (d[2], d[3].name) in later)] == []
 
         command.downgrade(cfg, "0002")
         assert "results" in _blob_columns(engine)
