@@ -214,6 +214,7 @@ KIND = TaskKind(
     agreement_note="units: (task, candidate); values: clicked or not",
     agreement_reads_payloads=True,
     plots=("kofn",),
+    export_stage="interactions",
     override_hint='{"object_ids": [12, 34], "occluded": false}',
     answer_form=answer_form,
     result_as_answer=result_as_answer,

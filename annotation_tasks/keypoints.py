@@ -224,6 +224,8 @@ KIND = TaskKind(
     answer_form=answer_form,
     result_as_answer=result_as_answer,
     correction_fields=correction_fields,
+    risk_per_part=True,
+    diagnoses_pose_errors=True,
 )
 
 
