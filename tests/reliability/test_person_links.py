@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from fastapi.testclient import TestClient
 from sqlalchemy import select
-from support import make_project
+from support import make_project, settle_jobs
 
 from app.models import Assignment, Worker
 
@@ -164,6 +164,7 @@ def test_a_failed_gold_check_blocks_the_whole_person(service):
     for _ in range(3):
         lease = liar.lease()
         assert lease.status_code == 201 and liar.answer(lease.json(), closer=0).status_code == 200
+    settle_jobs(service.app)  # the gold check is a job after the answer (docs/jobs.md)
     assert liar.lease().status_code == 403
     assert alias.lease().status_code == 403  # the alias never answered a gold task
 
