@@ -121,6 +121,9 @@ class TaskKind:
     #: `answers_agree(answer, gold) -> bool` for gold checks where exact equality is too strict
     #: (angles, clicks); None compares the answers as sets/values (`agrees`).
     answers_agree: Callable[[dict, dict], bool] | None = None
+    #: Answer fields whose lists are sequences, not sets (a ranking; parts by their index): `canonical`
+    #: keeps their order, so answers, gold checks and vote keys tell two orders apart.
+    ordered_fields: tuple[str, ...] = ()
     #: What one stored answer votes, as consolidation, gold and the console's statistics read it: the
     #: label of a yes/no kind, the list of ids of a set, multi-label or ranking kind, an angle. None
     #: where the vote is the whole answer (keypoints), which nothing reads as one value.

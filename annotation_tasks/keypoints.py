@@ -226,6 +226,7 @@ KIND = TaskKind(
     correction_fields=correction_fields,
     risk_per_part=True,
     diagnoses_pose_errors=True,
+    ordered_fields=("keypoints",),
 )
 
 

@@ -178,4 +178,5 @@ KIND = TaskKind(
     answer_form=answer_form,
     result_as_answer=result_as_answer,
     correction_fields=correction_fields,
+    ordered_fields=("order",),
 )

@@ -6,6 +6,7 @@ own (`TaskKind.scene`); this module holds what they share, so that no kind impor
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 from typing import Any
@@ -14,16 +15,33 @@ GREEN, PINK, BLUE, WHITE, YELLOW = "#1f9d55", "#e0489b", "#2f6db5", "#ffffff", "
 
 
 def canonical(value: Any) -> Any:
-    """A value with dict keys and lists sorted, so that two answers that mean the same compare equal."""
+    """A value with dict keys sorted, and lists sorted where their order means nothing (a set of
+    interactions or actions), so that two answers that mean the same compare equal. A list under a key some
+    kind names in `TaskKind.ordered_fields` (a ranking, parts by index) keeps its order: two rankings of the
+    same portraits are different answers."""
+    return _canonical(value, _ordered_fields())
+
+
+def _canonical(value: Any, ordered: frozenset[str], keep_order: bool = False) -> Any:
     if isinstance(value, dict):
-        return {k: canonical(v) for k, v in sorted(value.items())}
+        return {k: _canonical(v, ordered, k in ordered) for k, v in sorted(value.items())}
     if isinstance(value, list):
-        items = [canonical(v) for v in value]
+        items = [_canonical(v, ordered, keep_order) for v in value]  # a sequence's items keep theirs too
+        if keep_order:
+            return items
         try:
             return sorted(items)
         except TypeError:
             return items
     return value
+
+
+@functools.cache
+def _ordered_fields() -> frozenset[str]:
+    """Every kind's ordered answer fields (field names differ between kinds, so one set serves them all)."""
+    from annotation_tasks import KINDS
+
+    return frozenset(name for kind in KINDS.values() for name in kind.ordered_fields)
 
 
 def canonical_key(value: Any) -> str:
