@@ -35,7 +35,7 @@ test: $(STAMP)
 	./scripts/ensure-packages.sh nginx:nginx
 	./scripts/with-redis.sh ./scripts/with-postgres.sh $(BIN)/python -m pytest -q tests
 
-# The quick loop while changing code (under 2 minutes on 2 idle cores): no browser, no slow tests, each
+# The quick loop while changing code (4.5 min on 2 idle cores; #33 asks for 2): no browser, no slow tests, each
 # test on SQLite only where it also runs on PostgreSQL (PostgreSQL's own paths still run), few property
 # examples (tests/conftest.py's `fast` profile), two pytest-xdist workers. `make test` runs everything.
 test-fast: $(STAMP)
