@@ -89,17 +89,23 @@ def _fail(message: str) -> int:
     return 2
 
 
+def _params_object(text: str) -> dict | str:
+    """`--params` as a JSON object, else the line saying what is wrong with it."""
+    try:
+        params = json.loads(text)
+    except json.JSONDecodeError as exc:
+        return f"--params is not JSON: {exc}"
+    return params if isinstance(params, dict) else "--params must be a JSON object"
+
+
 def cmd_build(args) -> int:
     from app.clock import utcnow
     from app.services import builds
     from app.services.errors import ServiceError
 
-    try:
-        params = json.loads(args.params)
-    except json.JSONDecodeError as exc:
-        return _fail(f"--params is not JSON: {exc}")
-    if not isinstance(params, dict):
-        return _fail("--params must be a JSON object")
+    params = _params_object(args.params)
+    if isinstance(params, str):
+        return _fail(params)
     from app.progress import progress
 
     settings = _settings(args)
@@ -204,12 +210,9 @@ def cmd_consolidate(args) -> int:
     from app.services.errors import ServiceError
     from app.statuses import RunStatus
 
-    try:
-        params = json.loads(args.params)
-    except json.JSONDecodeError as exc:
-        return _fail(f"--params is not JSON: {exc}")
-    if not isinstance(params, dict):
-        return _fail("--params must be a JSON object")
+    params = _params_object(args.params)
+    if isinstance(params, str):
+        return _fail(params)
     if args.exclude_suspicious is not None:
         params["exclude_suspicious"] = (True if args.exclude_suspicious == "default"
                                         else [s.strip() for s in args.exclude_suspicious.split(",") if s.strip()])
